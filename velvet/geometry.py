@@ -1,0 +1,238 @@
+"""SE(3) helpers on 4x4 homogeneous arrays.
+
+Notation: ``T_a_b`` maps points from frame b to frame a, ``p_a = T_a_b @ p_b``, so inner names
+cancel: ``T_a_c = T_a_b @ T_b_c``. Every transform is a float64 array of shape (4, 4) (or a stack
+(N, 4, 4) where stated); rotations are (3, 3); translations in metres. Quaternions carry their
+component order in the function name (``xyzw`` or ``wxyz``). Rotation vectors are axis * angle in
+radians.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+__all__ = [
+    "identity",
+    "make_transform",
+    "rotation_of",
+    "translation_of",
+    "compose",
+    "invert",
+    "transform_points",
+    "rotate_vectors",
+    "from_rotvec",
+    "to_rotvec",
+    "from_quat_xyzw",
+    "to_quat_xyzw",
+    "from_quat_wxyz",
+    "to_quat_wxyz",
+    "interpolate",
+    "is_transform",
+    "rotation_angle",
+    "rotation_distance",
+    "translation_distance",
+    "skew",
+    "exp_se3",
+    "log_se3",
+    "look_at",
+]
+
+
+def identity() -> np.ndarray:
+    """The (4, 4) identity transform."""
+    return np.eye(4)
+
+
+def make_transform(rotation: np.ndarray | None = None, translation: np.ndarray | None = None) -> np.ndarray:
+    """Build a (4, 4) transform from a (3, 3) rotation and a (3,) translation in metres."""
+    T = np.eye(4)
+    if rotation is not None:
+        T[:3, :3] = np.asarray(rotation, dtype=np.float64).reshape(3, 3)
+    if translation is not None:
+        T[:3, 3] = np.asarray(translation, dtype=np.float64).reshape(3)
+    return T
+
+
+def rotation_of(T: np.ndarray) -> np.ndarray:
+    """The (…, 3, 3) rotation block of a (…, 4, 4) transform."""
+    return np.asarray(T)[..., :3, :3]
+
+
+def translation_of(T: np.ndarray) -> np.ndarray:
+    """The (…, 3) translation of a (…, 4, 4) transform, in metres."""
+    return np.asarray(T)[..., :3, 3]
+
+
+def compose(*transforms: np.ndarray) -> np.ndarray:
+    """Product of transforms left to right: ``compose(T_a_b, T_b_c) == T_a_c``."""
+    if not transforms:
+        return np.eye(4)
+    out = np.asarray(transforms[0], dtype=np.float64)
+    for T in transforms[1:]:
+        out = out @ np.asarray(T, dtype=np.float64)
+    return out
+
+
+def invert(T_a_b: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid transform (or a stack of them): returns ``T_b_a``.
+
+    Uses the closed form R^T, -R^T t rather than a general matrix inverse, so the result is exactly
+    rigid.
+    """
+    T = np.asarray(T_a_b, dtype=np.float64)
+    R = T[..., :3, :3]
+    t = T[..., :3, 3]
+    out = np.zeros_like(T)
+    Rt = np.swapaxes(R, -1, -2)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, t)
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def transform_points(T_a_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
+    """Map (N, 3) points from frame b to frame a: returns (N, 3) ``points_a``."""
+    T = np.asarray(T_a_b, dtype=np.float64)
+    p = np.asarray(points_b)
+    return p @ T[:3, :3].T + T[:3, 3]
+
+
+def rotate_vectors(T_a_b: np.ndarray, vectors_b: np.ndarray) -> np.ndarray:
+    """Rotate (N, 3) direction vectors (normals, axes) from frame b to frame a; no translation."""
+    return np.asarray(vectors_b) @ np.asarray(T_a_b)[:3, :3].T
+
+
+def from_rotvec(rotvec: np.ndarray, translation: np.ndarray | None = None) -> np.ndarray:
+    """Transform from a (3,) rotation vector (axis * angle, rad) and an optional translation (m)."""
+    return make_transform(Rotation.from_rotvec(np.asarray(rotvec, dtype=np.float64)).as_matrix(), translation)
+
+
+def to_rotvec(T: np.ndarray) -> np.ndarray:
+    """(3,) rotation vector (axis * angle, rad, angle in [0, pi]) of a transform's rotation."""
+    return Rotation.from_matrix(rotation_of(T)).as_rotvec()
+
+
+def from_quat_xyzw(quat_xyzw: np.ndarray, translation: np.ndarray | None = None) -> np.ndarray:
+    """Transform from a unit quaternion in (x, y, z, w) order (normalised here) and a translation."""
+    return make_transform(Rotation.from_quat(np.asarray(quat_xyzw, dtype=np.float64)).as_matrix(), translation)
+
+
+def to_quat_xyzw(T: np.ndarray) -> np.ndarray:
+    """(4,) unit quaternion (x, y, z, w) of a transform's rotation, with w >= 0."""
+    q = Rotation.from_matrix(rotation_of(T)).as_quat()
+    return -q if q[3] < 0 else q
+
+
+def from_quat_wxyz(quat_wxyz: np.ndarray, translation: np.ndarray | None = None) -> np.ndarray:
+    """Transform from a unit quaternion in (w, x, y, z) order and a translation."""
+    q = np.asarray(quat_wxyz, dtype=np.float64)
+    return from_quat_xyzw(np.roll(q, -1), translation)
+
+
+def to_quat_wxyz(T: np.ndarray) -> np.ndarray:
+    """(4,) unit quaternion (w, x, y, z) of a transform's rotation, with w >= 0."""
+    return np.roll(to_quat_xyzw(T), 1)
+
+
+def is_transform(T: np.ndarray, *, atol: float = 1e-6) -> bool:
+    """True if T is a (4, 4) rigid transform: orthonormal rotation with det +1, last row (0,0,0,1)."""
+    T = np.asarray(T)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        return False
+    R = T[:3, :3]
+    return (
+        np.allclose(R.T @ R, np.eye(3), atol=atol)
+        and abs(np.linalg.det(R) - 1.0) < atol
+        and np.allclose(T[3], [0, 0, 0, 1], atol=atol)
+    )
+
+
+def rotation_angle(R: np.ndarray) -> float:
+    """Angle (rad, in [0, pi]) of a (3, 3) rotation matrix, numerically safe near 0 and pi."""
+    return float(np.linalg.norm(Rotation.from_matrix(R).as_rotvec()))
+
+
+def rotation_distance(T_a: np.ndarray, T_b: np.ndarray) -> float:
+    """Angle (rad) of the relative rotation between two transforms."""
+    return rotation_angle(rotation_of(T_a).T @ rotation_of(T_b))
+
+
+def translation_distance(T_a: np.ndarray, T_b: np.ndarray) -> float:
+    """Euclidean distance (m) between the translations of two transforms."""
+    return float(np.linalg.norm(translation_of(T_a) - translation_of(T_b)))
+
+
+def interpolate(T_start: np.ndarray, T_end: np.ndarray, fraction: float | np.ndarray) -> np.ndarray:
+    """Interpolate between two transforms: slerp on rotation, linear on translation.
+
+    ``fraction`` 0 gives T_start, 1 gives T_end; an array of fractions gives a (K, 4, 4) stack.
+    """
+    f = np.asarray(fraction, dtype=np.float64)
+    scalar = f.ndim == 0
+    f = np.atleast_1d(f)
+    rots = Rotation.from_matrix(np.stack([rotation_of(T_start), rotation_of(T_end)]))
+    R = Slerp([0.0, 1.0], rots)(np.clip(f, 0.0, 1.0)).as_matrix()
+    t = (1.0 - f)[:, None] * translation_of(T_start) + f[:, None] * translation_of(T_end)
+    out = np.tile(np.eye(4), (len(f), 1, 1))
+    out[:, :3, :3] = R
+    out[:, :3, 3] = t
+    return out[0] if scalar else out
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """(3, 3) cross-product matrix [v]x, so that skew(a) @ b == cross(a, b)."""
+    x, y, z = np.asarray(v, dtype=np.float64)
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def exp_se3(twist: np.ndarray) -> np.ndarray:
+    """Exponential map of a (6,) twist (omega_x, omega_y, omega_z, v_x, v_y, v_z) to a transform.
+
+    Rotation first, as in the SDF tracker's Jacobian [-[x]x | I].
+    """
+    twist = np.asarray(twist, dtype=np.float64)
+    omega, v = twist[:3], twist[3:]
+    theta = np.linalg.norm(omega)
+    W = skew(omega)
+    if theta < 1e-10:
+        R = np.eye(3) + W
+        V = np.eye(3) + 0.5 * W
+    else:
+        a = np.sin(theta) / theta
+        b = (1.0 - np.cos(theta)) / theta**2
+        c = (theta - np.sin(theta)) / theta**3
+        R = np.eye(3) + a * W + b * (W @ W)
+        V = np.eye(3) + b * W + c * (W @ W)
+    return make_transform(R, V @ v)
+
+
+def log_se3(T: np.ndarray) -> np.ndarray:
+    """Logarithm of a transform as a (6,) twist (omega, v); inverse of :func:`exp_se3`."""
+    omega = to_rotvec(T)
+    theta = np.linalg.norm(omega)
+    W = skew(omega)
+    if theta < 1e-10:
+        V_inv = np.eye(3) - 0.5 * W
+    else:
+        half = theta / 2.0
+        V_inv = np.eye(3) - 0.5 * W + (1.0 - half / np.tan(half)) / theta**2 * (W @ W)
+    return np.concatenate([omega, V_inv @ translation_of(T)])
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0)) -> np.ndarray:
+    """``T_world_camera`` of an OpenCV camera (z forward, y down) at ``eye`` looking at ``target``.
+
+    ``up`` is the world direction that should appear up in the image; it must not be parallel to
+    the viewing direction.
+    """
+    eye = np.asarray(eye, dtype=np.float64)
+    z = np.asarray(target, dtype=np.float64) - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, -np.asarray(up, dtype=np.float64))
+    n = np.linalg.norm(x)
+    if n < 1e-9:
+        raise ValueError("look_at: `up` is parallel to the viewing direction; pass another `up`")
+    x /= n
+    y = np.cross(z, x)
+    return make_transform(np.stack([x, y, z], axis=1), eye)
