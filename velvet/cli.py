@@ -1,0 +1,84 @@
+"""The ``velvet`` command: one entry point, one module per subcommand (velvet/commands/).
+
+Errors on bad input (:class:`~velvet.errors.VelvetError`) print one clear message and exit with
+status 2; a traceback means a bug.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from pathlib import Path
+
+from . import __version__
+from .errors import VelvetError
+from .viz import open_recorder
+
+# Subcommand modules in the order --help lists them.
+COMMAND_MODULES = [
+    "velvet.commands.info",
+]
+
+log = logging.getLogger("velvet")
+
+
+def _common_options() -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    group = common.add_argument_group("logging")
+    group.add_argument("--rerun", metavar="FILE.rrd", type=Path,
+                       help="save a rerun recording of what this command did (open with `rerun FILE.rrd`)")
+    group.add_argument("--rerun-spawn", action="store_true", help="stream to a rerun viewer started now")
+    group.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    group.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
+    return common
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="velvet",
+        description=(
+            "Scan objects from RGB-D views among ArUco markers, recognise them in new scenes, and plan "
+            "and execute grasps for the Velvet Fingers gripper. Every subcommand has --help."
+        ),
+    )
+    parser.add_argument("--version", action="version", version=f"velvet {__version__}")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    parents = [_common_options()]
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(subparsers, parents)
+    return parser
+
+
+def _configure_logging(verbose: int, quiet: bool) -> None:
+    level = logging.WARNING if quiet else (logging.INFO if verbose <= 1 else logging.DEBUG)
+    if not quiet and verbose == 0:
+        level = logging.INFO
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 0
+    _configure_logging(args.verbose, args.quiet)
+    recorder = None
+    try:
+        recorder = open_recorder(args.rerun, spawn=args.rerun_spawn)
+        return int(args.func(args, recorder) or 0)
+    except VelvetError as error:
+        print(f"velvet {args.command}: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"velvet {args.command}: interrupted", file=sys.stderr)
+        return 130
+    finally:
+        if recorder is not None:
+            recorder.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
