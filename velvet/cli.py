@@ -19,6 +19,7 @@ from .viz import open_recorder
 # Subcommand modules in the order --help lists them.
 COMMAND_MODULES = [
     "velvet.commands.info",
+    "velvet.commands.convert",
 ]
 
 log = logging.getLogger("velvet")

@@ -6,6 +6,9 @@
       camera.json      {"width", "height", "fx", "fy", "cx", "cy", "distortion", "depth_scale"}
       markers.json     {"dictionary", "marker_length_m", "marker_lengths_m": {"<id>": m}}  (optional)
       timestamps.txt   one float (s) per frame, in frame order                           (optional)
+      poses.txt        TUM lines "t tx ty tz qx qy qz qw" of T_world_camera that came WITH the
+                       recording (SLAM output, mocap of a public sequence): input to the pipeline,
+                       not ground truth; t matches the frame's timestamp; frames may lack a line (optional)
       color/000000.png 8-bit RGB (PNG or JPEG)
       depth/000000.png 16-bit, registered to colour; value / depth_scale = metres, 0 = no data
       groundtruth/     synthetic data only; read by evaluation, never by the pipeline
@@ -44,6 +47,7 @@ __all__ = [
     "read_tum_trajectory",
     "write_tum_trajectory",
     "read_depth_png",
+    "read_depth_raw",
     "read_color_image",
     "check_depth_scale",
 ]
@@ -51,6 +55,8 @@ __all__ = [
 #: Median valid depth (m) of a frame outside this range means the depth unit is wrong: RGB-D
 #: cameras of the Kinect/Xtion class measure 0.3-10 m; a table-top scene sits at 0.4-2 m.
 DEPTH_PLAUSIBLE_RANGE_M = (0.05, 20.0)
+#: poses.txt and timestamps.txt are written with 6 decimals (microseconds).
+POSE_TIMESTAMP_TOLERANCE_S = 1e-5
 _COMMON_DEPTH_SCALES = (1000.0, 5000.0, 10000.0, 1.0, 100.0)
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".pgm", ".ppm")
 
@@ -119,8 +125,8 @@ def read_color_image(path: Path) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
-def read_depth_png(path: Path, depth_scale: float) -> np.ndarray:
-    """Read a 16-bit depth image and convert to (H, W) float32 metres (0 = no data)."""
+def read_depth_raw(path: Path) -> np.ndarray:
+    """Read a 16-bit depth image as stored: (H, W) uint16 units; raises DatasetError naming the file."""
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if raw is None:
         raise DatasetError(f"{path}: cannot be read as an image (missing, truncated or not an image file)")
@@ -131,13 +137,20 @@ def read_depth_png(path: Path, depth_scale: float) -> np.ndarray:
             f"{path}: depth must be 16-bit (uint16), got {raw.dtype}; an 8-bit image is a visualisation, "
             "not a depth map - export the raw 16-bit depth"
         )
-    return raw.astype(np.float32) / np.float32(depth_scale)
+    return raw
 
 
-def check_depth_scale(raw_depth: np.ndarray, depth_scale: float, *, source: str) -> None:
+def read_depth_png(path: Path, depth_scale: float) -> np.ndarray:
+    """Read a 16-bit depth image and convert to (H, W) float32 metres (0 = no data)."""
+    return read_depth_raw(path).astype(np.float32) / np.float32(depth_scale)
+
+
+def check_depth_scale(raw_depth: np.ndarray, depth_scale: float, *, source: str,
+                      fix: str = "Fix depth_scale in camera.json (stored units per metre).") -> None:
     """Raise DatasetError when ``depth_scale`` makes the median depth implausible, suggesting one that fits.
 
-    ``raw_depth`` holds stored units (before dividing by the scale).
+    ``raw_depth`` holds stored units (before dividing by the scale); ``fix`` ends the message (what
+    the user should change: camera.json here, a command-line option in a converter).
     """
     valid = raw_depth[np.isfinite(raw_depth) & (raw_depth > 0)]
     if valid.size == 0:
@@ -152,7 +165,7 @@ def check_depth_scale(raw_depth: np.ndarray, depth_scale: float, *, source: str)
             if fits else "check the depth unit of the recording")
     raise DatasetError(
         f"{source}: depth_scale {depth_scale:g} gives a median depth of {median_m:.3g} m, outside the plausible "
-        f"{low}-{high} m; {hint}. Fix depth_scale in camera.json (stored units per metre)."
+        f"{low}-{high} m; {hint}. {fix}"
     )
 
 
@@ -250,9 +263,8 @@ class RecordedDataset:
 
     def _validate_first_frame(self) -> None:
         color = read_color_image(self._color_paths[0])
-        raw = cv2.imread(str(self._depth_paths[0]), cv2.IMREAD_UNCHANGED)
-        depth = read_depth_png(self._depth_paths[0], self.depth_scale)  # raises on 8-bit / unreadable
-        self._check_sizes(0, color, depth)
+        raw = read_depth_raw(self._depth_paths[0])  # raises on 8-bit / unreadable
+        self._check_sizes(0, color, raw)
         check_depth_scale(raw.astype(np.float64), self.depth_scale, source=str(self._depth_paths[0]))
 
     def _check_sizes(self, index: int, color: np.ndarray, depth: np.ndarray) -> None:
@@ -296,6 +308,39 @@ class RecordedDataset:
     def __iter__(self) -> Iterator[RGBDFrame]:
         for i in range(len(self)):
             yield self[i]
+
+    @property
+    def poses_path(self) -> Path:
+        return self.root / "poses.txt"
+
+    def poses(self) -> np.ndarray | None:
+        """(N, 4, 4) T_world_camera per frame from poses.txt (the recording's own poses), or None.
+
+        Lines are matched to frames by timestamp (within POSE_TIMESTAMP_TOLERANCE_S); a frame without
+        a line gets an all-NaN matrix. A line that matches no frame raises DatasetError.
+        """
+        if not self.poses_path.exists():
+            return None
+        times, T = read_tum_trajectory(self.poses_path)
+        out = np.full((len(self), 4, 4), np.nan)
+        if len(times) == 0:
+            return out
+        order = np.argsort(self.timestamps)
+        sorted_t = self.timestamps[order]
+        slot = np.clip(np.searchsorted(sorted_t, times), 1, max(len(sorted_t) - 1, 1))
+        candidates = np.stack([slot - 1, np.minimum(slot, len(sorted_t) - 1)], axis=1)
+        best = candidates[np.arange(len(times)), np.argmin(np.abs(sorted_t[candidates] - times[:, None]), axis=1)]
+        bad = np.abs(sorted_t[best] - times) > POSE_TIMESTAMP_TOLERANCE_S
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise DatasetError(f"{self.poses_path}: pose at t={times[k]:.6f} matches no frame timestamp "
+                               f"(nearest {sorted_t[best[k]]:.6f}); poses.txt timestamps must be the frames' "
+                               "(timestamps.txt, else the frame index)")
+        out[order[best]] = T
+        missing = int(np.isnan(out[:, 0, 0]).sum())
+        if missing:
+            log.info("%s: %d of %d frames have no pose", self.poses_path, missing, len(self))
+        return out
 
     @property
     def groundtruth_dir(self) -> Path:
@@ -419,8 +464,13 @@ class DatasetWriter:
         depth_raw = np.asarray(depth_raw)
         if depth_raw.dtype != np.uint16:
             raise DatasetError(f"frame {len(self)}: raw depth must be uint16, got {depth_raw.dtype}")
+        if depth_raw.shape != self.camera.shape:
+            raise DatasetError(f"frame {len(self)}: depth {depth_raw.shape} differs from the camera's "
+                               f"{self.camera.shape}")
         index = self.add(color, np.zeros(self.camera.shape, np.float32), timestamp=timestamp)
-        cv2.imwrite(str(self.staging / "depth" / f"{index:06d}.png"), depth_raw)
+        path = self.staging / "depth" / f"{index:06d}.png"
+        if not cv2.imwrite(str(path), depth_raw):
+            raise DatasetError(f"{path}: could not be written")
         return index
 
     def write_file(self, relative: str, data: bytes | str) -> Path:
