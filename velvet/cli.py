@@ -20,6 +20,7 @@ from .viz import open_recorder
 COMMAND_MODULES = [
     "velvet.commands.info",
     "velvet.commands.convert",
+    "velvet.commands.db",
 ]
 
 log = logging.getLogger("velvet")
