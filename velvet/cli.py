@@ -21,6 +21,7 @@ COMMAND_MODULES = [
     "velvet.commands.info",
     "velvet.commands.convert",
     "velvet.commands.db",
+    "velvet.commands.markers",
 ]
 
 log = logging.getLogger("velvet")

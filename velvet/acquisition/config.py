@@ -1,0 +1,136 @@
+"""Configuration of the marker-acquisition stage (detection, observation model, marker graph).
+
+Every value is a documented parameter with its unit; defaults follow the paper's setting (printed
+ArUco markers on a table, a Kinect/Xtion-class RGB-D camera at 0.4-1.2 m).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+from ..errors import ConfigError
+
+__all__ = ["AcquisitionConfig", "CORNER_REFINEMENT_METHODS", "ROBUST_KERNELS"]
+
+#: Names accepted for ``corner_refinement`` -> cv2.aruco constant names.
+CORNER_REFINEMENT_METHODS = {
+    "none": "CORNER_REFINE_NONE",
+    "subpix": "CORNER_REFINE_SUBPIX",
+    "contour": "CORNER_REFINE_CONTOUR",
+    "apriltag": "CORNER_REFINE_APRILTAG",
+}
+#: Robust kernels for the marker-graph factors (gtsam.noiseModel.mEstimator names).
+ROBUST_KERNELS = ("huber", "cauchy", "none")
+
+
+@dataclass(frozen=True, kw_only=True)
+class AcquisitionConfig:
+    """Parameters of marker detection, the per-observation model and the gtsam marker graph.
+
+    Detection:
+        corner_refinement: "subpix" (default; cv2.cornerSubPix on the quad corners), "contour",
+            "apriltag" or "none".
+        corner_refinement_win_size: half window of the sub-pixel search, pixels.
+        corner_refinement_min_accuracy: stop criterion of the sub-pixel search, pixels.
+    Observation noise model (see velvet.acquisition.observation):
+        corner_sigma_px: standard deviation of one refined corner coordinate, pixels. Sub-pixel
+            corners of a sharp marker are good to ~0.1-0.3 px; 0.3 keeps the model honest for
+            blurred or small markers.
+        depth_sigma_constant_m, depth_sigma_quadratic_m_per_m2, depth_sigma_reference_m: the axial
+            depth noise sigma_z(z) = c + q (z - z0)^2 in metres (Kinect/Xtion class: 1.2 mm at 0.4 m,
+            growing quadratically with range).
+        depth_correlation_factor: variance inflation of the depth residuals, >= 1. Depth samples of
+            one marker are not independent (structured-light speckle correlates neighbouring
+            pixels), so N samples carry the information of about N / factor independent ones.
+        use_depth: False ignores the depth image (flip chosen by reprojection error only).
+        depth_grid: the depth image is sampled on a depth_grid x depth_grid grid over the marker.
+        depth_sample_fraction: the grid spans this fraction of the marker's side (keeps samples
+            off the edges, where depth mixes marker and background).
+        depth_min_points: fewer valid depth samples than this -> the observation has no depth.
+        depth_inlier_sigmas: depth samples farther than this many sigma_z from the fitted plane are
+            dropped (holes, edges, occluders).
+        flip_max_normal_angle_deg: the chosen IPPE solution's normal must agree with the depth
+            plane's normal within this angle, else the observation is rejected as inconsistent
+            with depth (occluded marker, wrong marker size, bad depth).
+        depth_max_offset_m: ... and its centre must lie within this distance of the depth plane
+            (along the viewing ray); a wrong marker_length_m shows up here.
+        covariance_floor_rotation_rad, covariance_floor_translation_m: standard deviations added
+            to every observation covariance for what the model leaves out (paper not flat,
+            printing scale, calibration); keep them small against the goals (0.2 deg, 0.5 mm).
+    Marker graph:
+        reference_id: the marker whose frame is the world frame; None = lowest id of the largest
+            connected component.
+        min_views_per_marker: markers seen in fewer views are left out of the map and reported
+            (a single view cannot be checked against anything).
+        robust_kernel, robust_threshold: M-estimator on the whitened 6-D factor error.
+        outlier_chi2: chi-square (6 dof) above which an observation is inconsistent; 22.46 is the
+            99.9 % quantile.
+        outlier_min_translation_m, outlier_min_rotation_deg: ... and it is dropped only if it is
+            also off by at least this much (so an over-confident covariance alone drops nothing).
+        max_outlier_rounds: solve / drop / re-solve rounds.
+        moved_marker_min_observations: a marker with at least this many dropped observations that
+            agree among themselves is reported as moved.
+        reference_prior_sigma: prior standard deviation (rad and m) holding the reference marker at
+            the identity.
+        lm_max_iterations, lm_relative_error_tol: Levenberg-Marquardt stopping rules.
+    """
+
+    corner_refinement: str = "subpix"
+    corner_refinement_win_size: int = 5
+    corner_refinement_min_accuracy: float = 0.01
+    corner_sigma_px: float = 0.3
+    depth_sigma_constant_m: float = 0.0012
+    depth_sigma_quadratic_m_per_m2: float = 0.0019
+    depth_sigma_reference_m: float = 0.4
+    depth_correlation_factor: float = 4.0
+    use_depth: bool = True
+    depth_grid: int = 16
+    depth_sample_fraction: float = 0.8
+    depth_min_points: int = 12
+    depth_inlier_sigmas: float = 3.0
+    flip_max_normal_angle_deg: float = 20.0
+    depth_max_offset_m: float = 0.02
+    covariance_floor_rotation_rad: float = 5e-4
+    covariance_floor_translation_m: float = 1e-4
+    reference_id: int | None = None
+    min_views_per_marker: int = 2
+    robust_kernel: str = "huber"
+    robust_threshold: float = 3.0
+    outlier_chi2: float = 22.46
+    outlier_min_translation_m: float = 0.005
+    outlier_min_rotation_deg: float = 2.0
+    max_outlier_rounds: int = 3
+    moved_marker_min_observations: int = 2
+    reference_prior_sigma: float = 1e-6
+    lm_max_iterations: int = 100
+    lm_relative_error_tol: float = 1e-10
+
+    def __post_init__(self) -> None:
+        if self.corner_refinement not in CORNER_REFINEMENT_METHODS:
+            raise ConfigError(f"corner_refinement {self.corner_refinement!r}: use one of "
+                              f"{', '.join(CORNER_REFINEMENT_METHODS)}")
+        if self.robust_kernel not in ROBUST_KERNELS:
+            raise ConfigError(f"robust_kernel {self.robust_kernel!r}: use one of {', '.join(ROBUST_KERNELS)}")
+        positive = ("corner_sigma_px", "depth_sigma_constant_m", "depth_sample_fraction", "robust_threshold",
+                    "outlier_chi2", "reference_prior_sigma", "depth_inlier_sigmas", "flip_max_normal_angle_deg",
+                    "depth_max_offset_m")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.depth_correlation_factor < 1:
+            raise ConfigError(f"depth_correlation_factor must be >= 1, got {self.depth_correlation_factor}")
+        if not 0 < self.depth_sample_fraction <= 1:
+            raise ConfigError(f"depth_sample_fraction must be in (0, 1], got {self.depth_sample_fraction}")
+        if self.depth_grid < 2 or self.depth_min_points < 3:
+            raise ConfigError("depth_grid must be >= 2 and depth_min_points >= 3 (a plane needs 3 points)")
+        if self.min_views_per_marker < 1 or self.max_outlier_rounds < 0 or self.lm_max_iterations < 1:
+            raise ConfigError("min_views_per_marker and lm_max_iterations must be >= 1, max_outlier_rounds >= 0")
+        if self.covariance_floor_rotation_rad < 0 or self.covariance_floor_translation_m < 0:
+            raise ConfigError("covariance floors must be >= 0")
+
+    def depth_sigma_m(self, z_m):
+        """Axial depth noise sigma_z(z) in metres for depth(s) z in metres (scalar or array)."""
+        return self.depth_sigma_constant_m + self.depth_sigma_quadratic_m_per_m2 * (z_m - self.depth_sigma_reference_m) ** 2
+
+    def to_dict(self) -> dict:
+        return asdict(self)

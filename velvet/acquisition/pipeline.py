@@ -1,0 +1,233 @@
+"""From a recorded dataset to marker observations, a marker map and registered views.
+
+``build_marker_map`` (training sequence, or single-sequence mode: map and views together) and
+``register_views`` (views against a fixed map) are the stage's public API (CONTRACTS.md).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .. import geometry
+from ..camera import PinholeCamera
+from ..errors import AcquisitionError
+from ..progress import track
+from ..viz import NullRecorder, Recorder
+from .config import AcquisitionConfig
+from .detection import FrameDetections, detect_markers, load_dictionary, make_detector, split_detections
+from .graph import register_with_map, solve_marker_graph
+from .markermap import MarkerMap, Registration
+from .observation import MarkerObservation, RejectedObservation, marker_corners_marker, observe_marker
+
+log = logging.getLogger(__name__)
+
+__all__ = ["ObservationSet", "collect_observations", "build_marker_map", "register_views", "log_registration"]
+
+#: Colours of the rerun overlays (RGB): accepted detection outlines, rejected ones.
+_GOOD_RGB = (40, 220, 40)
+_BAD_RGB = (230, 40, 40)
+#: Log the colour image with its detections for every n-th frame only (images dominate .rrd size).
+RERUN_IMAGE_EVERY = 5
+
+
+@dataclass(frozen=True)
+class ObservationSet:
+    """Everything detection and the observation model produced for a sequence.
+
+    Attributes:
+        frames: every frame index.
+        observations: accepted observations.
+        rejected: detections that gave no observation (with reasons).
+        detections: per-frame detection summaries (duplicates, unknown sizes).
+        timings_s: seconds spent reading images, detecting, and in the observation model.
+    """
+
+    frames: tuple[int, ...]
+    observations: tuple[MarkerObservation, ...]
+    rejected: tuple[RejectedObservation, ...]
+    detections: tuple[FrameDetections, ...]
+    timings_s: dict = field(default_factory=dict)
+
+    def unregistered_reasons(self) -> dict[int, str]:
+        """Reasons for frames that have no accepted observation at all."""
+        with_obs = {o.view for o in self.observations}
+        out = {}
+        rejected_by_view: dict[int, list[str]] = {}
+        for r in self.rejected:
+            rejected_by_view.setdefault(r.view, []).append(f"marker {r.marker_id}: {r.reason}")
+        for fd in self.detections:
+            if fd.index in with_obs:
+                continue
+            notes = rejected_by_view.get(fd.index, [])
+            if fd.duplicate_ids:
+                notes.append(f"duplicate id(s) {list(fd.duplicate_ids)} dropped")
+            if fd.unknown_size_ids:
+                notes.append(f"id(s) {list(fd.unknown_size_ids)} have no size in markers.json")
+            out[fd.index] = "; ".join(notes) if notes else "no marker detected"
+        return out
+
+    def report(self) -> dict:
+        duplicates = [{"view": fd.index, "marker_ids": list(fd.duplicate_ids)} for fd in self.detections if fd.duplicate_ids]
+        unknown = sorted({i for fd in self.detections for i in fd.unknown_size_ids})
+        return {
+            "frames": len(self.frames),
+            "detections": int(sum(len(fd.detections) for fd in self.detections)),
+            "observations_accepted": len(self.observations),
+            "observations_with_depth": int(sum(o.depth_used for o in self.observations)),
+            "flips_corrected_by_depth": int(sum(o.chosen != 0 for o in self.observations)),
+            "rejected_observations": [{"view": r.view, "marker_id": r.marker_id, "reason": r.reason}
+                                      for r in self.rejected],
+            "duplicate_ids": duplicates,
+            "unknown_size_ids": unknown,
+            "timings_s": dict(self.timings_s),
+        }
+
+
+def _marker_spec(dataset):
+    spec = dataset.markers
+    if spec is None:
+        raise AcquisitionError(
+            f"{dataset.root / 'markers.json'}: missing; marker registration needs the printed markers, e.g. "
+            '{"dictionary": "DICT_4X4_50", "marker_length_m": 0.04}')
+    return spec
+
+
+def collect_observations(dataset, *, config: AcquisitionConfig = AcquisitionConfig(),
+                         recorder: Recorder = NullRecorder(), frames=None) -> ObservationSet:
+    """Detect markers in every frame and turn each detection into a flip-checked observation.
+
+    Depth is read only for frames with detections (and only when ``config.use_depth``).
+    """
+    spec = _marker_spec(dataset)
+    detector = make_detector(load_dictionary(spec.dictionary), config=config)
+    camera: PinholeCamera = dataset.camera
+    quantum = 1.0 / dataset.depth_scale
+    frames = tuple(range(len(dataset))) if frames is None else tuple(frames)
+    observations, rejected, detections = [], [], []
+    t_read = t_detect = t_observe = 0.0
+    for index in track(frames, description="detecting markers", total=len(frames), unit="frame"):
+        t0 = time.perf_counter()
+        color = dataset.read_color(index)
+        t1 = time.perf_counter()
+        found = detect_markers(color, detector)
+        t2 = time.perf_counter()
+        frame_det = split_detections(index, found, spec.length_of)
+        detections.append(frame_det)
+        depth = None
+        if frame_det.detections and config.use_depth:
+            depth = dataset.read_depth(index)
+        t3 = time.perf_counter()
+        frame_obs = []
+        for det in frame_det.detections:
+            result = observe_marker(det, view=index, length_m=spec.length_of(det.marker_id), camera=camera,
+                                    depth_m=depth, depth_quantum_m=quantum, config=config)
+            (frame_obs if isinstance(result, MarkerObservation) else rejected).append(result)
+        observations.extend(frame_obs)
+        t4 = time.perf_counter()
+        t_read += (t1 - t0) + (t3 - t2)
+        t_detect += t2 - t1
+        t_observe += t4 - t3
+        if recorder.enabled:
+            _log_detections(recorder, index, camera, color, found, frame_obs)
+    timings = {"read_images": t_read, "detection": t_detect, "observation_model": t_observe}
+    return ObservationSet(frames, tuple(observations), tuple(rejected), tuple(detections), timings)
+
+
+def _log_detections(recorder: Recorder, index: int, camera: PinholeCamera, color, found, frame_obs) -> None:
+    recorder.set_frame(index)
+    path = f"world/cameras/{index}/image"
+    if index % RERUN_IMAGE_EVERY == 0:
+        recorder.image(path, color)
+    accepted = {o.marker_id for o in frame_obs}
+    strips = [np.vstack([d.corners_px, d.corners_px[:1]]) for d in found]
+    colors = np.array([_GOOD_RGB if d.marker_id in accepted else _BAD_RGB for d in found], dtype=np.uint8)
+    if strips:
+        recorder.lines2d(f"{path}/detections", strips, colors=colors)
+        recorder.points2d(f"{path}/detections/ids", np.array([d.corners_px.mean(axis=0) for d in found]),
+                          labels=[str(d.marker_id) for d in found])
+
+
+def log_registration(recorder: Recorder, registration: Registration, camera: PinholeCamera) -> None:
+    """rerun: markers (squares + axes), camera frusta, per-view reprojection residuals."""
+    if not recorder.enabled:
+        return
+    m = registration.marker_map
+    for marker_id in m.ids:
+        T = m.T_world_marker[marker_id]
+        square = marker_corners_marker(m.lengths_m[marker_id])
+        recorder.transform(f"world/markers/{marker_id}", T, static=True)
+        recorder.lines(f"world/markers/{marker_id}/outline", [np.vstack([square, square[:1]])], static=True)
+        recorder.arrows(f"world/markers/{marker_id}/axes", np.zeros((3, 3)), np.eye(3) * m.lengths_m[marker_id],
+                        colors=np.array([[255, 0, 0], [0, 255, 0], [0, 0, 255]], dtype=np.uint8), static=True)
+    for view in registration.views:
+        recorder.set_frame(view.index)
+        recorder.camera(f"world/cameras/{view.index}", camera, view.T_world_camera)
+        recorder.scalar("residuals/reprojection_rms_px", view.reprojection_rms_px)
+    for frame, reason in registration.unregistered.items():
+        recorder.set_frame(frame)
+        recorder.text("log/unregistered", f"frame {frame}: {reason}")
+
+
+def _check_any(obs_set: ObservationSet, dataset, spec) -> None:
+    if obs_set.observations:
+        return
+    n_det = sum(len(fd.detections) for fd in obs_set.detections)
+    unknown = sorted({i for fd in obs_set.detections for i in fd.unknown_size_ids})
+    if unknown and n_det == 0:
+        raise AcquisitionError(
+            f"{dataset.root / 'markers.json'}: detected marker id(s) {unknown} have no size (no 'marker_length_m' "
+            "default and not in 'marker_lengths_m'); add their side length in metres")
+    if n_det == 0:
+        raise AcquisitionError(
+            f"{dataset.root}: no {spec.dictionary} marker detected in any of {len(obs_set.frames)} frames; check "
+            "'dictionary' in markers.json and that the markers are in view and in focus")
+    reasons = sorted({r.reason for r in obs_set.rejected})[:3]
+    raise AcquisitionError(f"{dataset.root}: {n_det} marker detection(s), but none gave a usable pose "
+                           f"({'; '.join(reasons)})")
+
+
+def build_marker_map(dataset, *, config: AcquisitionConfig = AcquisitionConfig(),
+                     recorder: Recorder = NullRecorder()) -> Registration:
+    """Marker map and every view's pose from one sequence (training or single-sequence mode)."""
+    spec = _marker_spec(dataset)
+    obs_set = collect_observations(dataset, config=config, recorder=recorder)
+    _check_any(obs_set, dataset, spec)
+    t0 = time.perf_counter()
+    registration = solve_marker_graph(obs_set.observations, frames=obs_set.frames, camera=dataset.camera,
+                                      dictionary=spec.dictionary, config=config,
+                                      unregistered=obs_set.unregistered_reasons())
+    timings = dict(obs_set.timings_s, graph=time.perf_counter() - t0)
+    report = {"mode": "build", "dataset": str(dataset.root), "detection": obs_set.report() | {"timings_s": timings},
+              "graph": registration.report, "unregistered": {str(k): v for k, v in registration.unregistered.items()}}
+    registration = Registration(registration.marker_map, registration.views, registration.unregistered, report)
+    log_registration(recorder, registration, dataset.camera)
+    return registration
+
+
+def register_views(dataset, marker_map: MarkerMap, *, config: AcquisitionConfig = AcquisitionConfig(),
+                   recorder: Recorder = NullRecorder()) -> Registration:
+    """T_world_camera of every view of ``dataset`` that sees a marker of the fixed ``marker_map``."""
+    spec = _marker_spec(dataset)
+    if spec.dictionary != marker_map.dictionary:
+        raise AcquisitionError(f"{dataset.root / 'markers.json'}: dictionary {spec.dictionary} differs from the map's "
+                               f"{marker_map.dictionary}; register against a map of the same markers")
+    obs_set = collect_observations(dataset, config=config, recorder=recorder)
+    _check_any(obs_set, dataset, spec)
+    mismatched = sorted({o.marker_id for o in obs_set.observations if o.marker_id in marker_map.lengths_m
+                         and abs(o.length_m - marker_map.lengths_m[o.marker_id]) > 1e-6})
+    if mismatched:
+        raise AcquisitionError(f"{dataset.root / 'markers.json'}: marker length of id(s) {mismatched} differs from "
+                               "the map's; use the same markers.json as the training sequence")
+    t0 = time.perf_counter()
+    registration = register_with_map(obs_set.observations, marker_map, frames=obs_set.frames, camera=dataset.camera,
+                                     config=config, unregistered=obs_set.unregistered_reasons())
+    timings = dict(obs_set.timings_s, graph=time.perf_counter() - t0)
+    report = {"mode": "register", "dataset": str(dataset.root), "detection": obs_set.report() | {"timings_s": timings},
+              "graph": registration.report, "unregistered": {str(k): v for k, v in registration.unregistered.items()}}
+    registration = Registration(registration.marker_map, registration.views, registration.unregistered, report)
+    log_registration(recorder, registration, dataset.camera)
+    return registration
