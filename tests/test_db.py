@@ -361,6 +361,17 @@ def test_foreign_sqlite_database_is_not_ours(tmp_path, application_id):
     assert path.read_bytes() == before
 
 
+def test_our_application_id_without_our_tables_is_damaged(tmp_path):
+    path = tmp_path / "odd.db"
+    raw = sqlite3.connect(path)
+    raw.execute(f"PRAGMA application_id = {APPLICATION_ID}")
+    raw.execute("CREATE TABLE customers (id INTEGER PRIMARY KEY)")
+    raw.commit()
+    raw.close()
+    with pytest.raises(DatabaseError, match=r"odd\.db carries velvet's application id but lacks.*meta, schema_version"):
+        ModelDatabase.open(path)
+
+
 def test_empty_file_is_initialised_for_writing_only(tmp_path):
     path = tmp_path / "empty.db"
     path.touch()

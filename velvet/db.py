@@ -495,15 +495,15 @@ class ModelDatabase:
         log.info("created model database %s (schema version %d)", self.path, SCHEMA_VERSION)
 
     def _check_version(self) -> None:
-        try:
-            with self._read() as conn:
-                marker = conn.execute("SELECT value FROM meta WHERE key = 'application'").fetchone()
-                version = conn.execute("SELECT max(version) FROM schema_version").fetchone()[0]
-        except sqlite3.OperationalError as error:
-            if "no such table" in str(error):
-                raise DatabaseError(f"{self.path} carries velvet's application id but lacks its tables ({error}); "
-                                    "it is damaged or not ours — restore it from a backup or pick another path") from None
-            raise self._error(error, "read its schema version") from None
+        with self._read() as conn:
+            tables = {row[0] for row in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+            missing = sorted({"meta", "schema_version"} - tables)
+            if missing:
+                raise DatabaseError(f"{self.path} carries velvet's application id but lacks the table(s) "
+                                    f"{', '.join(missing)}; it is damaged or not ours — restore it from a backup "
+                                    "or pick another path")
+            marker = conn.execute("SELECT value FROM meta WHERE key = 'application'").fetchone()
+            version = conn.execute("SELECT max(version) FROM schema_version").fetchone()[0]
         if marker is None or marker[0] != APPLICATION_NAME:
             raise DatabaseError(f"{self.path}: meta table does not mark a velvet model database "
                                 f"(application = {None if marker is None else marker[0]!r}); pass the right --db file")
@@ -580,12 +580,15 @@ class ModelDatabase:
     def _read(self) -> Iterator[sqlite3.Connection]:
         """One read transaction: every query inside sees the same snapshot."""
         conn = self._connection()
-        conn.execute("BEGIN")
         try:
-            yield conn
-        finally:
-            if conn.in_transaction:
-                conn.execute("COMMIT")
+            conn.execute("BEGIN")
+            try:
+                yield conn
+            finally:
+                if conn.in_transaction:
+                    conn.execute("COMMIT")
+        except sqlite3.Error as error:
+            raise self._error(error, "read it") from None
 
     def _object_id(self, conn: sqlite3.Connection, name: str) -> int:
         row = conn.execute("SELECT id FROM objects WHERE name = ?", (name,)).fetchone()
