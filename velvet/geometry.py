@@ -229,7 +229,8 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0
     eye = np.asarray(eye, dtype=np.float64)
     z = np.asarray(target, dtype=np.float64) - eye
     z /= np.linalg.norm(z)
-    x = np.cross(z, -np.asarray(up, dtype=np.float64))
+    # Image right = forward x up (so that image down = y = forward x right points away from `up`).
+    x = np.cross(z, np.asarray(up, dtype=np.float64))
     n = np.linalg.norm(x)
     if n < 1e-9:
         raise ValueError("look_at: `up` is parallel to the viewing direction; pass another `up`")

@@ -35,7 +35,9 @@ def register(subparsers, parents) -> None:
 def summarise(dataset, *, max_frames: int | None = None, recorder: Recorder | None = None) -> dict:
     """Summary dict of a RecordedDataset; reads frames one at a time."""
     n = len(dataset) if max_frames is None else min(len(dataset), max_frames)
-    trajectory = dataset.groundtruth_trajectory()
+    poses = dataset.poses()
+    # Cameras are placed by the recording's own poses, else (synthetic data) the ground truth.
+    trajectory = poses if poses is not None else dataset.groundtruth_trajectory()
     lows, highs, medians, valid_fractions = [], [], [], []
     for i in track(range(n), description="reading frames", total=n, unit="frame"):
         frame = dataset[i]
@@ -49,6 +51,8 @@ def summarise(dataset, *, max_frames: int | None = None, recorder: Recorder | No
         if recorder is not None and recorder.enabled:
             recorder.set_frame(i)
             T_world_camera = trajectory[i] if trajectory is not None and i < len(trajectory) else np.eye(4)
+            if not np.all(np.isfinite(T_world_camera)):  # a frame without a pose
+                T_world_camera = np.eye(4)
             path = f"world/cameras/{i}"
             recorder.camera(path, dataset.camera, T_world_camera, color=frame.color, depth_m=depth)
             points, colors = frame.colored_points_camera(stride=POINT_STRIDE)
@@ -69,6 +73,7 @@ def summarise(dataset, *, max_frames: int | None = None, recorder: Recorder | No
             "valid_fraction": float(np.mean(valid_fractions)) if valid_fractions else 0.0,
         },
         "markers": None if dataset.markers is None else dataset.markers.to_dict(),
+        "poses": None if poses is None else int(np.isfinite(poses[:, 0, 0]).sum()),
         "groundtruth": sorted(p.name for p in dataset.groundtruth_dir.iterdir()) if dataset.groundtruth_dir.is_dir() else [],
     }
 
@@ -81,6 +86,8 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
         return 0
     d, c = summary["depth_m"], summary["intrinsics"]
     fmt = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
+    poses_text = ("none (no poses.txt)" if summary["poses"] is None
+                  else f"poses.txt for {summary['poses']} of {summary['frames']} frames (the recording's own)")
     lines = [
         f"dataset      {summary['dataset']}",
         f"frames       {summary['frames']}",
@@ -90,6 +97,7 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
         f"depth (m)    min {fmt(d['min'])}  median {fmt(d['median'])}  max {fmt(d['max'])}  "
         f"valid {100 * d['valid_fraction']:.0f}% (over {d['frames_read']} frames)",
         f"markers      {json.dumps(summary['markers']) if summary['markers'] else 'none (no markers.json)'}",
+        f"poses        {poses_text}",
         f"groundtruth  {', '.join(summary['groundtruth']) or 'none'}",
     ]
     print("\n".join(lines))

@@ -57,6 +57,8 @@ __all__ = [
 DEPTH_PLAUSIBLE_RANGE_M = (0.05, 20.0)
 #: poses.txt and timestamps.txt are written with 6 decimals (microseconds).
 POSE_TIMESTAMP_TOLERANCE_S = 1e-5
+#: A suggested depth_scale must put the median depth where indoor RGB-D scenes usually are.
+_SUGGESTED_MEDIAN_RANGE_M = (0.3, 5.0)
 _COMMON_DEPTH_SCALES = (1000.0, 5000.0, 10000.0, 1.0, 100.0)
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".pgm", ".ppm")
 
@@ -160,8 +162,9 @@ def check_depth_scale(raw_depth: np.ndarray, depth_scale: float, *, source: str,
     low, high = DEPTH_PLAUSIBLE_RANGE_M
     if low <= median_m <= high:
         return
-    fits = [s for s in _COMMON_DEPTH_SCALES if 0.3 <= median_raw / s <= 5.0]
-    hint = (f"depth_scale {fits[0]:g} would give a median of {median_raw / fits[0]:.2f} m"
+    low_fit, high_fit = _SUGGESTED_MEDIAN_RANGE_M
+    fits = sorted(s for s in _COMMON_DEPTH_SCALES if low_fit <= median_raw / s <= high_fit)
+    hint = ("depth_scale " + " or ".join(f"{s:g} (median {median_raw / s:.2f} m)" for s in fits) + " would fit"
             if fits else "check the depth unit of the recording")
     raise DatasetError(
         f"{source}: depth_scale {depth_scale:g} gives a median depth of {median_m:.3g} m, outside the plausible "
