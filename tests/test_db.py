@@ -413,21 +413,27 @@ _WRITER = textwrap.dedent("""
     import sys
     import numpy as np
     from velvet.db import GraspRecord, ModelDatabase
+    from velvet.mesh import Mesh
 
-    path, n, pause_at, cache_kib = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+    path, n, pause_at, cache_kib, mode = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
     db = ModelDatabase.open(path)
     db._conn.execute(f"PRAGMA cache_size = -{cache_kib}")
     inserted = 0
 
     def trace(sql):
         global inserted
-        if sql.startswith("INSERT INTO grasps"):
+        if sql.startswith("INSERT INTO grasps" if mode == "grasps" else "INSERT INTO scans"):
             inserted += 1
             if inserted == pause_at:
                 print(f"paused in_transaction={db._conn.in_transaction}", flush=True)
                 sys.stdin.readline()
 
     db._conn.set_trace_callback(trace)
+    if mode == "scan":  # the object row is in, the scan row is about to be
+        mesh = Mesh(np.random.default_rng(0).uniform(size=(n, 3)), np.arange(3 * n).reshape(n, 3) % n)
+        db.store_scan("new", mesh, dataset="d", config={}, metrics={}, provenance={})
+        print("committed", flush=True)
+        sys.exit(0)
     T = np.eye(4)
     grasps = []
     for i in range(n):
@@ -439,10 +445,10 @@ _WRITER = textwrap.dedent("""
 """)
 
 
-def _start_writer(db_path: Path, *, n: int, pause_at: int) -> subprocess.Popen:
+def _start_writer(db_path: Path, *, n: int, pause_at: int, mode: str = "grasps") -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     return subprocess.Popen(
-        [sys.executable, "-c", _WRITER, str(db_path), str(n), str(pause_at), str(WRITER_CACHE_KIB)],
+        [sys.executable, "-c", _WRITER, str(db_path), str(n), str(pause_at), str(WRITER_CACHE_KIB), mode],
         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=env,
     )
 
@@ -486,6 +492,22 @@ def test_writer_killed_mid_transaction_leaves_previous_state(db_path):
         assert [s.metrics for s in db.scans("box")] == [{"rms_m": 0.001}]
         db.add_object("after", box_mesh(), provenance={})  # the file takes new writes
         assert db.object_names() == ["after", "box"]
+
+
+def test_writer_killed_between_object_and_scan_rows_stores_neither(db_path):
+    old = _previous_state(db_path)
+    writer = _start_writer(db_path, n=20000, pause_at=1, mode="scan")  # 20k triangles: ~0.6 MB of PLY
+    try:
+        assert _read_line(writer) == "paused in_transaction=True"
+        writer.send_signal(signal.SIGKILL)
+        assert writer.wait(SUBPROCESS_TIMEOUT_S) == -signal.SIGKILL
+    finally:
+        writer.kill()
+        writer.communicate()
+    with ModelDatabase.open(db_path, readonly=True) as db:
+        assert db.object_names() == ["box"]
+        assert [s.dataset for s in db.scans("box")] == ["a"]
+        assert_same_grasps(db.grasps("box"), old)
 
 
 def test_reader_sees_old_state_during_write_and_second_writer_is_refused(db_path):
