@@ -18,7 +18,6 @@ from scipy.spatial.transform import Rotation
 
 from velvet.db import (
     APPLICATION_ID,
-    FLAVOURS,
     SCHEMA_VERSION,
     TRANSFORM_BLOB_BYTES,
     GraspRecord,
@@ -356,7 +355,8 @@ def test_foreign_sqlite_database_is_not_ours(tmp_path, application_id):
     raw.close()
     before = path.read_bytes()
     for kwargs in ({}, {"readonly": True}):
-        with pytest.raises(DatabaseError, match=r"other\.db is an SQLite database but not a velvet model database.*customers"):
+        with pytest.raises(DatabaseError,
+                           match=r"other\.db is an SQLite database but not a velvet model database.*customers"):
             ModelDatabase.open(path, **kwargs)
     assert path.read_bytes() == before
 
@@ -368,7 +368,8 @@ def test_our_application_id_without_our_tables_is_damaged(tmp_path):
     raw.execute("CREATE TABLE customers (id INTEGER PRIMARY KEY)")
     raw.commit()
     raw.close()
-    with pytest.raises(DatabaseError, match=r"odd\.db carries velvet's application id but lacks.*meta, schema_version"):
+    with pytest.raises(DatabaseError,
+                       match=r"odd\.db carries velvet's application id but lacks.*meta, schema_version"):
         ModelDatabase.open(path)
 
 
@@ -415,7 +416,8 @@ _WRITER = textwrap.dedent("""
     from velvet.db import GraspRecord, ModelDatabase
     from velvet.mesh import Mesh
 
-    path, n, pause_at, cache_kib, mode = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
+    path, mode = sys.argv[1], sys.argv[5]
+    n, pause_at, cache_kib = (int(a) for a in sys.argv[2:5])
     db = ModelDatabase.open(path)
     db._conn.execute(f"PRAGMA cache_size = -{cache_kib}")
     inserted = 0

@@ -45,7 +45,8 @@ def test_list(db_path, capsys):
     assert velvet("list", "--db", db_path) == 0
     lines = capsys.readouterr().out.splitlines()
     assert lines[0].split() == ["name", "diameter", "triangles", "scans", "features", "pinch", "envelope"]
-    assert lines[1].split() == ["box", f"{1000 * np.linalg.norm((0.06, 0.08, 0.10)):.1f}", "mm", "12", "1", "1", "5", "3"]
+    box_diameter_mm = f"{1000 * np.linalg.norm((0.06, 0.08, 0.10)):.1f}"
+    assert lines[1].split() == ["box", box_diameter_mm, "mm", "12", "1", "1", "5", "3"]
     assert lines[2].split() == ["sphere", "60.0", "mm", "80", "0", "0", "0", "0"]
     assert velvet("list", "--db", db_path, "--json") == 0
     listed = json.loads(capsys.readouterr().out)

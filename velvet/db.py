@@ -316,7 +316,8 @@ def _validate_mesh(mesh: Any, name: str) -> Mesh:
         )
     if not np.all(np.isfinite(mesh.vertices)):
         bad = int((~np.isfinite(mesh.vertices)).any(axis=1).sum())
-        raise InvalidRecordError(f"mesh of {name!r} has {bad} vertices with NaN or infinite coordinates; clean it first")
+        raise InvalidRecordError(
+            f"mesh of {name!r} has {bad} vertices with NaN or infinite coordinates; clean it first")
     return mesh
 
 
@@ -329,7 +330,8 @@ def _to_json(value: Any, *, what: str) -> str:
     try:
         return json.dumps(to_jsonable(dict(value)), sort_keys=True, separators=(",", ":"), allow_nan=False)
     except (TypeError, ValueError) as error:
-        raise InvalidRecordError(f"{what} is not JSON-serialisable ({error}); pass plain numbers, text, lists and dicts") from None
+        raise InvalidRecordError(
+            f"{what} is not JSON-serialisable ({error}); pass plain numbers, text, lists and dicts") from None
 
 
 def _transform_to_blob(T: np.ndarray) -> bytes:
@@ -391,7 +393,8 @@ class ModelDatabase:
         """
         path = Path(path)
         if not (isinstance(busy_timeout_s, (int, float)) and math.isfinite(busy_timeout_s) and busy_timeout_s >= 0):
-            raise DatabaseError(f"{path}: busy_timeout_s must be a finite number of seconds >= 0, got {busy_timeout_s!r}")
+            raise DatabaseError(
+                f"{path}: busy_timeout_s must be a finite number of seconds >= 0, got {busy_timeout_s!r}")
         if path.is_dir():
             raise DatabaseError(f"{path} is a folder, not a model database file; pass the .db file inside it")
         if not path.exists():
@@ -401,7 +404,8 @@ class ModelDatabase:
                     f"`velvet scan DATASET --name NAME --db {path}`)"
                 )
             if not path.parent.is_dir():
-                raise DatabaseError(f"{path}: folder {path.parent} does not exist; create it first or pick another path")
+                raise DatabaseError(
+                    f"{path}: folder {path.parent} does not exist; create it first or pick another path")
         else:
             cls._check_header(path)
         try:
@@ -411,7 +415,8 @@ class ModelDatabase:
             else:
                 connection = sqlite3.connect(str(path), timeout=busy_timeout_s, isolation_level=None)
         except sqlite3.Error as error:
-            raise DatabaseError(f"{path}: cannot open the database ({error}); check the path and its permissions") from None
+            raise DatabaseError(
+                f"{path}: cannot open the database ({error}); check the path and its permissions") from None
         db = cls(connection, path, readonly=readonly, busy_timeout_s=float(busy_timeout_s))
         try:
             db._prepare(create=create)
@@ -475,7 +480,8 @@ class ModelDatabase:
         except sqlite3.DatabaseError as error:
             raise self._error(error, "initialise it") from None
         if mode.lower() != "wal":
-            raise DatabaseError(f"{self.path}: cannot use WAL journaling (got {mode!r}); put the database on a local disk")
+            raise DatabaseError(
+                f"{self.path}: cannot use WAL journaling (got {mode!r}); put the database on a local disk")
         with self._write("initialise it") as conn:
             # Another process may have initialised the file between our check and the write lock.
             if conn.execute("PRAGMA application_id").fetchone()[0] == APPLICATION_ID:
@@ -489,7 +495,8 @@ class ModelDatabase:
             conn.execute(f"PRAGMA application_id = {APPLICATION_ID}")
             now = _now()
             conn.executemany("INSERT INTO meta (key, value) VALUES (?, ?)",
-                             [("application", APPLICATION_NAME), ("created", now), ("created_by", f"velvet {__version__}")])
+                             [("application", APPLICATION_NAME), ("created", now),
+                              ("created_by", f"velvet {__version__}")])
             conn.execute("INSERT INTO schema_version (version, applied, velvet_version) VALUES (?, ?, ?)",
                          (SCHEMA_VERSION, now, __version__))
         log.info("created model database %s (schema version %d)", self.path, SCHEMA_VERSION)
@@ -506,9 +513,11 @@ class ModelDatabase:
             version = conn.execute("SELECT max(version) FROM schema_version").fetchone()[0]
         if marker is None or marker[0] != APPLICATION_NAME:
             raise DatabaseError(f"{self.path}: meta table does not mark a velvet model database "
-                                f"(application = {None if marker is None else marker[0]!r}); pass the right --db file")
+                                f"(application = {None if marker is None else marker[0]!r}); "
+                                "pass the right --db file")
         if version is None:
-            raise DatabaseError(f"{self.path}: schema_version table is empty; the file is damaged — restore it from a backup")
+            raise DatabaseError(
+                f"{self.path}: schema_version table is empty; the file is damaged — restore it from a backup")
         if version > SCHEMA_VERSION:
             raise DatabaseError(
                 f"{self.path}: schema version {version} was written by a newer velvet (this velvet {__version__} "
@@ -549,11 +558,13 @@ class ModelDatabase:
                 f"to {doing}); retry when it has finished, or allow a longer busy timeout"
             )
         if "not a database" in text:
-            return DatabaseError(f"{self.path} is not an SQLite database, so not a velvet model database; pass the right --db file")
+            return DatabaseError(
+                f"{self.path} is not an SQLite database, so not a velvet model database; pass the right --db file")
         if "malformed" in text or "corrupt" in text:
             return DatabaseError(f"{self.path} is damaged ({text}); restore it from a backup")
         if "readonly" in text or "read-only" in text:
-            return DatabaseError(f"{self.path}: cannot {doing}: the file is read-only ({text}); check its permissions")
+            return DatabaseError(
+                f"{self.path}: cannot {doing}: the file is read-only ({text}); check its permissions")
         return DatabaseError(f"{self.path}: cannot {doing} ({text})")
 
     @contextmanager
@@ -620,7 +631,8 @@ class ModelDatabase:
         cursor = conn.execute(
             "INSERT INTO objects (name, mesh_ply, n_vertices, n_faces, diameter_m, provenance, created) "
             "VALUES (?, ?, ?, ?, ?, ?, ?)",
-            (name, mesh.to_ply_bytes(), len(mesh.vertices), len(mesh.faces), mesh.diameter(), provenance_json, _now()),
+            (name, mesh.to_ply_bytes(), len(mesh.vertices), len(mesh.faces), mesh.diameter(), provenance_json,
+             _now()),
         )
         return int(cursor.lastrowid)
 
@@ -660,7 +672,8 @@ class ModelDatabase:
         with self._write(f"store the scan of {name!r}") as conn:
             object_id = self._insert_object(conn, name, mesh, provenance_json, replace=replace)
             cursor = conn.execute(
-                "INSERT INTO scans (object_id, dataset, config, metrics, provenance, created) VALUES (?, ?, ?, ?, ?, ?)",
+                "INSERT INTO scans (object_id, dataset, config, metrics, provenance, created) "
+                "VALUES (?, ?, ?, ?, ?, ?)",
                 (object_id, str(dataset), config_json, metrics_json, provenance_json, _now()),
             )
             return int(cursor.lastrowid)
@@ -842,7 +855,8 @@ class ModelDatabase:
         """The grasps of object ``name`` (optionally of one flavour), in the order they were stored."""
         if flavour is not None and flavour not in FLAVOURS:
             raise InvalidRecordError(f"grasp flavour {flavour!r} is not one of {', '.join(FLAVOURS)}")
-        query = "SELECT id, flavour, T_object_gripper, alpha_rad, energy, planner_config_id FROM grasps WHERE object_id = ?"
+        query = ("SELECT id, flavour, T_object_gripper, alpha_rad, energy, planner_config_id "
+                 "FROM grasps WHERE object_id = ?")
         with self._read() as conn:
             object_id = self._object_id(conn, name)
             if flavour is None:

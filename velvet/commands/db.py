@@ -68,7 +68,8 @@ def register(subparsers, parents) -> None:
                      "An unknown name removes nothing."))
     remove_parser.add_argument("names", nargs="+", metavar="NAME", help="object names")
     remove_parser.add_argument("--busy-timeout", type=float, default=DEFAULT_BUSY_TIMEOUT_S, metavar="S",
-                               help=f"wait this long for another writer to finish, seconds (default {DEFAULT_BUSY_TIMEOUT_S:g})")
+                               help="wait this long for another writer to finish, seconds "
+                                    f"(default {DEFAULT_BUSY_TIMEOUT_S:g})")
     remove_parser.set_defaults(func=run_remove)
 
 
@@ -119,7 +120,8 @@ def describe(db: ModelDatabase, name: str) -> tuple[dict, ObjectRecord, list[Gra
         "volume_m3": mesh.volume(),
         "vertex_colors": mesh.vertex_colors is not None,
         "provenance": record.provenance,
-        "scans": [{"id": s.id, "dataset": s.dataset, "created": s.created, "metrics": s.metrics} for s in db.scans(name)],
+        "scans": [{"id": s.id, "dataset": s.dataset, "created": s.created, "metrics": s.metrics}
+                  for s in db.scans(name)],
         "feature_models": [{"id": f.id, "kind": f.kind, "bytes": len(f.data), "created": f.created}
                            for f in db.feature_models(name)],
         "grasps": {f: {"count": len(e), "energy_min": min(e) if e else None, "energy_max": max(e) if e else None}
@@ -154,7 +156,8 @@ def run_show(args: argparse.Namespace, recorder: Recorder) -> int:
         f"scans        {len(d['scans']) or 'none'}",
     ]
     for s in d["scans"]:
-        lines.append(f"  #{s['id']} {s['dataset']} ({s['created']}) metrics {json.dumps(s['metrics'], sort_keys=True)}")
+        metrics = json.dumps(s["metrics"], sort_keys=True)
+        lines.append(f"  #{s['id']} {s['dataset']} ({s['created']}) metrics {metrics}")
     lines.append(f"features     {len(d['feature_models']) or 'none'}")
     for f in d["feature_models"]:
         lines.append(f"  #{f['id']} {f['kind']} ({f['bytes']} bytes, {f['created']})")
@@ -178,7 +181,8 @@ def mesh_file_bytes(mesh, suffix: str) -> bytes:
 
 def run_export(args: argparse.Namespace, recorder: Recorder) -> int:
     if args.mesh is None and args.grasps is None:
-        raise DatabaseError("velvet db export: nothing to export; give --mesh FILE.ply|.obj|.glb and/or --grasps FILE.json")
+        raise DatabaseError(
+            "velvet db export: nothing to export; give --mesh FILE.ply|.obj|.glb and/or --grasps FILE.json")
     if args.mesh is not None and args.mesh.suffix.lower() not in MESH_FORMATS:
         raise DatabaseError(f"{args.mesh}: unknown mesh format {args.mesh.suffix or '(no extension)'!r}; "
                             f"use one of {', '.join(MESH_FORMATS)}")
