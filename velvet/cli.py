@@ -22,6 +22,7 @@ COMMAND_MODULES = [
     "velvet.commands.convert",
     "velvet.commands.db",
     "velvet.commands.markers",
+    "velvet.commands.synth",
 ]
 
 log = logging.getLogger("velvet")

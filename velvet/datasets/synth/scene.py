@@ -1,0 +1,430 @@
+"""Synthetic table-top scenes: a table with ArUco markers printed on paper, objects, a floor; rendering.
+
+World frame: the table top is z = 0 (z up), centred on the origin; x along the table's width.
+Marker frames follow OpenCV's ArUco convention: origin at the centre of the black square, x to the
+right and y up in the printed image, z out of the paper; corner k of the detector (top-left,
+top-right, bottom-right, bottom-left) is at (-L/2, L/2), (L/2, L/2), (L/2, -L/2), (-L/2, -L/2).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from ... import geometry
+from ...camera import PinholeCamera
+from ...errors import ConfigError
+from .objects import Texture
+from .raster import TextureAtlas, interpolate_normals, rasterize, shade
+
+log = logging.getLogger(__name__)
+
+__all__ = ["MarkerConfig", "MarkerLayout", "TableConfig", "RenderConfig", "Surface", "Scene", "RenderedFrame",
+           "make_marker_layout", "make_table_surfaces", "build_scene", "render", "render_labels",
+           "marker_corners_marker"]
+
+#: Sub-samples per texel side when printing markers into the table texture (anti-aliased edges).
+_PRINT_SUBSAMPLES = 4
+#: White of printer paper and its ink black (8-bit): real prints are not 0/255.
+PAPER_WHITE = 242
+INK_BLACK = 22
+
+
+@dataclass(frozen=True)
+class MarkerConfig:
+    """The printed ArUco markers.
+
+    Attributes:
+        dictionary: OpenCV dictionary name.
+        count: number of markers (ids first_id .. first_id + count - 1).
+        sizes_m: side lengths of the black squares, metres; marker i gets sizes_m[i % len] (mixed sizes
+            by giving several).
+        layout: "ring" (around a free centre for the object), "grid" (regular, centre cells free) or
+            "random" (anywhere outside the centre, non-overlapping).
+        border_m: white paper margin around each black square, metres.
+        clearance_radius_m: radius of the free disc at the table centre where objects stand.
+        first_id: id of the first marker.
+    """
+
+    dictionary: str = "DICT_4X4_50"
+    count: int = 12
+    sizes_m: tuple[float, ...] = (0.06,)
+    layout: str = "ring"
+    border_m: float = 0.012
+    clearance_radius_m: float = 0.16
+    first_id: int = 0
+
+
+@dataclass(frozen=True)
+class MarkerLayout:
+    """Where the markers lie (the ground truth of the marker map).
+
+    Attributes:
+        dictionary: OpenCV dictionary name.
+        ids: (N,) marker ids.
+        lengths_m: (N,) side lengths of the black squares, metres.
+        T_world_marker: (N, 4, 4) marker poses on the table top.
+        border_m: white margin, metres.
+    """
+
+    dictionary: str
+    ids: tuple[int, ...]
+    lengths_m: tuple[float, ...]
+    T_world_marker: np.ndarray
+    border_m: float
+
+    def to_groundtruth(self) -> dict:
+        """The groundtruth/markers.json shape of DESIGN.md."""
+        return {"dictionary": self.dictionary, "border_m": self.border_m,
+                "markers": {str(i): {"T_world_marker": T.tolist(), "length_m": float(L)}
+                            for i, L, T in zip(self.ids, self.lengths_m, self.T_world_marker)}}
+
+    @classmethod
+    def from_groundtruth(cls, data: dict, *, dictionary: str | None = None, border_m: float | None = None
+                         ) -> "MarkerLayout":
+        markers = data["markers"]
+        ids = tuple(sorted(int(k) for k in markers))
+        return cls(dictionary or data["dictionary"], ids,
+                   tuple(float(markers[str(i)]["length_m"]) for i in ids),
+                   np.array([markers[str(i)]["T_world_marker"] for i in ids], dtype=np.float64).reshape(-1, 4, 4),
+                   float(border_m if border_m is not None else data.get("border_m", MarkerConfig.border_m)))
+
+
+@dataclass(frozen=True)
+class TableConfig:
+    """The table and the room around it.
+
+    Attributes:
+        size_m: (width along x, depth along y) of the table top, metres.
+        thickness_m: table top thickness (its sides are visible at low views), metres.
+        texel_m: table texture resolution, metres per texel (0.5 mm: finer than a pixel at 0.3 m).
+        floor_z_m: height of the floor, metres (a typical 0.75 m table).
+        texture_seed: seed of the wood-grain pattern (the same table in every recording by default).
+    """
+
+    size_m: tuple[float, float] = (1.2, 0.9)
+    thickness_m: float = 0.03
+    texel_m: float = 0.0005
+    floor_z_m: float = -0.75
+    texture_seed: int = 7
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """Rendering options.
+
+    Attributes:
+        supersampling: colour samples per pixel side (anti-aliasing: 3 gives 10 grey levels on a marker
+            edge, enough for sub-pixel corner detection); depth is always taken at the pixel centre.
+        light_world: direction towards the light in the world frame (normalised when used).
+        ambient, diffuse: Lambert shading weights.
+        background_rgb: colour where a ray hits nothing.
+        near_m: nearest rendered distance, metres.
+    """
+
+    supersampling: int = 3
+    light_world: tuple[float, float, float] = (0.3, -0.2, 1.0)
+    ambient: float = 0.45
+    diffuse: float = 0.55
+    background_rgb: tuple[int, int, int] = (90, 95, 100)
+    near_m: float = 0.05
+
+
+@dataclass(frozen=True, eq=False)
+class Surface:
+    """A textured triangle set in its own frame.
+
+    Attributes:
+        vertices: (V, 3) float64, metres.
+        faces: (F, 3) int64.
+        texture: the :class:`~velvet.datasets.synth.objects.Texture` of these faces.
+        label: 0 for the table/room, k >= 1 for object k of the scene.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    texture: Texture
+    label: int = 0
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """Triangles of a scene in the world frame, ready to render.
+
+    Attributes:
+        triangles_world: (F, 3, 3) corners, metres.
+        normals_world: (F, 3, 3) corner shading normals.
+        face_uv: (F, 3, 2) texel coordinates; face_texture (F,) index into ``atlas``.
+        face_label: (F,) int32 surface labels (0 = table/room).
+        atlas: packed textures.
+    """
+
+    triangles_world: np.ndarray
+    normals_world: np.ndarray
+    face_uv: np.ndarray
+    face_texture: np.ndarray
+    face_label: np.ndarray
+    atlas: TextureAtlas
+
+
+@dataclass(frozen=True)
+class RenderedFrame:
+    """An ideal rendering.
+
+    Attributes:
+        color: (H, W, 3) float32 RGB, 0-255 scale (unclipped, before the sensor model).
+        depth_m: (H, W) float64 z of the surface at each pixel centre, metres (0 = nothing hit).
+        normals_camera: (H, W, 3) float32 unit shading normals, camera frame (0 where nothing hit).
+        label: (H, W) int32 surface label at each pixel centre (-1 = nothing).
+    """
+
+    color: np.ndarray
+    depth_m: np.ndarray
+    normals_camera: np.ndarray
+    label: np.ndarray
+
+
+def marker_corners_marker(length_m: float) -> np.ndarray:
+    """(4, 3) corners of a marker in its own frame, in cv2.aruco's order (TL, TR, BR, BL)."""
+    h = length_m / 2
+    return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+
+
+def _dictionary(name: str):
+    if not name.startswith("DICT_") or not hasattr(cv2.aruco, name):
+        raise ConfigError(f"unknown ArUco dictionary {name!r}; use an OpenCV name such as DICT_4X4_50")
+    return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
+
+
+def make_marker_layout(config: MarkerConfig, table: TableConfig, *, rng: np.random.Generator) -> MarkerLayout:
+    """Place ``config.count`` markers on the table top (see :class:`MarkerConfig` for the layouts)."""
+    dictionary = _dictionary(config.dictionary)
+    n_available = dictionary.bytesList.shape[0]
+    if config.count < 1 or config.first_id < 0 or config.first_id + config.count > n_available:
+        raise ConfigError(f"markers: ids {config.first_id}..{config.first_id + config.count - 1} do not fit "
+                          f"{config.dictionary} ({n_available} ids); use fewer markers or a larger dictionary")
+    if not config.sizes_m or min(config.sizes_m) <= 0.005 or max(config.sizes_m) > 0.5:
+        raise ConfigError(f"markers: sizes {config.sizes_m} m are not plausible (0.005-0.5 m)")
+    ids = tuple(range(config.first_id, config.first_id + config.count))
+    lengths = tuple(float(config.sizes_m[i % len(config.sizes_m)]) for i in range(config.count))
+    half_w, half_d = table.size_m[0] / 2, table.size_m[1] / 2
+    papers = [L + 2 * config.border_m for L in lengths]
+    margin = 0.01  # keep prints 1 cm inside the table edge
+    centres, yaws = [], []
+    if config.layout == "grid":
+        pitch = max(papers) * 1.5
+        nx, ny = int((2 * half_w - 2 * margin) // pitch), int((2 * half_d - 2 * margin) // pitch)
+        cells = [((i - (nx - 1) / 2) * pitch, (j - (ny - 1) / 2) * pitch) for j in range(ny) for i in range(nx)]
+        cells = [c for c in cells if np.hypot(*c) > config.clearance_radius_m + max(papers) / 2]
+        cells.sort(key=lambda c: (np.hypot(*c), np.arctan2(c[1], c[0])))
+        if len(cells) < config.count:
+            raise ConfigError(f"markers: only {len(cells)} grid cells fit the {table.size_m} m table; "
+                              "use fewer or smaller markers or another layout")
+        centres = [np.array(c) for c in cells[: config.count]]
+        yaws = [0.0] * config.count
+    elif config.layout in ("ring", "random"):
+        max_tries = 20000
+        for k in range(config.count):
+            for _ in range(max_tries):
+                if config.layout == "ring":
+                    angle = 2 * np.pi * (k + rng.uniform(-0.25, 0.25)) / config.count
+                    radius = config.clearance_radius_m + papers[k] * 0.75 + rng.uniform(0.0, 0.12)
+                    c = radius * np.array([np.cos(angle) * half_w / half_d, np.sin(angle)])
+                else:
+                    c = rng.uniform([-half_w, -half_d], [half_w, half_d])
+                yaw = rng.uniform(-np.pi, np.pi)
+                reach = papers[k] / np.sqrt(2)
+                if abs(c[0]) + reach > half_w - margin or abs(c[1]) + reach > half_d - margin:
+                    continue
+                if np.hypot(*c) < config.clearance_radius_m + reach:
+                    continue
+                if all(np.hypot(*(c - o)) > (papers[k] + papers[j]) / np.sqrt(2) + 0.005
+                       for j, o in enumerate(centres)):
+                    centres.append(c)
+                    yaws.append(yaw)
+                    break
+            else:
+                raise ConfigError(f"markers: could not place {config.count} markers of {max(papers):.3f} m paper "
+                                  f"on the {table.size_m} m table; use fewer/smaller markers")
+    else:
+        raise ConfigError(f"markers: unknown layout {config.layout!r}; use ring, grid or random")
+    T = np.stack([geometry.make_transform(_rot_z(yaw), np.array([c[0], c[1], 0.0])) for c, yaw in zip(centres, yaws)])
+    return MarkerLayout(config.dictionary, ids, lengths, T, float(config.border_m))
+
+
+def _rot_z(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _wood_texture(height: int, width: int, *, rng: np.random.Generator) -> np.ndarray:
+    """Light wood-like grain with fine speckle (gives the table its own keypoints)."""
+    coarse = rng.normal(size=(max(2, height // 64), max(2, width // 8)))
+    grain = cv2.resize(coarse, (width, height), interpolation=cv2.INTER_CUBIC)
+    streaks = cv2.resize(rng.normal(size=(max(2, height // 6), max(2, width // 200))), (width, height),
+                         interpolation=cv2.INTER_CUBIC)
+    fine = cv2.GaussianBlur(rng.normal(size=(height, width)), (0, 0), 1.5)
+    value = 0.55 * grain + 0.3 * streaks + 0.5 * fine
+    base = np.array([176.0, 142.0, 104.0])
+    image = base[None, None, :] * (1.0 + 0.08 * value[..., None])
+    return np.clip(image, 0, 255).astype(np.uint8)
+
+
+def _print_markers(image: np.ndarray, layout: MarkerLayout, table: TableConfig) -> None:
+    """Print each marker (white paper square with the black bit pattern) into the table texture in place."""
+    dictionary = _dictionary(layout.dictionary)
+    res = table.texel_m
+    half_w, half_d = table.size_m[0] / 2, table.size_m[1] / 2
+    sub = (np.arange(_PRINT_SUBSAMPLES) + 0.5) / _PRINT_SUBSAMPLES - 0.5
+    for marker_id, L, T in zip(layout.ids, layout.lengths_m, layout.T_world_marker):
+        bits = dictionary.markerSize + 2
+        pattern = cv2.aruco.generateImageMarker(dictionary, int(marker_id), bits, borderBits=1)  # one px per bit
+        paper = L + 2 * layout.border_m
+        reach = paper / np.sqrt(2) + 2 * res
+        cx, cy = T[0, 3], T[1, 3]
+        col0 = max(0, int(np.floor((cx - reach + half_w) / res)))
+        col1 = min(image.shape[1], int(np.ceil((cx + reach + half_w) / res)) + 1)
+        row0 = max(0, int(np.floor((half_d - (cy + reach)) / res)))
+        row1 = min(image.shape[0], int(np.ceil((half_d - (cy - reach)) / res)) + 1)
+        cols = np.arange(col0, col1)
+        rows = np.arange(row0, row1)
+        # sample positions (rows, cols, s, s) in world x, y
+        xs = -half_w + (cols[None, :, None, None] + 0.5 + sub[None, None, None, :]) * res
+        ys = half_d - (rows[:, None, None, None] + 0.5 + sub[None, None, :, None]) * res
+        xs, ys = np.broadcast_arrays(xs, ys)
+        R = T[:2, :2]
+        dx, dy = xs - cx, ys - cy
+        mx = R[0, 0] * dx + R[1, 0] * dy  # marker-frame x, y (R^T (p - c))
+        my = R[0, 1] * dx + R[1, 1] * dy
+        on_paper = (np.abs(mx) <= paper / 2) & (np.abs(my) <= paper / 2)
+        on_marker = (np.abs(mx) < L / 2) & (np.abs(my) < L / 2)
+        bit_col = np.clip(((mx + L / 2) / L * bits).astype(int), 0, bits - 1)
+        bit_row = np.clip(((L / 2 - my) / L * bits).astype(int), 0, bits - 1)
+        ink = on_marker & (pattern[bit_row, bit_col] == 0)
+        paper_cover = on_paper.mean(axis=(2, 3))[..., None]
+        value = np.where(ink, INK_BLACK, PAPER_WHITE).astype(np.float64)
+        value = np.where(on_paper, value, 0.0).sum(axis=(2, 3)) / np.maximum(on_paper.sum(axis=(2, 3)), 1)
+        block = image[row0:row1, col0:col1].astype(np.float64)
+        mixed = block * (1 - paper_cover) + value[..., None] * paper_cover
+        image[row0:row1, col0:col1] = np.clip(np.round(mixed), 0, 255).astype(np.uint8)
+
+
+def _quad(corners, uv, normal):
+    """Two triangles of a planar quad with corners (4, 3) counter-clockwise from outside."""
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    normals = np.broadcast_to(np.asarray(normal, float), (2, 3, 3)).copy()
+    return np.asarray(corners, float), faces, np.asarray(uv, float)[faces], normals
+
+
+def make_table_surfaces(table: TableConfig, layout: MarkerLayout | None) -> list[Surface]:
+    """The table top (with printed markers), its sides and the floor, as label-0 surfaces."""
+    rng = np.random.default_rng(table.texture_seed)
+    w, d = table.size_m
+    tw, th = int(round(w / table.texel_m)), int(round(d / table.texel_m))
+    image = _wood_texture(th, tw, rng=rng)
+    if layout is not None and layout.ids:
+        _print_markers(image, layout, table)
+    hw, hd = w / 2, d / 2
+    corners = [[-hw, hd, 0.0], [-hw, -hd, 0.0], [hw, -hd, 0.0], [hw, hd, 0.0]]  # ccw seen from +z
+    uv = [[-0.5, -0.5], [-0.5, th - 0.5], [tw - 0.5, th - 0.5], [tw - 0.5, -0.5]]
+    v, f, fuv, n = _quad(corners, uv, [0, 0, 1])
+    surfaces = [Surface(v, f, Texture(image, fuv, n))]
+    # table edges: a darker strip texture
+    edge_image = np.clip(_wood_texture(32, 256, rng=rng).astype(np.int32) - 50, 0, 255).astype(np.uint8)
+    t = table.thickness_m
+    sides = [([[-hw, -hd, 0], [-hw, -hd, -t], [hw, -hd, -t], [hw, -hd, 0]], [0, -1, 0]),
+             ([[hw, -hd, 0], [hw, -hd, -t], [hw, hd, -t], [hw, hd, 0]], [1, 0, 0]),
+             ([[hw, hd, 0], [hw, hd, -t], [-hw, hd, -t], [-hw, hd, 0]], [0, 1, 0]),
+             ([[-hw, hd, 0], [-hw, hd, -t], [-hw, -hd, -t], [-hw, -hd, 0]], [-1, 0, 0])]
+    for corners, normal in sides:
+        v, f, fuv, n = _quad(corners, [[0, 0], [0, 31], [255, 31], [255, 0]], normal)
+        surfaces.append(Surface(v, f, Texture(edge_image, fuv, n)))
+    # the floor: a tiled grey carpet-like texture, 5 mm texels
+    floor_tex = np.clip(120 + 25 * cv2.GaussianBlur(rng.normal(size=(256, 256)), (0, 0), 2.0)[..., None]
+                        * np.array([1.0, 0.9, 0.8]), 0, 255).astype(np.uint8)
+    half = 4.0
+    z = table.floor_z_m
+    floor_texel = 0.005
+    corners = [[-half, half, z], [-half, -half, z], [half, -half, z], [half, half, z]]
+    uv = np.array([[c[0], -c[1]] for c in corners]) / floor_texel
+    v, f, fuv, n = _quad(corners, uv, [0, 0, 1])
+    surfaces.append(Surface(v, f, Texture(floor_tex, fuv, n)))
+    return surfaces
+
+
+def build_scene(surfaces: list[Surface], T_world_surface: list[np.ndarray] | None = None) -> Scene:
+    """Gather surfaces (each placed by its ``T_world_surface``, identity by default) into one Scene."""
+    if T_world_surface is None:
+        T_world_surface = [np.eye(4)] * len(surfaces)
+    tris, normals, uvs, tex_ids, labels, images = [], [], [], [], [], []
+    image_index: dict[int, int] = {}
+    for surface, T in zip(surfaces, T_world_surface):
+        vertices_world = geometry.transform_points(T, surface.vertices)
+        tris.append(vertices_world[surface.faces])
+        normals.append(np.einsum("ij,fkj->fki", T[:3, :3], surface.texture.corner_normals))
+        uvs.append(surface.texture.face_uv)
+        key = id(surface.texture.image)
+        if key not in image_index:
+            image_index[key] = len(images)
+            images.append(surface.texture.image)
+        tex_ids.append(np.full(len(surface.faces), image_index[key], np.int64))
+        labels.append(np.full(len(surface.faces), surface.label, np.int32))
+    return Scene(np.concatenate(tris), np.concatenate(normals), np.concatenate(uvs), np.concatenate(tex_ids),
+                 np.concatenate(labels), TextureAtlas.pack(images))
+
+
+def _camera_triangles(scene: Scene, T_world_camera: np.ndarray, mask: np.ndarray | None = None):
+    T_camera_world = geometry.invert(T_world_camera)
+    R, t = T_camera_world[:3, :3], T_camera_world[:3, 3]
+    tri = scene.triangles_world if mask is None else scene.triangles_world[mask]
+    return tri @ R.T + t, R
+
+
+def render(scene: Scene, camera: PinholeCamera, T_world_camera: np.ndarray, *,
+           config: RenderConfig = RenderConfig()) -> RenderedFrame:
+    """Render colour (supersampled), exact depth, normals and labels at ``T_world_camera``.
+
+    Depth, normals and labels come from one sample at each pixel centre; colour is the mean of
+    supersampling x supersampling samples spread evenly over the pixel.
+    """
+    ss = int(config.supersampling)
+    if ss < 1:
+        raise ConfigError(f"render: supersampling must be >= 1, got {config.supersampling}")
+    tri_camera, R_camera_world = _camera_triangles(scene, T_world_camera)
+    geometry_buffers = rasterize(tri_camera, fx=camera.fx, fy=camera.fy, cx=camera.cx, cy=camera.cy,
+                                 width=camera.width, height=camera.height, near_m=config.near_m)
+    if ss == 1:
+        color_buffers = geometry_buffers
+    else:
+        hi = camera.scaled(camera.width * ss, camera.height * ss)
+        color_buffers = rasterize(tri_camera, fx=hi.fx, fy=hi.fy, cx=hi.cx, cy=hi.cy, width=hi.width,
+                                  height=hi.height, near_m=config.near_m)
+    normals_camera = np.einsum("ij,fkj->fki", R_camera_world, scene.normals_world)
+    light = R_camera_world @ np.asarray(config.light_world, float)
+    light /= np.linalg.norm(light)
+    color = shade(color_buffers, supersampling=ss, face_uv=scene.face_uv, face_texture=scene.face_texture,
+                  corner_normals=normals_camera, atlas=scene.atlas, light_camera=light, ambient=config.ambient,
+                  diffuse=config.diffuse, background_rgb=config.background_rgb)
+    face = geometry_buffers.face
+    depth = np.where(face >= 0, geometry_buffers.depth, 0.0)
+    label = np.where(face >= 0, scene.face_label[np.maximum(face, 0)], -1).astype(np.int32)
+    normals = interpolate_normals(geometry_buffers, normals_camera)
+    return RenderedFrame(color, depth, normals, label)
+
+
+def render_labels(scene: Scene, camera: PinholeCamera, T_world_camera: np.ndarray, *,
+                  only_label: int | None = None, near_m: float = RenderConfig.near_m) -> tuple[np.ndarray, np.ndarray]:
+    """Labels (H, W) int32 (-1 = nothing) and depth (H, W) m at pixel centres, geometry only.
+
+    With ``only_label`` only that surface is drawn (its unoccluded silhouette, as BOP's mask/ needs).
+    """
+    mask = None if only_label is None else scene.face_label == only_label
+    tri_camera, _ = _camera_triangles(scene, T_world_camera, mask)
+    buffers = rasterize(tri_camera, fx=camera.fx, fy=camera.fy, cx=camera.cx, cy=camera.cy, width=camera.width,
+                        height=camera.height, near_m=near_m)
+    labels = scene.face_label if mask is None else scene.face_label[mask]
+    label = np.where(buffers.face >= 0, labels[np.maximum(buffers.face, 0)], -1).astype(np.int32)
+    return label, np.where(buffers.face >= 0, buffers.depth, 0.0)

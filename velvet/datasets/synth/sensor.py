@@ -1,0 +1,171 @@
+"""A structured-light RGB-D sensor model (Kinect v1 / Asus Xtion class), applied to ideal renderings.
+
+Depth (in this order):
+  1. lateral noise at depth edges: pixels within ``edge_band_px`` of a depth jump take the depth of a
+     neighbour displaced by N(0, lateral_sigma_px) (Nguyen et al. 2012 measured sigma_L ~ 0.8-1 px);
+  2. missing data at grazing angles (beyond ``grazing_start_deg`` with a probability that rises to 1 at
+     ``grazing_max_deg``) and next to depth discontinuities (the projector's shadow);
+  3. axial noise N(0, s) with s chosen so that, after disparity quantisation and storage in 16 bits,
+     the standard deviation of the output is the model's sigma_z(z) = 0.0012 + 0.0019 (z - 0.4)^2 m
+     (Nguyen et al. 2012 fitted sigma_z on quantised sensor output, so quantisation belongs to it);
+  4. disparity quantisation: z = f b / d with d in steps of ``disparity_step_px``;
+  5. no data outside [min_range_m, max_range_m].
+Colour: exposure gain per frame, Gaussian blur (defocus/motion), additive noise, 8-bit rounding.
+
+Randomness comes only from the ``rng`` passed in.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ...camera import PinholeCamera
+
+__all__ = ["SensorConfig", "axial_sigma_m", "apply_depth_model", "apply_color_model", "disparity_step_m"]
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Parameters of the sensor model (defaults: an Asus Xtion / Kinect v1 at 640x480).
+
+    Attributes:
+        enabled: False = ideal mode (exact depth, rounded to the storage unit; noiseless colour).
+        axial_sigma_base_m, axial_sigma_quad_m, axial_sigma_ref_m: sigma_z(z) = base + quad (z - ref)^2,
+            metres (Nguyen, Izadi, Lovell 2012, Kinect v1, angles below 60 degrees).
+        lateral_sigma_px: lateral noise at depth edges, pixels (Nguyen et al.: 0.8-1 px).
+        edge_band_px: how far from a depth jump lateral noise acts, pixels.
+        edge_jump_m: a depth difference between neighbouring pixels above this (m) is a discontinuity.
+        discontinuity_band_px: pixels this close to a discontinuity may lose their depth...
+        discontinuity_drop_prob: ...with this probability (projector shadow, mixed pixels).
+        grazing_start_deg, grazing_max_deg: no depth where the viewing ray and the surface normal form an
+            angle above max; between start and max it is missing with a linearly rising probability.
+        baseline_m: projector-camera baseline (Kinect v1 / Xtion: 7.5 cm).
+        disparity_step_px: disparity resolution (1/8 px sub-pixel matching).
+        min_range_m, max_range_m: measuring range; outside it there is no depth (Xtion: 0.5-3.5 m).
+        color_noise_sigma: additive colour noise, 8-bit levels.
+        blur_sigma_px: (min, max) Gaussian blur sigma drawn per frame, pixels.
+        exposure_gain: (min, max) multiplicative exposure change drawn per frame (log-uniform).
+    """
+
+    enabled: bool = True
+    axial_sigma_base_m: float = 0.0012
+    axial_sigma_quad_m: float = 0.0019
+    axial_sigma_ref_m: float = 0.4
+    lateral_sigma_px: float = 0.8
+    edge_band_px: int = 2
+    edge_jump_m: float = 0.02
+    discontinuity_band_px: int = 1
+    discontinuity_drop_prob: float = 0.6
+    grazing_start_deg: float = 70.0
+    grazing_max_deg: float = 82.0
+    baseline_m: float = 0.075
+    disparity_step_px: float = 0.125
+    min_range_m: float = 0.5
+    max_range_m: float = 3.5
+    color_noise_sigma: float = 2.0
+    blur_sigma_px: tuple[float, float] = (0.3, 0.8)
+    exposure_gain: tuple[float, float] = (0.85, 1.15)
+
+
+def axial_sigma_m(z_m: np.ndarray, config: SensorConfig = SensorConfig()) -> np.ndarray:
+    """The model's axial standard deviation (m) at depth ``z_m`` (m)."""
+    z = np.asarray(z_m, dtype=np.float64)
+    return config.axial_sigma_base_m + config.axial_sigma_quad_m * (z - config.axial_sigma_ref_m) ** 2
+
+
+def disparity_step_m(z_m: np.ndarray, fx: float, config: SensorConfig = SensorConfig()) -> np.ndarray:
+    """Depth step (m) of one disparity quantum at depth ``z_m``: dz = z^2 step / (f b)."""
+    z = np.asarray(z_m, dtype=np.float64)
+    return z * z * config.disparity_step_px / (fx * config.baseline_m)
+
+
+def _discontinuities(depth: np.ndarray, jump_m: float) -> np.ndarray:
+    """(H, W) bool: pixels with a 4-neighbour whose depth differs by more than ``jump_m`` (or is missing)."""
+    d = np.where(depth > 0, depth, np.inf)
+    edge = np.zeros(depth.shape, bool)
+    with np.errstate(invalid="ignore"):
+        dv = np.abs(np.diff(d, axis=0)) > jump_m
+        du = np.abs(np.diff(d, axis=1)) > jump_m
+    edge[1:] |= dv
+    edge[:-1] |= dv
+    edge[:, 1:] |= du
+    edge[:, :-1] |= du
+    return edge & (depth > 0)
+
+
+def _dilate(mask: np.ndarray, radius: int) -> np.ndarray:
+    if radius <= 0:
+        return mask
+    kernel = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    return cv2.dilate(mask.astype(np.uint8), kernel) > 0
+
+
+def apply_depth_model(depth_m: np.ndarray, normals_camera: np.ndarray, camera: PinholeCamera, *,
+                      config: SensorConfig, rng: np.random.Generator, depth_unit_m: float = 0.001) -> np.ndarray:
+    """Sensor depth (H, W) float32 metres (0 = missing) from the ideal depth and normals.
+
+    Args:
+        depth_m: (H, W) exact depth at pixel centres, metres, 0 = nothing.
+        normals_camera: (H, W, 3) unit surface normals, camera frame.
+        camera: the intrinsics (fx sets the disparity quantisation).
+        depth_unit_m: the storage unit the caller will round to (its variance is budgeted into sigma_z).
+    """
+    depth = np.asarray(depth_m, dtype=np.float64)
+    if not config.enabled:
+        return depth.astype(np.float32)
+    h, w = depth.shape
+    valid = depth > 0
+    # 1. lateral noise at edges
+    edges = _discontinuities(depth, config.edge_jump_m)
+    band = _dilate(edges, config.edge_band_px) & valid
+    out = depth.copy()
+    if band.any():
+        vs, us = np.nonzero(band)
+        dv = np.rint(rng.normal(0.0, config.lateral_sigma_px, vs.size)).astype(int)
+        du = np.rint(rng.normal(0.0, config.lateral_sigma_px, us.size)).astype(int)
+        out[vs, us] = depth[np.clip(vs + dv, 0, h - 1), np.clip(us + du, 0, w - 1)]
+    valid = out > 0
+    # 2. missing data: grazing angles and discontinuities
+    vs, us = np.mgrid[0:h, 0:w]
+    rays = np.stack([(us - camera.cx) / camera.fx, (vs - camera.cy) / camera.fy, np.ones((h, w))], -1)
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    cos_angle = np.abs(np.einsum("hwc,hwc->hw", rays, normals_camera.astype(np.float64)))
+    angle = np.degrees(np.arccos(np.clip(cos_angle, 0.0, 1.0)))
+    span = max(config.grazing_max_deg - config.grazing_start_deg, 1e-9)
+    p_graze = np.clip((angle - config.grazing_start_deg) / span, 0.0, 1.0)
+    drop = rng.random((h, w)) < p_graze
+    near_jump = _dilate(_discontinuities(out, config.edge_jump_m), config.discontinuity_band_px)
+    drop |= near_jump & (rng.random((h, w)) < config.discontinuity_drop_prob)
+    # 3. axial noise, budgeted so that quantisation + storage bring the total to sigma_z
+    z = out[valid]
+    sigma = axial_sigma_m(z, config)
+    q = disparity_step_m(z, camera.fx, config)
+    sigma_add = np.sqrt(np.maximum(sigma ** 2 - q ** 2 / 12.0 - depth_unit_m ** 2 / 12.0, 0.0))
+    z = z + rng.normal(0.0, 1.0, z.size) * sigma_add
+    # 4. disparity quantisation
+    fb = camera.fx * config.baseline_m
+    disparity = fb / np.maximum(z, 1e-6)
+    disparity = np.round(disparity / config.disparity_step_px) * config.disparity_step_px
+    z = np.where(disparity > 0, fb / np.maximum(disparity, 1e-12), 0.0)
+    out[valid] = z
+    # 5. range
+    out[(out < config.min_range_m) | (out > config.max_range_m)] = 0.0
+    out[drop | ~valid] = 0.0
+    return out.astype(np.float32)
+
+
+def apply_color_model(color: np.ndarray, *, config: SensorConfig, rng: np.random.Generator) -> np.ndarray:
+    """(H, W, 3) uint8 RGB from an ideal (H, W, 3) float colour on the 0-255 scale."""
+    image = np.asarray(color, dtype=np.float32)
+    if config.enabled:
+        low, high = config.exposure_gain
+        gain = float(np.exp(rng.uniform(np.log(low), np.log(high))))
+        sigma = float(rng.uniform(*config.blur_sigma_px))
+        image = image * gain
+        if sigma > 0:
+            image = cv2.GaussianBlur(image, (0, 0), sigma)
+        image = image + rng.normal(0.0, config.color_noise_sigma, image.shape).astype(np.float32)
+    return np.clip(np.rint(image), 0, 255).astype(np.uint8)
