@@ -49,11 +49,12 @@ class AcquisitionConfig:
         depth_min_points: fewer valid depth samples than this -> the observation has no depth.
         depth_inlier_sigmas: depth samples farther than this many sigma_z from the fitted plane are
             dropped (holes, edges, occluders).
-        flip_max_normal_angle_deg: the chosen IPPE solution's normal must agree with the depth
-            plane's normal within this angle, else the observation is rejected as inconsistent
-            with depth (occluded marker, wrong marker size, bad depth).
-        depth_max_offset_m: ... and its centre must lie within this distance of the depth plane
-            (along the viewing ray); a wrong marker_length_m shows up here.
+        flip_max_normal_angle_deg: the depth-refined pose's normal must agree with the fitted depth
+            plane within this angle, else the observation is rejected as inconsistent with depth
+            (occluded marker, bad depth).
+        depth_max_offset_m: ... and lie within this distance of the depth plane along the rays.
+        max_corner_rms_px: ... and reproject its corners within this RMS, pixels (a wrong
+            marker_length_m in markers.json makes corners and depth disagree).
         covariance_floor_rotation_rad, covariance_floor_translation_m: standard deviations added
             to every observation covariance for what the model leaves out (paper not flat,
             printing scale, calibration); keep them small against the goals (0.2 deg, 0.5 mm).
@@ -90,6 +91,7 @@ class AcquisitionConfig:
     depth_inlier_sigmas: float = 3.0
     flip_max_normal_angle_deg: float = 20.0
     depth_max_offset_m: float = 0.02
+    max_corner_rms_px: float = 1.5
     covariance_floor_rotation_rad: float = 5e-4
     covariance_floor_translation_m: float = 1e-4
     reference_id: int | None = None

@@ -12,13 +12,17 @@ Pose pipeline per observation
    image by the corner homography, so it follows the marker under perspective); a plane is fitted
    to the back-projected samples (least squares, samples beyond ``depth_inlier_sigmas`` sigma_z
    dropped and refitted).
-3. The IPPE solution whose marker normal agrees best with the plane normal is chosen; if even that
-   one disagrees by more than ``flip_max_normal_angle_deg`` or lies more than ``depth_max_offset_m``
-   off the plane, the observation is rejected (occluded marker, wrong size, bad depth).
+3. The IPPE solution whose marker normal agrees best with the plane normal is chosen (small, far
+   markers: the corners alone often prefer the wrong one, and both can be tens of degrees and
+   centimetres off).
 4. The chosen pose is refined by Gauss-Newton on the joint residuals: the 8 corner coordinates
    (sigma ``corner_sigma_px``) and the depth of every inlier sample against the depth at which its
    pixel ray meets the marker plane (sigma_z(z) = 0.0012 + 0.0019 (z - 0.4)^2 m by default, plus
    the quantisation of the stored depth, inflated by ``depth_correlation_factor``).
+5. The fit is checked: the refined normal must agree with the depth plane within
+   ``flip_max_normal_angle_deg``, lie within ``depth_max_offset_m`` of it, and reproject its corners
+   within ``max_corner_rms_px`` (a wrong marker length in markers.json makes corners and depth
+   disagree); otherwise the observation is rejected with the reason.
 
 Uncertainty model
 -----------------
@@ -277,7 +281,7 @@ def observe_marker(detection: MarkerDetection, *, view: int, length_m: float, ca
         errors = np.array([errors[0], errors[0]])
     corners_marker = marker_corners_marker(length_m)
     chosen, depth_used, normal_angle = 0, False, float("nan")
-    rays = z_inliers = sigma_z = None
+    rays = z_inliers = sigma_z = plane_normal = None
     if config.use_depth and depth_m is not None:
         uv, z = _depth_samples(corners_px, length_m, depth_m, config)
         if len(z) >= config.depth_min_points:
@@ -289,20 +293,9 @@ def observe_marker(detection: MarkerDetection, *, view: int, length_m: float, ca
                                                     config.depth_min_points)
             if normal is not None:
                 rays, z_inliers, sigma_z = rays[inliers], z[inliers], sigma_z[inliers]
+                plane_normal = normal
                 angles = [np.degrees(np.arccos(np.clip(T[:3, 2] @ normal, -1.0, 1.0))) for T in candidates]
                 chosen = int(np.argmin(angles))
-                normal_angle = float(angles[chosen])
-                offset = float(np.median(z_inliers - _plane_depths(candidates[chosen], rays)))
-                if normal_angle > config.flip_max_normal_angle_deg:
-                    return RejectedObservation(
-                        view, detection.marker_id,
-                        f"inconsistent with depth: marker normal {normal_angle:.1f} deg from the depth plane "
-                        f"(limit {config.flip_max_normal_angle_deg} deg; occluded marker or bad depth)")
-                if abs(offset) > config.depth_max_offset_m:
-                    return RejectedObservation(
-                        view, detection.marker_id,
-                        f"inconsistent with depth: marker {offset * 1000:.1f} mm off the depth plane along the ray "
-                        f"(limit {config.depth_max_offset_m * 1000:.0f} mm; wrong marker length in markers.json?)")
                 depth_used = True
                 sigma_z = sigma_z * np.sqrt(config.depth_correlation_factor)
             else:
@@ -315,6 +308,26 @@ def observe_marker(detection: MarkerDetection, *, view: int, length_m: float, ca
                             config.corner_sigma_px, sigma_z, camera)
     if covariance is None:
         return RejectedObservation(view, detection.marker_id, "pose covariance is singular (degenerate geometry)")
+    rms = corner_residual_rms_px(T, corners_px, length_m, camera)
+    if depth_used:
+        # consistency of corners and depth after the joint fit
+        normal_angle = float(np.degrees(np.arccos(np.clip(T[:3, 2] @ plane_normal, -1.0, 1.0))))
+        offset = float(np.median(z_inliers - _plane_depths(T, rays)))
+        if normal_angle > config.flip_max_normal_angle_deg:
+            return RejectedObservation(
+                view, detection.marker_id,
+                f"inconsistent with depth: marker normal {normal_angle:.1f} deg from the depth plane "
+                f"(limit {config.flip_max_normal_angle_deg} deg; occluded marker or bad depth)")
+        if abs(offset) > config.depth_max_offset_m:
+            return RejectedObservation(
+                view, detection.marker_id,
+                f"inconsistent with depth: marker {offset * 1000:.1f} mm off the depth plane along the ray "
+                f"(limit {config.depth_max_offset_m * 1000:.0f} mm)")
+        if rms > config.max_corner_rms_px:
+            return RejectedObservation(
+                view, detection.marker_id,
+                f"corners and depth disagree: {rms:.2f} px corner RMS at the depth-fitted pose (limit "
+                f"{config.max_corner_rms_px} px; wrong marker length in markers.json, or a bad detection)")
     floor = np.array([config.covariance_floor_rotation_rad] * 3 + [config.covariance_floor_translation_m] * 3)
     covariance = 0.5 * (covariance + covariance.T) + np.diag(floor**2)
     ambiguous = (not depth_used) and errors[1] < AMBIGUOUS_REPROJECTION_RATIO * max(errors[0], 1e-12)
@@ -323,5 +336,5 @@ def observe_marker(detection: MarkerDetection, *, view: int, length_m: float, ca
         T_camera_marker=T, covariance=covariance, candidates=candidates, chosen=chosen, depth_used=depth_used,
         flip_ambiguous=bool(ambiguous), normal_angle_deg=normal_angle,
         depth_points=0 if z_inliers is None else int(len(z_inliers)),
-        reprojection_rms_px=corner_residual_rms_px(T, corners_px, length_m, camera),
+        reprojection_rms_px=rms,
     )
