@@ -254,9 +254,9 @@ def _check_depth_unit(raw: np.ndarray, depth_scale_mm: float, *, source: str) ->
     low, high = DEPTH_PLAUSIBLE_RANGE_M
     if low <= median_m <= high:
         return
-    fits = [s for s in _COMMON_BOP_DEPTH_SCALES_MM if 0.3 <= median_raw * s / MM_PER_M <= 5.0]
-    hint = (f"depth_scale {fits[0]:g} (mm per unit) would give a median of {median_raw * fits[0] / MM_PER_M:.2f} m"
-            if fits else "check the depth unit of the recording")
+    fits = sorted(s for s in _COMMON_BOP_DEPTH_SCALES_MM if 0.3 <= median_raw * s / MM_PER_M <= 5.0)
+    hint = ("depth_scale " + " or ".join(f"{s:g} (median {median_raw * s / MM_PER_M:.2f} m)" for s in fits)
+            + " mm per unit would fit" if fits else "check the depth unit of the recording")
     raise DatasetError(f"{source}: depth_scale {depth_scale_mm:g} mm per unit gives a median depth of "
                        f"{median_m:.3g} m, outside the plausible {low}-{high} m; {hint}. "
                        "Fix depth_scale in scene_camera.json.")
