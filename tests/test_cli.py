@@ -1,0 +1,119 @@
+"""The `velvet` command through velvet.cli.main: help, version, convert, and errors (exit 2 + one message)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from velvet import __version__
+from velvet.cli import main
+from velvet.datasets import open_dataset
+
+
+def test_version_and_help(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--version"])
+    assert exit_info.value.code == 0
+    assert __version__ in capsys.readouterr().out
+    assert main([]) == 0
+    out = capsys.readouterr().out
+    assert "convert" in out and "info" in out
+
+
+@pytest.mark.parametrize("kind", ["tum", "open3d", "bop", "pairs"])
+def test_every_convert_kind_has_help(kind, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["convert", kind, "--help"])
+    assert exit_info.value.code == 0
+    out = capsys.readouterr().out
+    assert "--out" in out and "example" in out and "--rerun" in out
+
+
+def test_convert_requires_a_kind(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["convert"])
+    assert exit_info.value.code == 2
+    assert "KIND" in capsys.readouterr().err
+
+
+def test_convert_pairs_then_info(realdata, tmp_path, capsys):
+    out = tmp_path / "pcl"
+    code = main(["convert", "pairs", str(realdata / "pcl-kinect" / "test" / "grabber_sequences" / "tiff"),
+                 "--out", str(out), "--intrinsics", "525", "525", "320", "240", "--depth-scale", "1000",
+                 "--max-frames", "2", "-q"])
+    assert code == 0
+    assert f"wrote {out}: 2 frames 640x480" in capsys.readouterr().out
+    assert main(["info", str(out), "--json", "-q"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["frames"] == 2 and summary["intrinsics"]["cx"] == 320.0
+
+
+def test_convert_tum_frame_with_a_preset(realdata, tmp_path, capsys):
+    out = tmp_path / "tum"
+    assert main(["convert", "pairs", str(realdata / "open3d-testdata" / "other_formats"), "--pattern", "TUM_*",
+                 "--out", str(out), "--intrinsics", "tum-fr1", "--depth-scale", "5000", "-q"]) == 0
+    camera = open_dataset(out).camera
+    assert (camera.fx, camera.cy) == (517.3, 255.3) and camera.distortion[0] == pytest.approx(0.2624)
+
+
+def _error(argv, capsys) -> str:
+    code = main(argv)
+    captured = capsys.readouterr()
+    assert code == 2, captured
+    assert "Traceback" not in captured.err
+    return captured.err
+
+
+def test_bad_intrinsics_is_a_clear_error(realdata, tmp_path, capsys):
+    err = _error(["convert", "pairs", str(realdata / "slambook2-kinect" / "ch5" / "rgbd"), "--out",
+                  str(tmp_path / "x"), "--intrinsics", "518", "519", "325.5", "--depth-scale", "1000"], capsys)
+    assert err.startswith("velvet convert: error: --intrinsics takes FX FY CX CY")
+    assert not (tmp_path / "x").exists()
+
+
+def test_implausible_depth_scale_exits_2_naming_the_fix(realdata, tmp_path, capsys):
+    err = _error(["convert", "pairs", str(realdata / "open3d-testdata" / "other_formats"), "--pattern", "TUM_*",
+                  "--out", str(tmp_path / "x"), "--intrinsics", "tum", "--depth-scale", "1", "-q"], capsys)
+    assert "TUM_depth.png: depth_scale 1 gives a median depth of" in err
+    assert "5000 (median 2.4" in err and "--depth-scale" in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_existing_output_needs_force(realdata, tmp_path, capsys):
+    out = tmp_path / "o3d"
+    args = ["convert", "open3d", str(realdata / "open3d-testdata"), "--out", str(out), "--max-frames", "1", "-q"]
+    assert main(args) == 0
+    capsys.readouterr()
+    err = _error(args, capsys)
+    assert f"{out}: already exists" in err and "--force" in err
+    assert main(args + ["--force", "--max-frames", "2"]) == 0
+    assert len(open_dataset(out)) == 2
+
+
+def test_info_on_a_folder_without_camera_json(tmp_path, capsys):
+    (tmp_path / "color").mkdir()
+    err = _error(["info", str(tmp_path)], capsys)
+    assert err.startswith("velvet info: error: ") and "camera.json: missing" in err
+
+
+def test_convert_tum_without_lists(tmp_path, capsys):
+    err = _error(["convert", "tum", str(tmp_path), "--out", str(tmp_path / "x"), "--intrinsics", "tum"], capsys)
+    assert "rgb.txt: file not found" in err
+
+
+def test_convert_bop_missing_scene_camera(tmp_path, capsys):
+    err = _error(["convert", "bop", str(tmp_path), "--out", str(tmp_path / "x")], capsys)
+    assert "scene_camera.json: missing" in err
+
+
+def test_colour_without_depth_via_cli(realdata, tmp_path, capsys):
+    src = tmp_path / "ycb"
+    shutil.copytree(realdata / "ycbvideo-xtion-demo" / "data" / "demo_images", src)
+    (src / "000004-depth.png").unlink()
+    err = _error(["convert", "pairs", str(src), "--out", str(tmp_path / "x"), "--intrinsics", "1066.778",
+                  "1067.487", "312.9869", "241.3109", "--depth-scale", "10000"], capsys)
+    assert "colour image 000004-color.png has no depth image" in err
+    assert not (tmp_path / "x").exists()
