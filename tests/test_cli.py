@@ -23,7 +23,7 @@ def test_version_and_help(capsys):
     assert "convert" in out and "info" in out
 
 
-@pytest.mark.parametrize("kind", ["tum", "open3d", "bop", "pairs"])
+@pytest.mark.parametrize("kind", ["tum", "open3d", "bop", "pairs", "pcd"])
 def test_every_convert_kind_has_help(kind, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(["convert", kind, "--help"])

@@ -18,6 +18,8 @@ from velvet.datasets import open_dataset
 from velvet.datasets.readers import (
     associate_timestamps,
     convert_open3d,
+    convert_organized_pcd,
+    fit_intrinsics_to_organized_cloud,
     convert_pairs,
     convert_tum,
     find_image_pairs,
@@ -324,3 +326,54 @@ def test_pose_file_with_wrong_line_count(tmp_path, realdata):
         convert_pairs(find_image_pairs(ch5), tmp_path / "out", intrinsics=SLAMBOOK_K, depth_scale=1000.0,
                       poses_path=poses)
     assert_nothing_written(tmp_path / "out")
+
+
+# ------------------------------------------------------------------------------------ organized clouds
+
+#: Millimetre depth quantisation moves a back-projected point by at most ~0.5 mm along the ray.
+MM_QUANTISATION_M = 1e-3
+
+
+@pytest.fixture(scope="module")
+def milk_scene(realdata, tmp_path_factory):
+    return convert_organized_pcd(realdata / "pcl-kinect" / "test" / "milk_cartoon_all_small_clorox.pcd",
+                                 tmp_path_factory.mktemp("pcd") / "milk_scene")
+
+
+def test_organized_pcd_scene(milk_scene):
+    dataset = open_dataset(milk_scene)
+    camera = dataset.camera
+    # Fitted to the organized grid: the Kinect default the README's grabber XML also gives (525, centre).
+    np.testing.assert_allclose([camera.fx, camera.fy, camera.cx, camera.cy], [525.0, 525.0, 319.5, 239.5], atol=1e-3)
+    depth = dataset.read_depth(0)
+    valid = depth[depth > 0]
+    assert valid.size == 241407  # README: "241k finite points"
+    assert valid.min() == pytest.approx(0.50, abs=0.005) and valid.max() == pytest.approx(2.06, abs=0.005)
+
+
+def test_milk_model_is_a_crop_of_the_converted_scene(milk_scene, realdata):
+    """README: every milk.pcd point is a scene point (true pose identity) - so after conversion too."""
+    import open3d as o3d
+
+    dataset = open_dataset(milk_scene)
+    scene_points = dataset[0].points_camera()
+    model = np.asarray(o3d.io.read_point_cloud(str(realdata / "pcl-kinect" / "test" / "milk.pcd")).points)
+    distances, _ = cKDTree(scene_points).query(model)
+    assert np.max(distances) < MM_QUANTISATION_M
+
+
+def test_unorganized_pcd_is_refused(realdata, tmp_path):
+    with pytest.raises(DatasetError, match=r"milk\.pcd: the cloud is not organized \(HEIGHT 1\)"):
+        convert_organized_pcd(realdata / "pcl-kinect" / "test" / "milk.pcd", tmp_path / "out")
+    assert_nothing_written(tmp_path / "out")
+
+
+def test_organized_cloud_fit_is_exact_on_a_synthetic_grid():
+    camera = (400.0, 410.0, 20.5, 14.5)
+    v, u = np.mgrid[0:30, 0:40]
+    z = 1.0 + 0.01 * u
+    points = np.stack([(u - camera[2]) / camera[0] * z, (v - camera[3]) / camera[1] * z, z], axis=2)
+    points[3, 4] = np.nan
+    fitted, residual = fit_intrinsics_to_organized_cloud(points)
+    np.testing.assert_allclose(fitted, camera, rtol=1e-9)
+    assert residual < 1e-6

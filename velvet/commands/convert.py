@@ -1,4 +1,4 @@
-"""``velvet convert tum|open3d|bop|pairs SRC --out DIR``: other RGB-D layouts into velvet's format."""
+"""``velvet convert tum|open3d|bop|pairs|pcd SRC --out DIR``: other RGB-D layouts into velvet's format."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ from ..datasets.readers import (
     TUM_DEPTH_SCALE,
     TUM_MAX_DT_S,
     convert_open3d,
+    convert_organized_pcd,
     convert_pairs,
     convert_tum,
     find_image_pairs,
@@ -48,7 +49,7 @@ def _intrinsics_option(parser: argparse.ArgumentParser) -> None:
 
 def register(subparsers, parents) -> None:
     parser = subparsers.add_parser(
-        "convert", help="convert TUM RGB-D, Open3D, BOP or plain image pairs into velvet's format",
+        "convert", help="convert TUM RGB-D, Open3D, BOP, image pairs or organized PCD clouds into velvet's format",
         description="Convert a recording from another layout into velvet's dataset format.\n\n" + _OUTPUT_HELP,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -150,6 +151,25 @@ def register(subparsers, parents) -> None:
     _common(pairs)
     pairs.set_defaults(func=run)
 
+    pcd = kinds.add_parser(
+        "pcd", parents=parents, help="one organized point cloud (PCD from an RGB-D grabber) as a 1-frame dataset",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=textwrap.dedent("""\
+            Convert an organized PCD cloud (x y z rgb/rgba, WIDTH x HEIGHT = the image size, camera frame, metres)
+            into a one-frame dataset: depth = each pixel's z, colour = its rgb. The intrinsics are fitted to the
+            organized grid (an error if the points are not the image of a pinhole camera) unless --intrinsics
+            is given.
+
+            example: velvet convert pcd pcl-kinect/test/milk_cartoon_all_small_clorox.pcd --out milk_scene
+            """) + "\n" + _OUTPUT_HELP)
+    pcd.add_argument("src", type=Path, help="the .pcd file")
+    pcd.add_argument("--intrinsics", nargs=4, type=float, default=None, metavar=("FX", "FY", "CX", "CY"),
+                     help="use these instead of fitting them to the cloud")
+    pcd.add_argument("--depth-scale", type=float, default=1000.0,
+                     help="stored depth units per metre of the output (default 1000: millimetres)")
+    _common(pcd)
+    pcd.set_defaults(func=run)
+
 
 def _parse_intrinsics(values: list[str], distortion: list[float] | None):
     if len(values) == 1 and values[0] in INTRINSICS_PRESETS:
@@ -182,6 +202,10 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
             raise ConfigError("velvet convert bop: --stride is not supported; use --max-frames")
         out = convert_bop_scene(args.src, args.out, depth_scale=args.depth_scale, max_frames=args.max_frames,
                                 overwrite=args.force)
+    elif args.kind == "pcd":
+        out = convert_organized_pcd(args.src, args.out, depth_scale=args.depth_scale,
+                                    intrinsics=None if args.intrinsics is None else tuple(args.intrinsics),
+                                    overwrite=args.force)
     else:
         intrinsics, distortion = _parse_intrinsics(args.intrinsics, args.distortion)
         pairs = find_image_pairs(args.src, pattern=args.pattern)

@@ -7,6 +7,8 @@
 * The Open3D reconstruction-system layout: ``color/`` + ``depth/`` (paired by file stem, else by
   sorted order as Open3D does), a PinholeCameraIntrinsic JSON (``intrinsic_matrix`` column-major),
   optional ``trajectory.log`` (per frame a metadata line and a 4x4 camera-to-world matrix).
+* Organized point clouds (PCD files of an RGB-D grabber, e.g. PCL's Kinect test scenes): one frame,
+  depth = z of each pixel's point, colour = its rgb; the intrinsics are fitted to the organized grid.
 * Plain image pairs (colour + 16-bit depth) with intrinsics and a depth scale given by the user,
   optionally with a pose file: the PCL grabber TIFF frames, slambook2 ch5 (``pose.txt`` lines
   "tx ty tz qx qy qz qw" of T_world_camera in frame order), the YCB-Video demo frames, single
@@ -63,6 +65,8 @@ __all__ = [
     "convert_tum",
     "convert_open3d",
     "convert_pairs",
+    "convert_organized_pcd",
+    "fit_intrinsics_to_organized_cloud",
 ]
 
 #: TUM RGB-D depth PNGs: 5000 units per metre (TUM's file-format page).
@@ -75,6 +79,9 @@ TUM_MAX_DT_S = 0.02
 TUM_MAX_POSE_GAP_S = 0.1
 #: Default depth unit of the Open3D reconstruction system (config "depth_scale": millimetre PNGs).
 OPEN3D_DEPTH_SCALE = 1000.0
+#: An organized cloud from a pinhole sensor reprojects to its own pixel grid to round-off (measured
+#: 0.0002 px on PCL's Kinect scene, 0.02 px on its stereo scene); beyond half a pixel it is not one.
+ORGANIZED_FIT_MAX_RESIDUAL_PX = 0.5
 
 #: Named intrinsics (fx, fy, cx, cy, distortion k1 k2 p1 p2 k3) for recordings that ship without them.
 #: "tum"/"primesense": the PrimeSense default TUM recommends for its registered depth (and Open3D's
@@ -570,3 +577,101 @@ def convert_pairs(pairs: Sequence[ImagePair], out: str | Path, *, intrinsics: tu
                          T_world_camera=None if poses is None else poses[keep], overwrite=overwrite,
                          scale_fix="Pass the right --depth-scale (stored units per metre).",
                          description="converting image pairs")
+
+
+# ------------------------------------------------------------------------------------ organized clouds
+
+
+def _pcd_header(path: Path) -> dict[str, str]:
+    header: dict[str, str] = {}
+    with open(path, "rb") as f:
+        for _ in range(64):
+            line = f.readline().decode("ascii", errors="replace").strip()
+            if not line or line.startswith("#"):
+                continue
+            key, _, value = line.partition(" ")
+            header[key.upper()] = value
+            if key.upper() == "DATA":
+                break
+    return header
+
+
+def fit_intrinsics_to_organized_cloud(points_camera: np.ndarray) -> tuple[tuple[float, float, float, float], float]:
+    """Fit (fx, fy, cx, cy) to an (H, W, 3) organized cloud: u = fx x/z + cx, v = fy y/z + cy.
+
+    Returns the intrinsics and the largest reprojection residual in pixels. NaN / z <= 0 points
+    are ignored.
+    """
+    height, width = points_camera.shape[:2]
+    z = points_camera[..., 2]
+    valid = np.isfinite(points_camera).all(axis=2) & (z > 0)
+    if valid.sum() < 3:
+        raise DatasetError("organized cloud has fewer than 3 valid points; cannot fit intrinsics")
+    v, u = np.mgrid[0:height, 0:width]
+    out, worst = [], 0.0
+    for pixel, coordinate in ((u, points_camera[..., 0]), (v, points_camera[..., 1])):
+        ratio = coordinate[valid] / z[valid]
+        A = np.stack([ratio, np.ones_like(ratio)], axis=1)
+        (focal, centre), *_ = np.linalg.lstsq(A, pixel[valid].astype(np.float64), rcond=None)
+        worst = max(worst, float(np.abs(pixel[valid] - A @ [focal, centre]).max()))
+        out.append((focal, centre))
+    (fx, cx), (fy, cy) = out
+    return (float(fx), float(fy), float(cx), float(cy)), worst
+
+
+def convert_organized_pcd(path: str | Path, out: str | Path, *, depth_scale: float = 1000.0,
+                          intrinsics: tuple[float, float, float, float] | None = None,
+                          overwrite: bool = False) -> Path:
+    """Convert one organized PCD cloud (x y z rgb(a), WIDTH x HEIGHT > 1 rows, camera frame) to a 1-frame dataset.
+
+    Depth = each pixel's z (metres, NaN = no data) stored at ``depth_scale`` units per metre; colour =
+    the points' rgb. Intrinsics are fitted to the organized grid unless given; a cloud that is not
+    the image of a pinhole camera (residual above ORGANIZED_FIT_MAX_RESIDUAL_PX) raises DatasetError.
+    """
+    path, out = Path(path), Path(out)
+    if not path.exists():
+        raise DatasetError(f"{path}: file not found")
+    header = _pcd_header(path)
+    try:
+        width, height = int(header["WIDTH"]), int(header["HEIGHT"])
+    except (KeyError, ValueError):
+        raise DatasetError(f"{path}: not a PCD file (no WIDTH/HEIGHT in its header)") from None
+    if height <= 1:
+        raise DatasetError(f"{path}: the cloud is not organized (HEIGHT {height}); only organized clouds from an "
+                           "RGB-D grabber (WIDTH x HEIGHT = image size) can be converted to depth images")
+    fields = header.get("FIELDS", "").split()
+    if not {"x", "y", "z"} <= set(fields) or not ({"rgb", "rgba"} & set(fields)):
+        raise DatasetError(f"{path}: needs fields x y z and rgb or rgba, has {' '.join(fields)}")
+    import open3d as o3d  # heavy; only this converter needs it
+
+    cloud = o3d.io.read_point_cloud(str(path), remove_nan_points=False, remove_infinite_points=False)
+    points = np.asarray(cloud.points)
+    colors = np.asarray(cloud.colors)
+    if len(points) != width * height or len(colors) != len(points):
+        raise DatasetError(f"{path}: read {len(points)} points ({len(colors)} colours) but the header says "
+                           f"{width}x{height}; the file may be truncated")
+    points = points.reshape(height, width, 3)
+    if intrinsics is None:
+        intrinsics, residual = fit_intrinsics_to_organized_cloud(points)
+        if residual > ORGANIZED_FIT_MAX_RESIDUAL_PX:
+            raise DatasetError(f"{path}: the points do not reproject onto their pixel grid through any pinhole "
+                               f"camera (residual {residual:.2f} px); is the cloud in the camera frame? "
+                               "Give --intrinsics if you know them")
+        log.info("%s: fitted fx=%.3f fy=%.3f cx=%.3f cy=%.3f (residual %.4f px)", path, *intrinsics, residual)
+    z = points[..., 2]
+    depth_m = np.where(np.isfinite(z) & (z > 0), z, 0.0)
+    stored = np.round(depth_m * depth_scale)
+    if stored.max(initial=0) > np.iinfo(np.uint16).max:
+        raise DatasetError(f"{path}: depth up to {depth_m.max():.2f} m does not fit 16 bits at depth_scale "
+                           f"{depth_scale:g}; pass a smaller --depth-scale")
+    raw = stored.astype(np.uint16)
+    check_depth_scale(raw.astype(np.float64), depth_scale, source=str(path),
+                      fix="The PCD's coordinates must be metres.")
+    color = np.round(np.clip(colors, 0.0, 1.0) * 255.0).astype(np.uint8).reshape(height, width, 3)
+    try:
+        camera = PinholeCamera(width, height, *intrinsics)
+    except ValueError as error:
+        raise DatasetError(f"{path}: intrinsics {intrinsics}: {error}") from None
+    with DatasetWriter(out, camera, depth_scale=depth_scale, overwrite=overwrite) as writer:
+        writer.add_raw_depth(color, raw)
+    return out
