@@ -191,13 +191,17 @@ def _camera_from_json(path: Path) -> tuple[PinholeCamera, float]:
             f"{path}: missing 'depth_scale' (stored depth units per metre: 1000 for millimetre PNGs, "
             "5000 for TUM RGB-D); it is required and never guessed"
         )
-    depth_scale = float(data["depth_scale"])
+    try:
+        depth_scale = float(data["depth_scale"])
+    except (TypeError, ValueError):
+        raise DatasetError(f"{path}: depth_scale must be a number (stored units per metre), "
+                           f"got {data['depth_scale']!r}") from None
     if not depth_scale > 0:
         raise DatasetError(f"{path}: depth_scale must be positive, got {data['depth_scale']}")
     try:
         camera = PinholeCamera(int(data["width"]), int(data["height"]), float(data["fx"]), float(data["fy"]),
                                float(data["cx"]), float(data["cy"]), tuple(data.get("distortion", [0.0] * 5)))
-    except ValueError as error:
+    except (TypeError, ValueError) as error:
         raise DatasetError(f"{path}: {error}") from None
     return camera, depth_scale
 
@@ -259,7 +263,10 @@ class RecordedDataset:
         path = self.root / "timestamps.txt"
         if not path.exists():
             return np.arange(len(self.frame_names), dtype=np.float64)
-        values = np.loadtxt(path, dtype=np.float64, ndmin=1)
+        try:
+            values = np.loadtxt(path, dtype=np.float64, ndmin=1)
+        except ValueError as error:
+            raise DatasetError(f"{path}: one timestamp (seconds) per line expected ({error})") from None
         if len(values) != len(self.frame_names):
             raise DatasetError(f"{path}: {len(values)} timestamps for {len(self.frame_names)} frames")
         return values
