@@ -26,8 +26,9 @@ __all__ = ["MarkerConfig", "MarkerLayout", "TableConfig", "RenderConfig", "Surfa
            "make_marker_layout", "make_table_surfaces", "build_scene", "render", "render_labels",
            "marker_corners_marker"]
 
-#: Sub-samples per texel side when printing markers into the table texture (anti-aliased edges).
-_PRINT_SUBSAMPLES = 4
+#: Sub-samples per texel side when printing markers into the table texture (anti-aliased edges):
+#: 2 x 2 puts an edge within 1/8 texel (0.06 mm at 0.5 mm texels), far below a pixel at 0.4 m.
+_PRINT_SUBSAMPLES = 2
 #: White of printer paper and its ink black (8-bit): real prints are not 0/255.
 PAPER_WHITE = 242
 INK_BLACK = 22
@@ -262,15 +263,16 @@ def _rot_z(angle: float) -> np.ndarray:
 
 def _wood_texture(height: int, width: int, *, rng: np.random.Generator) -> np.ndarray:
     """Light wood-like grain with fine speckle (gives the table its own keypoints)."""
-    coarse = rng.normal(size=(max(2, height // 64), max(2, width // 8)))
+    coarse = rng.standard_normal((max(2, height // 64), max(2, width // 8)), dtype=np.float32)
     grain = cv2.resize(coarse, (width, height), interpolation=cv2.INTER_CUBIC)
-    streaks = cv2.resize(rng.normal(size=(max(2, height // 6), max(2, width // 200))), (width, height),
-                         interpolation=cv2.INTER_CUBIC)
-    fine = cv2.GaussianBlur(rng.normal(size=(height, width)), (0, 0), 1.5)
-    value = 0.55 * grain + 0.3 * streaks + 0.5 * fine
-    base = np.array([176.0, 142.0, 104.0])
-    image = base[None, None, :] * (1.0 + 0.08 * value[..., None])
-    return np.clip(image, 0, 255).astype(np.uint8)
+    streaks = cv2.resize(rng.standard_normal((max(2, height // 6), max(2, width // 200)), dtype=np.float32),
+                         (width, height), interpolation=cv2.INTER_CUBIC)
+    fine = cv2.GaussianBlur(rng.standard_normal((height, width), dtype=np.float32), (0, 0), 1.5)
+    value = cv2.addWeighted(cv2.addWeighted(grain, 0.55, streaks, 0.3, 0.0), 1.0, fine, 0.5, 0.0)
+    shade = cv2.convertScaleAbs(value, alpha=0.08 * 128, beta=128)  # 128 * (1 + 0.08 value), clipped to 8 bits
+    base = np.array([176.0, 142.0, 104.0]) / 128.0
+    channels = [cv2.convertScaleAbs(shade, alpha=float(b)) for b in base]
+    return np.ascontiguousarray(cv2.merge(channels))
 
 
 def _print_markers(image: np.ndarray, layout: MarkerLayout, table: TableConfig) -> None:

@@ -17,6 +17,7 @@ Randomness comes only from the ``rng`` passed in.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -82,6 +83,17 @@ def disparity_step_m(z_m: np.ndarray, fx: float, config: SensorConfig = SensorCo
     return z * z * config.disparity_step_px / (fx * config.baseline_m)
 
 
+@functools.lru_cache(maxsize=4)
+def _unit_rays(camera: PinholeCamera) -> np.ndarray:
+    """(H, W, 3) float32 unit viewing rays through the pixel centres (cached per camera)."""
+    vs, us = np.mgrid[0:camera.height, 0:camera.width]
+    rays = np.stack([(us - camera.cx) / camera.fx, (vs - camera.cy) / camera.fy, np.ones(us.shape)], -1)
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    rays = rays.astype(np.float32)
+    rays.setflags(write=False)
+    return rays
+
+
 def _discontinuities(depth: np.ndarray, jump_m: float) -> np.ndarray:
     """(H, W) bool: pixels with a 4-neighbour whose depth differs by more than ``jump_m`` (or is missing)."""
     d = np.where(depth > 0, depth, np.inf)
@@ -129,10 +141,8 @@ def apply_depth_model(depth_m: np.ndarray, normals_camera: np.ndarray, camera: P
         out[vs, us] = depth[np.clip(vs + dv, 0, h - 1), np.clip(us + du, 0, w - 1)]
     valid = out > 0
     # 2. missing data: grazing angles and discontinuities
-    vs, us = np.mgrid[0:h, 0:w]
-    rays = np.stack([(us - camera.cx) / camera.fx, (vs - camera.cy) / camera.fy, np.ones((h, w))], -1)
-    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
-    cos_angle = np.abs(np.einsum("hwc,hwc->hw", rays, normals_camera.astype(np.float64)))
+    rays = _unit_rays(camera)
+    cos_angle = np.abs(np.einsum("hwc,hwc->hw", rays, np.asarray(normals_camera, np.float32)))
     angle = np.degrees(np.arccos(np.clip(cos_angle, 0.0, 1.0)))
     span = max(config.grazing_max_deg - config.grazing_start_deg, 1e-9)
     p_graze = np.clip((angle - config.grazing_start_deg) / span, 0.0, 1.0)
@@ -167,5 +177,5 @@ def apply_color_model(color: np.ndarray, *, config: SensorConfig, rng: np.random
         image = image * gain
         if sigma > 0:
             image = cv2.GaussianBlur(image, (0, 0), sigma)
-        image = image + rng.normal(0.0, config.color_noise_sigma, image.shape).astype(np.float32)
+        image = image + rng.standard_normal(image.shape, dtype=np.float32) * np.float32(config.color_noise_sigma)
     return np.clip(np.rint(image), 0, 255).astype(np.uint8)
