@@ -117,3 +117,11 @@ def test_colour_without_depth_via_cli(realdata, tmp_path, capsys):
                   "1067.487", "312.9869", "241.3109", "--depth-scale", "10000"], capsys)
     assert "colour image 000004-color.png has no depth image" in err
     assert not (tmp_path / "x").exists()
+
+
+def test_info_on_a_raw_recording_suggests_the_converter(realdata, capsys):
+    err = _error(["info", str(realdata / "open3d-testdata")], capsys)
+    assert "camera.json: missing" in err and "looks like the Open3D reconstruction layout" in err
+    assert f"velvet convert open3d {realdata / 'open3d-testdata'} --out DIR" in err
+    err = _error(["info", str(realdata / "slambook2-kinect" / "ch5" / "rgbd")], capsys)
+    assert "velvet convert pairs" in err

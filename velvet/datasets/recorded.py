@@ -206,6 +206,23 @@ def _camera_from_json(path: Path) -> tuple[PinholeCamera, float]:
     return camera, depth_scale
 
 
+def _layout_hint(root: Path) -> str:
+    """'; it looks like ..., convert it with ...' for a folder in another known layout, else ''."""
+    if (root / "scene_camera.json").exists():
+        kind = "a BOP scene"
+        command = "velvet convert bop"
+    elif (root / "rgb.txt").exists() and (root / "depth.txt").exists():
+        kind, command = "a TUM RGB-D sequence", "velvet convert tum"
+    elif (root / "color").is_dir() and (root / "depth").is_dir():
+        if any("intrinsic_matrix" in p.read_text(errors="replace") for p in root.glob("*.json")):
+            kind, command = "the Open3D reconstruction layout", "velvet convert open3d"
+        else:
+            kind, command = "colour/depth image pairs", "velvet convert pairs"
+    else:
+        return ""
+    return f"; {root} looks like {kind}: convert it first with `{command} {root} --out DIR` (see its --help)"
+
+
 def _image_files(folder: Path) -> dict[str, Path]:
     if not folder.is_dir():
         return {}
@@ -233,7 +250,7 @@ class RecordedDataset:
         if not camera_path.exists():
             raise DatasetError(
                 f"{camera_path}: missing; every dataset needs camera.json with width, height, fx, fy, cx, cy "
-                "and depth_scale (see `velvet info --help`)"
+                f"and depth_scale (see `velvet info --help`){_layout_hint(root)}"
             )
         self.camera, self.depth_scale = _camera_from_json(camera_path)
         markers_path = root / "markers.json"
