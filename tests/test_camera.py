@@ -11,7 +11,7 @@ from velvet.camera import PinholeCamera, RGBDFrame
 
 #: float64 round-off of a divide and a multiply on pixel coordinates of a few hundred.
 ATOL_PX = 1e-9
-FAST = settings(max_examples=40, deadline=None)
+FAST = settings(max_examples=40, deadline=None, derandomize=True)  # the same examples every run
 
 CAMERA = PinholeCamera(640, 480, 525.0, 520.0, 319.5, 239.5)
 

@@ -43,8 +43,9 @@ def unit_quats_xyzw(draw):
 
 points = st.lists(vectors, min_size=1, max_size=5).map(np.stack)
 
-#: 40 examples per property keep this file at a few seconds; no deadline (the machine is shared).
-FAST = settings(max_examples=40, deadline=None)
+#: 40 examples per property keep this file at a few seconds; no deadline (the machine is shared);
+#: derandomised so that every run (and CI) checks the same examples.
+FAST = settings(max_examples=40, deadline=None, derandomize=True)
 
 
 @FAST

@@ -71,6 +71,7 @@ def test_write_read_round_trip(tmp_path, depth_scale):
         assert frame.timestamp == times[i] and frame.index == i
     np.testing.assert_allclose(dataset.groundtruth_trajectory(), T, atol=1e-8)
     assert dataset[-1].index == 2
+    assert dataset[0].T_world_camera is None  # ground truth never reaches the frames
     with pytest.raises(IndexError):
         dataset[3]
 
@@ -95,6 +96,9 @@ def test_poses_are_matched_to_frames_by_timestamp(tmp_path):
     np.testing.assert_allclose(poses[0], T[0], atol=1e-8)
     np.testing.assert_allclose(poses[2], T[2], atol=1e-8)
     assert np.isnan(poses[1]).all()
+    dataset = open_dataset(root)
+    np.testing.assert_allclose(dataset[2].T_world_camera, T[2], atol=1e-8)
+    assert dataset[1].T_world_camera is None
     write_tum_trajectory(root / "poses.txt", np.array([7.0]), T[:1])
     with pytest.raises(DatasetError, match="matches no frame"):
         open_dataset(root).poses()

@@ -274,6 +274,7 @@ class RecordedDataset:
         self._color_paths = [colors[n] for n in self.frame_names]
         self._depth_paths = [depths[n] for n in self.frame_names]
         self.timestamps = self._read_timestamps()
+        self._poses_cache: tuple[np.ndarray | None] | None = None  # poses.txt, read on first frame access
         self._validate_first_frame()
 
     def _read_timestamps(self) -> np.ndarray:
@@ -330,7 +331,14 @@ class RecordedDataset:
         index %= len(self)
         color, depth = self.read_color(index), self.read_depth(index)
         self._check_sizes(index, color, depth)
-        return RGBDFrame(color, depth, self.camera, index=index, timestamp=float(self.timestamps[index]))
+        if self._poses_cache is None:
+            self._poses_cache = (self.poses(),)
+        poses = self._poses_cache[0]
+        T_world_camera = None
+        if poses is not None and np.all(np.isfinite(poses[index])):
+            T_world_camera = poses[index].copy()
+        return RGBDFrame(color, depth, self.camera, index=index, timestamp=float(self.timestamps[index]),
+                         T_world_camera=T_world_camera)
 
     def __iter__(self) -> Iterator[RGBDFrame]:
         for i in range(len(self)):
@@ -342,6 +350,9 @@ class RecordedDataset:
 
     def poses(self) -> np.ndarray | None:
         """(N, 4, 4) T_world_camera per frame from poses.txt (the recording's own poses), or None.
+
+        Frames read by indexing carry the same pose as ``RGBDFrame.T_world_camera`` (None without one);
+        ground truth (groundtruth/) is never put there.
 
         Lines are matched to frames by timestamp (within POSE_TIMESTAMP_TOLERANCE_S); a frame without
         a line gets an all-NaN matrix. A line that matches no frame raises DatasetError.
