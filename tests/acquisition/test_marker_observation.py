@@ -17,8 +17,12 @@ EXACT_TRANSLATION_TOL_M = 1e-7
 #: Mean chi-square (6 dof, expectation 6) of whitened pose errors over the trials; the standard
 #: error of the mean of 150 draws is ~0.3, and disparity-free table depth keeps the model exact.
 CHI2_MEAN_RANGE = (4.5, 7.5)
-#: With depth, the chosen solution must be the one nearer the truth in every trial.
+#: With depth, the chosen solution must be the one nearer the truth in every trial where one is
+#: clearly nearer (both IPPE solutions of a far, small marker can be ~15-20 deg off, symmetrically) ...
 TRIALS = 60
+CLEAR_FLIP_DEG = 5.0
+#: ... and the depth-refined pose must be right (no flip left) in every trial.
+REFINED_MAX_ERROR_DEG = 5.0
 
 
 def _view(rng, distance_m, tilt_rad=0.0):
@@ -56,9 +60,11 @@ def test_depth_settles_the_flip_the_corners_get_wrong():
         with_depth = observe_marker(MarkerDetection(1, corners), view=0, length_m=MARKER_LENGTH_M, camera=SIM_CAMERA,
                                     depth_m=depth)
         assert isinstance(with_depth, MarkerObservation) and with_depth.depth_used
-        nearer = int(np.argmin([geometry.rotation_distance(T, T_cm) for T in with_depth.candidates]))
-        assert with_depth.chosen == nearer
-        assert np.degrees(geometry.rotation_distance(with_depth.T_camera_marker, T_cm)) < 5.0
+        distances = np.degrees([geometry.rotation_distance(T, T_cm) for T in with_depth.candidates])
+        nearer = int(np.argmin(distances))
+        if abs(distances[0] - distances[1]) > CLEAR_FLIP_DEG:
+            assert with_depth.chosen == nearer
+        assert np.degrees(geometry.rotation_distance(with_depth.T_camera_marker, T_cm)) < REFINED_MAX_ERROR_DEG
         no_depth = observe_marker(MarkerDetection(1, corners), view=0, length_m=MARKER_LENGTH_M, camera=SIM_CAMERA,
                                   depth_m=None)
         wrong_without_depth += no_depth.chosen != nearer

@@ -39,11 +39,14 @@ class AcquisitionConfig:
         depth_sigma_constant_m, depth_sigma_quadratic_m_per_m2, depth_sigma_reference_m: the axial
             depth noise sigma_z(z) = c + q (z - z0)^2 in metres (Kinect/Xtion class: 1.2 mm at 0.4 m,
             growing quadratically with range).
-        depth_correlation_factor: variance inflation of the depth residuals, >= 1. Depth samples of
-            one marker are not independent (structured-light speckle correlates neighbouring
-            pixels), so N samples carry the information of about N / factor independent ones.
+        depth_correlation_factor: variance inflation of the depth residuals, >= 1. 1 treats the
+            samples (one per pixel) as independent, as the synthetic Xtion model draws them; a real
+            structured-light sensor correlates neighbouring pixels (block matching over ~7-9 px
+            windows), so N samples carry the information of about N / factor independent ones:
+            set it to the correlation area in pixels (e.g. 9-25) to keep the covariance honest.
         use_depth: False ignores the depth image (flip chosen by reprojection error only).
-        depth_grid: the depth image is sampled on a depth_grid x depth_grid grid over the marker.
+        depth_grid_max: the depth image is sampled on a grid over the marker with about one sample
+            per pixel of its image side, at most depth_grid_max x depth_grid_max.
         depth_sample_fraction: the grid spans this fraction of the marker's side (keeps samples
             off the edges, where depth mixes marker and background).
         depth_min_points: fewer valid depth samples than this -> the observation has no depth.
@@ -53,8 +56,12 @@ class AcquisitionConfig:
             plane within this angle, else the observation is rejected as inconsistent with depth
             (occluded marker, bad depth).
         depth_max_offset_m: ... and lie within this distance of the depth plane along the rays.
-        max_corner_rms_px: ... and reproject its corners within this RMS, pixels (a wrong
-            marker_length_m in markers.json makes corners and depth disagree).
+        max_corner_rms_px: ... and reproject its corners within this RMS, pixels.
+        fit_corner_scale: with depth, fit the apparent size of the corner quad as a nuisance
+            parameter (blurred corners sit 0.2-0.4 px inside the black square; range then comes
+            from depth alone).
+        max_corner_scale_error: the fitted size error beyond which the observation is rejected
+            (a wrong marker_length_m in markers.json), relative (0.05 = 5 %).
         covariance_floor_rotation_rad, covariance_floor_translation_m: standard deviations added
             to every observation covariance for what the model leaves out (paper not flat,
             printing scale, calibration); keep them small against the goals (0.2 deg, 0.5 mm).
@@ -83,15 +90,17 @@ class AcquisitionConfig:
     depth_sigma_constant_m: float = 0.0012
     depth_sigma_quadratic_m_per_m2: float = 0.0019
     depth_sigma_reference_m: float = 0.4
-    depth_correlation_factor: float = 4.0
+    depth_correlation_factor: float = 1.0
     use_depth: bool = True
-    depth_grid: int = 16
+    depth_grid_max: int = 40
     depth_sample_fraction: float = 0.8
     depth_min_points: int = 12
     depth_inlier_sigmas: float = 3.0
     flip_max_normal_angle_deg: float = 20.0
     depth_max_offset_m: float = 0.02
     max_corner_rms_px: float = 1.5
+    fit_corner_scale: bool = True
+    max_corner_scale_error: float = 0.05
     covariance_floor_rotation_rad: float = 5e-4
     covariance_floor_translation_m: float = 1e-4
     reference_id: int | None = None
@@ -100,7 +109,7 @@ class AcquisitionConfig:
     robust_threshold: float = 3.0
     outlier_chi2: float = 22.46
     outlier_min_translation_m: float = 0.005
-    outlier_min_rotation_deg: float = 2.0
+    outlier_min_rotation_deg: float = 5.0
     max_outlier_rounds: int = 3
     moved_marker_min_observations: int = 2
     reference_prior_sigma: float = 1e-6
@@ -123,8 +132,8 @@ class AcquisitionConfig:
             raise ConfigError(f"depth_correlation_factor must be >= 1, got {self.depth_correlation_factor}")
         if not 0 < self.depth_sample_fraction <= 1:
             raise ConfigError(f"depth_sample_fraction must be in (0, 1], got {self.depth_sample_fraction}")
-        if self.depth_grid < 2 or self.depth_min_points < 3:
-            raise ConfigError("depth_grid must be >= 2 and depth_min_points >= 3 (a plane needs 3 points)")
+        if self.depth_grid_max < 4 or self.depth_min_points < 3:
+            raise ConfigError("depth_grid_max must be >= 4 and depth_min_points >= 3 (a plane needs 3 points)")
         if self.min_views_per_marker < 1 or self.max_outlier_rounds < 0 or self.lm_max_iterations < 1:
             raise ConfigError("min_views_per_marker and lm_max_iterations must be >= 1, max_outlier_rounds >= 0")
         if self.covariance_floor_rotation_rad < 0 or self.covariance_floor_translation_m < 0:

@@ -8,21 +8,27 @@ Pose pipeline per observation
 -----------------------------
 1. IPPE (cv2.solvePnPGeneric with SOLVEPNP_IPPE_SQUARE) on the undistorted corners gives the two
    solutions of the planar ambiguity ("flip"), sorted by reprojection error.
-2. The depth image is sampled on a regular grid inside the marker (the grid is mapped into the
-   image by the corner homography, so it follows the marker under perspective); a plane is fitted
-   to the back-projected samples (least squares, samples beyond ``depth_inlier_sigmas`` sigma_z
-   dropped and refitted).
+2. The depth image is sampled on a regular grid inside the marker (mapped into the image by the
+   corner homography, about one sample per pixel); a plane is fitted in inverse-depth form,
+   1/z = p . (x_n, y_n, 1), which is linear in p: weighted least squares with
+   sigma(1/z) = sigma_z / z^2, samples beyond ``depth_inlier_sigmas`` sigma_z dropped and refitted.
+   Its 3x3 information matrix summarises all samples for the pose (exactly, to first order), so the
+   refinement costs the same for 20 or 2 000 samples.
 3. The IPPE solution whose marker normal agrees best with the plane normal is chosen (small, far
    markers: the corners alone often prefer the wrong one, and both can be tens of degrees and
    centimetres off).
 4. The chosen pose is refined by Gauss-Newton on the joint residuals: the 8 corner coordinates
-   (sigma ``corner_sigma_px``) and the depth of every inlier sample against the depth at which its
-   pixel ray meets the marker plane (sigma_z(z) = 0.0012 + 0.0019 (z - 0.4)^2 m by default, plus
-   the quantisation of the stored depth, inflated by ``depth_correlation_factor``).
+   (sigma ``corner_sigma_px``) and the pose's plane p(T) = n / (n . t) against the fitted one,
+   whitened by its information (per-sample sigma_z(z) = 0.0012 + 0.0019 (z - 0.4)^2 m by default,
+   plus the quantisation of the stored depth, inflated by ``depth_correlation_factor``).
+   With depth, the size of the corner quad is a nuisance parameter (a scale on the marker's corners,
+   marginalised out of the covariance): sub-pixel corners of a blurred black square sit 0.2-0.4 px
+   inside it (measured on the synthetic Xtion renders), ink spreads on paper, and a 1 % size error
+   would otherwise fight the depth-measured range and tilt the pose. Range comes from depth.
 5. The fit is checked: the refined normal must agree with the depth plane within
    ``flip_max_normal_angle_deg``, lie within ``depth_max_offset_m`` of it, and reproject its corners
-   within ``max_corner_rms_px`` (a wrong marker length in markers.json makes corners and depth
-   disagree); otherwise the observation is rejected with the reason.
+   within ``max_corner_rms_px``, and its corner scale must stay within ``max_corner_scale_error``
+   (a wrong marker length in markers.json makes corners and depth disagree); otherwise the observation is rejected with the reason.
 
 Uncertainty model
 -----------------
@@ -56,10 +62,14 @@ __all__ = ["MarkerObservation", "RejectedObservation", "marker_corners_marker", 
 #: Gauss-Newton refinement: at most this many iterations, stop when the step is below the tolerance
 #: (rad / m): the start (IPPE, depth-checked) is already within the basin.
 REFINE_MAX_ITERATIONS = 8
-REFINE_STEP_TOL = 1e-9
+REFINE_STEP_TOL = 1e-8
 #: Two IPPE solutions whose reprojection errors differ by less than this factor cannot be told
 #: apart by the corners alone (noise-level difference): without depth the flip is ambiguous.
 AMBIGUOUS_REPROJECTION_RATIO = 2.0
+#: An IPPE solution reprojecting worse than this (RMS px) is a solver failure, not noise.
+IPPE_FAILURE_PX = 5.0
+#: Fewest depth samples per marker side, however small the marker looks (a plane needs a spread).
+DEPTH_GRID_MIN = 4
 
 
 @dataclass(frozen=True)
@@ -82,6 +92,8 @@ class MarkerObservation:
             without depth).
         depth_points: depth samples used (inliers).
         reprojection_rms_px: RMS corner reprojection error of the refined pose, pixels.
+        corner_scale: fitted relative size error of the corner quad (0 without depth): the apparent
+            size of the marker against its printed size at the depth-measured range.
     """
 
     view: int
@@ -97,6 +109,7 @@ class MarkerObservation:
     normal_angle_deg: float
     depth_points: int
     reprojection_rms_px: float
+    corner_scale: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -123,25 +136,65 @@ def undistort_corners(corners_px: np.ndarray, camera: PinholeCamera) -> np.ndarr
     return out.reshape(-1, 2)
 
 
-def ippe_solutions(corners_px: np.ndarray, length_m: float, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Both IPPE solutions for an undistorted square marker.
+def _mirrored(T_camera_marker: np.ndarray) -> np.ndarray:
+    """The other solution of the planar ambiguity: the normal reflected about the line of sight.
 
-    Returns ((k, 4, 4) T_camera_marker, (k,) RMS reprojection errors in px), best first; k is 2
-    normally, 0 if OpenCV finds no solution.
+    Rotates the marker about its centre by the minimal rotation taking its normal n to
+    2 (n . v) v - n, v the unit ray to the marker centre.
     """
-    obj = marker_corners_marker(length_m)
-    img = np.asarray(corners_px, dtype=np.float64).reshape(4, 1, 2)
+    t = T_camera_marker[:3, 3]
+    view = t / np.linalg.norm(t)
+    n = T_camera_marker[:3, 2]
+    n2 = 2.0 * (n @ view) * view - n
+    axis = np.cross(n, n2)
+    sin, cos = np.linalg.norm(axis), float(np.clip(n @ n2, -1.0, 1.0))
+    if sin < 1e-12:
+        return T_camera_marker.copy()
+    rotation = cv2.Rodrigues(axis / sin * np.arctan2(sin, cos))[0]
+    out = T_camera_marker.copy()
+    out[:3, :3] = rotation @ T_camera_marker[:3, :3]
+    return out
+
+
+def _solve_pnp(obj, img, K, flag):
     try:
-        n, rvecs, tvecs, errors = cv2.solvePnPGeneric(obj.reshape(4, 1, 3), img, np.asarray(K, np.float64), None,
-                                                      flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        n, rvecs, tvecs, errors = cv2.solvePnPGeneric(obj, img, K, None, flags=flag)
     except cv2.error:
         return np.zeros((0, 4, 4)), np.zeros(0)
     if not n:
         return np.zeros((0, 4, 4)), np.zeros(0)
-    poses = np.stack([geometry.from_rotvec(np.ravel(r), np.ravel(t)) for r, t in zip(rvecs, tvecs)])
+    poses = np.zeros((len(rvecs), 4, 4))
+    for k, (r, t) in enumerate(zip(rvecs, tvecs)):
+        poses[k, :3, :3] = cv2.Rodrigues(np.asarray(r, dtype=np.float64))[0]
+        poses[k, :3, 3] = np.ravel(t)
+        poses[k, 3, 3] = 1.0
     errors = np.ravel(np.asarray(errors, dtype=np.float64)) if errors is not None else np.zeros(len(poses))
     order = np.argsort(errors, kind="stable")
     return poses[order], errors[order]
+
+
+def ippe_solutions(corners_px: np.ndarray, length_m: float, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Both solutions of the planar ambiguity for an undistorted square marker.
+
+    Returns ((k, 4, 4) T_camera_marker, (k,) RMS reprojection errors in px), best first; k is 2
+    normally, 0 if OpenCV finds no solution. IPPE (SOLVEPNP_IPPE_SQUARE) is used; where it fails
+    (OpenCV 5 returns two identical, wrong poses for a marker centred on the optical axis) the
+    global SQPnP solution and its mirror about the line of sight replace it.
+    """
+    obj = marker_corners_marker(length_m).reshape(4, 1, 3)
+    img = np.asarray(corners_px, dtype=np.float64).reshape(4, 1, 2)
+    K = np.asarray(K, np.float64)
+    poses, errors = _solve_pnp(obj, img, K, cv2.SOLVEPNP_IPPE_SQUARE)
+    if len(poses) and errors[0] <= IPPE_FAILURE_PX:
+        return poses, errors
+    poses, errors = _solve_pnp(obj, img, K, cv2.SOLVEPNP_SQPNP)
+    if not len(poses):
+        return poses, errors
+    best = poses[0]
+    other = _mirrored(best)
+    uv = (obj.reshape(4, 3) @ other[:3, :3].T + other[:3, 3]) @ K.T
+    error = float(np.sqrt(np.mean(np.sum((uv[:, :2] / uv[:, 2:3] - img.reshape(4, 2)) ** 2, axis=1))))
+    return np.stack([best, other]), np.array([errors[0], error])
 
 
 def corner_residual_rms_px(T_camera_marker: np.ndarray, corners_px: np.ndarray, length_m: float,
@@ -154,56 +207,108 @@ def corner_residual_rms_px(T_camera_marker: np.ndarray, corners_px: np.ndarray, 
 
 
 def _depth_samples(corners_px: np.ndarray, length_m: float, depth_m: np.ndarray, config: AcquisitionConfig):
-    """Integer pixels (N, 2) (u, v) and depths (N,) m of a grid over the marker; invalid depths removed."""
+    """Integer pixels (N, 2) (u, v) and depths (N,) m of a grid over the marker; invalid depths removed.
+
+    The grid has about one sample per pixel of the marker's shorter image side (at most
+    ``depth_grid_max`` per side); samples falling on the same pixel count once.
+    """
     obj = marker_corners_marker(length_m)[:, :2].astype(np.float32)
     H = cv2.getPerspectiveTransform(obj, np.asarray(corners_px, dtype=np.float32))
+    side_px = float(np.min(np.linalg.norm(np.roll(corners_px, -1, axis=0) - corners_px, axis=1)))
+    n = int(np.clip(np.ceil(side_px * config.depth_sample_fraction), DEPTH_GRID_MIN, config.depth_grid_max))
     half = 0.5 * length_m * config.depth_sample_fraction
-    g = np.linspace(-half, half, config.depth_grid)
+    g = np.linspace(-half, half, n)
     gx, gy = np.meshgrid(g, g)
-    plane = np.stack([gx.ravel(), gy.ravel(), np.ones(gx.size)], axis=1)
-    projected = plane @ H.T
-    uv = np.rint(projected[:, :2] / projected[:, 2:3]).astype(np.int64)
+    projected = np.stack([gx.ravel(), gy.ravel(), np.ones(gx.size)], axis=1) @ H.T
+    u = np.rint(projected[:, 0] / projected[:, 2]).astype(np.int64)
+    v = np.rint(projected[:, 1] / projected[:, 2]).astype(np.int64)
     height, width = depth_m.shape
-    inside = (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
-    uv = np.unique(uv[inside], axis=0)
-    z = depth_m[uv[:, 1], uv[:, 0]].astype(np.float64)
+    inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    linear = np.unique(v[inside] * width + u[inside])
+    v, u = np.divmod(linear, width)
+    z = depth_m.reshape(-1)[linear].astype(np.float64)
     valid = np.isfinite(z) & (z > 0)
-    return uv[valid], z[valid]
+    return np.stack([u[valid], v[valid]], axis=1), z[valid]
 
 
-def _fit_plane(points: np.ndarray, sigmas: np.ndarray, k_sigma: float, min_points: int):
-    """Robust plane through (N, 3) points: (unit normal towards the camera origin, centroid, inlier mask)."""
-    inliers = np.ones(len(points), dtype=bool)
-    normal = centroid = None
+@dataclass(frozen=True)
+class _DepthPlane:
+    """The depth image's plane over one marker, in inverse-depth form: 1/z = p . (x_n, y_n, 1).
+
+    p = n / d for the plane n . X = d (camera frame); the model is linear in p for fixed rays, so
+    the weighted least-squares fit is exact and its information matrix is the sufficient statistic
+    of all samples for the pose (to first order in the depth noise).
+    """
+
+    p: np.ndarray            # (3,) plane parameters, 1/m
+    information: np.ndarray  # (3, 3) inverse covariance of p
+    rays: np.ndarray         # (N, 3) inlier rays (x_n, y_n, 1)
+    z: np.ndarray            # (N,) inlier depths, m
+
+    @property
+    def normal(self) -> np.ndarray:
+        """Unit normal pointing at the camera (the side a visible marker's z axis points to)."""
+        n = self.p / np.linalg.norm(self.p)
+        return -n  # d = n . X < 0 for a normal facing the camera at the origin, so p = n / d = -|p| n
+
+
+def _fit_depth_plane(rays: np.ndarray, z: np.ndarray, sigma_z: np.ndarray, config: AcquisitionConfig,
+                     ) -> _DepthPlane | None:
+    """Weighted LS of 1/z = p . g with sigma(1/z) = sigma_z / z^2; samples beyond k sigma dropped, refitted."""
+    inverse = 1.0 / z
+    weights = (z * z / sigma_z) ** 2 / config.depth_correlation_factor
+    inliers = np.ones(len(z), dtype=bool)
+    p = information = None
     for _ in range(3):
-        if inliers.sum() < min_points:
-            return None, None, inliers
-        centroid = points[inliers].mean(axis=0)
-        _, _, vt = np.linalg.svd(points[inliers] - centroid, full_matrices=False)
-        normal = vt[2]
-        if normal @ centroid > 0:
-            normal = -normal
-        distance = np.abs((points - centroid) @ normal)
-        new = distance <= k_sigma * sigmas
+        if inliers.sum() < config.depth_min_points:
+            return None
+        g, w = rays[inliers], weights[inliers]
+        information = (g * w[:, None]).T @ g
+        try:
+            p = np.linalg.solve(information, (g * w[:, None]).T @ inverse[inliers])
+        except np.linalg.LinAlgError:
+            return None
+        with np.errstate(divide="ignore", invalid="ignore"):
+            predicted = 1.0 / (rays @ p)
+        new = np.abs(z - predicted) <= config.depth_inlier_sigmas * sigma_z
         if np.array_equal(new, inliers):
             break
         inliers = new
-    if inliers.sum() < min_points:
-        return None, None, inliers
-    return normal, centroid, inliers
+    if inliers.sum() < config.depth_min_points or not np.all(np.isfinite(p)):
+        return None
+    if not np.array_equal(new, inliers):  # the loop ended on a changed mask: refit on it
+        g, w = rays[new], weights[new]
+        information = (g * w[:, None]).T @ g
+        p = np.linalg.solve(information, (g * w[:, None]).T @ inverse[new])
+        inliers = new
+    return _DepthPlane(p, information, rays[inliers], z[inliers])
+
+
+def _plane_of(T_camera_marker: np.ndarray) -> np.ndarray:
+    """(3,) inverse-depth plane parameters p = n / (n . t) of a marker pose."""
+    n = T_camera_marker[:3, 2]
+    return n / (n @ T_camera_marker[:3, 3])
 
 
 def _plane_depths(T_camera_marker: np.ndarray, rays: np.ndarray) -> np.ndarray:
     """Depth (m) at which (N, 3) rays (x_n, y_n, 1) meet the marker plane of T_camera_marker."""
-    n = T_camera_marker[:3, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        return (n @ T_camera_marker[:3, 3]) / (rays @ n)
+        return 1.0 / (rays @ _plane_of(T_camera_marker))
 
 
-def _residuals_jacobian(T, corners_marker, corners_px, rays, z_measured, sigma_px, sigma_z, camera):
-    """Whitened residuals (8 + N,) and Jacobian (8 + N, 6) w.r.t. xi in T Exp(xi)."""
+#: d(omega x e3)/d omega: omega x e3 = (omega_y, -omega_x, 0).
+_CROSS_E3 = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+
+
+def _residuals_jacobian(T, scale, corners_marker, corners_px, plane, plane_sqrt_info, sigma_px, camera, fit_scale):
+    """Whitened residuals (8 [+ 3],) and Jacobian (8 [+ 3], 6 or 7) w.r.t. xi in T Exp(xi) (and the scale).
+
+    Corner rows: projection of the (scaled) corners minus the detected ones, / sigma_px. Plane rows:
+    U (p(T) - p_hat) with U^T U the information of the fitted depth plane.
+    """
     R, t = T[:3, :3], T[:3, 3]
-    pc = corners_marker @ R.T + t
+    scaled = (1.0 + scale) * corners_marker
+    pc = scaled @ R.T + t
     x, y, z = pc[:, 0], pc[:, 1], pc[:, 2]
     u = camera.fx * x / z + camera.cx
     v = camera.fy * y / z + camera.cy
@@ -213,47 +318,70 @@ def _residuals_jacobian(T, corners_marker, corners_px, rays, z_measured, sigma_p
     d_proj[:, 0, 2] = -camera.fx * x / z**2
     d_proj[:, 1, 1] = camera.fy / z
     d_proj[:, 1, 2] = -camera.fy * y / z**2
-    d_point = np.zeros((4, 3, 6))
-    for i, p in enumerate(corners_marker):
-        d_point[i, :, :3] = -R @ geometry.skew(p)
-        d_point[i, :, 3:] = R
-    J_corners = np.einsum("nij,njk->nik", d_proj, d_point).reshape(8, 6) / sigma_px
-    if rays is None or len(rays) == 0:
+    n_params = 7 if fit_scale else 6
+    d_point = np.zeros((4, 3, n_params))
+    # d(R p)/d omega = -R [p]x  (right perturbation); [p]x built for all corners at once
+    skew = np.zeros((4, 3, 3))
+    skew[:, 0, 1], skew[:, 0, 2] = -scaled[:, 2], scaled[:, 1]
+    skew[:, 1, 0], skew[:, 1, 2] = scaled[:, 2], -scaled[:, 0]
+    skew[:, 2, 0], skew[:, 2, 1] = -scaled[:, 1], scaled[:, 0]
+    d_point[:, :, :3] = -np.einsum("ij,njk->nik", R, skew)
+    d_point[:, :, 3:6] = R
+    if fit_scale:
+        d_point[:, :, 6] = corners_marker @ R.T
+    J_corners = np.einsum("nij,njk->nik", d_proj, d_point).reshape(8, n_params) / sigma_px
+    if plane is None:
         return r_corners, J_corners
+    # p = n / d, n = R e3, d = n . t; n' = n + R (omega x e3), d' = d + (omega x e3) . R^T t + v_z
     n = R[:, 2]
-    s = R.T @ t
-    q = rays @ R
-    A = n @ t
-    B = rays @ n
-    z_pred = A / B
-    r_depth = (z_pred - z_measured) / sigma_z
-    e3_s = np.array([-s[1], s[0], 0.0])
-    e3_q = np.stack([-q[:, 1], q[:, 0], np.zeros(len(q))], axis=1)
-    J_depth = np.zeros((len(rays), 6))
-    J_depth[:, :3] = e3_s[None, :] / B[:, None] - (A / B**2)[:, None] * e3_q
-    J_depth[:, 5] = 1.0 / B
-    J_depth /= sigma_z[:, None]
-    return np.concatenate([r_corners, r_depth]), np.vstack([J_corners, J_depth])
+    d = n @ t
+    dn_domega = R @ _CROSS_E3
+    dd_domega = _CROSS_E3.T @ (R.T @ t)
+    J_plane = np.zeros((3, n_params))
+    J_plane[:, :3] = dn_domega / d - np.outer(n, dd_domega) / d**2
+    J_plane[:, 5] = -n / d**2
+    r_plane = plane_sqrt_info @ (n / d - plane.p)
+    return np.concatenate([r_corners, r_plane]), np.vstack([J_corners, plane_sqrt_info @ J_plane])
 
 
-def _refine(T0, corners_marker, corners_px, rays, z_measured, sigma_px, sigma_z, camera):
-    """Gauss-Newton on T Exp(xi); returns (T, covariance (6, 6) of xi)."""
-    T = T0.copy()
+def _refine(T0, corners_marker, corners_px, plane, sigma_px, camera, *, fit_scale):
+    """Gauss-Newton on T Exp(xi) (and the corner scale); returns (T, scale, covariance (6, 6) of xi or None).
+
+    The covariance of xi is the pose block of the inverse information matrix: the scale, when fitted,
+    is marginalised out.
+    """
+    sqrt_info = None
+    if plane is not None:
+        try:
+            sqrt_info = np.linalg.cholesky(plane.information).T  # U with U^T U = information
+        except np.linalg.LinAlgError:
+            return T0, 0.0, None
+    T, scale = T0.copy(), 0.0
+    args = (corners_marker, corners_px, plane, sqrt_info, sigma_px, camera, fit_scale)
     for _ in range(REFINE_MAX_ITERATIONS):
-        r, J = _residuals_jacobian(T, corners_marker, corners_px, rays, z_measured, sigma_px, sigma_z, camera)
+        r, J = _residuals_jacobian(T, scale, *args)
         H = J.T @ J
         try:
             step = -np.linalg.solve(H, J.T @ r)
         except np.linalg.LinAlgError:
-            return T0, None
-        T = T @ geometry.exp_se3(step)
+            return T0, 0.0, None
+        T = T @ geometry.exp_se3(step[:6])
+        if fit_scale:
+            scale += step[6]
         if np.linalg.norm(step) < REFINE_STEP_TOL:
-            break
-    _, J = _residuals_jacobian(T, corners_marker, corners_px, rays, z_measured, sigma_px, sigma_z, camera)
-    H = J.T @ J
-    if not np.all(np.isfinite(H)) or np.linalg.cond(H) > 1e14:
-        return T, None
-    return T, np.linalg.inv(H)
+            break  # the step is negligible: H at the previous point is H at the optimum
+    else:
+        _, J = _residuals_jacobian(T, scale, *args)
+        H = J.T @ J
+    if not np.all(np.isfinite(H)):
+        return T, scale, None
+    try:
+        covariance = np.linalg.inv(H)[:6, :6]
+    except np.linalg.LinAlgError:
+        return T, scale, None
+    if not np.all(np.isfinite(covariance)) or np.any(np.diag(covariance) <= 0):
+        return T, scale, None
+    return T, scale, covariance
 
 
 def observe_marker(detection: MarkerDetection, *, view: int, length_m: float, camera: PinholeCamera,
@@ -280,39 +408,28 @@ def observe_marker(detection: MarkerDetection, *, view: int, length_m: float, ca
         candidates = np.stack([candidates[0], candidates[0]])
         errors = np.array([errors[0], errors[0]])
     corners_marker = marker_corners_marker(length_m)
-    chosen, depth_used, normal_angle = 0, False, float("nan")
-    rays = z_inliers = sigma_z = plane_normal = None
+    chosen, normal_angle = 0, float("nan")
+    plane = None
     if config.use_depth and depth_m is not None:
         uv, z = _depth_samples(corners_px, length_m, depth_m, config)
         if len(z) >= config.depth_min_points:
             sigma_z = np.sqrt(config.depth_sigma_m(z) ** 2 + depth_quantum_m**2 / 12.0)
             rays = np.column_stack([(uv[:, 0] - camera.cx) / camera.fx, (uv[:, 1] - camera.cy) / camera.fy,
                                     np.ones(len(uv))])
-            points = rays * z[:, None]
-            normal, _centroid, inliers = _fit_plane(points, sigma_z, config.depth_inlier_sigmas,
-                                                    config.depth_min_points)
-            if normal is not None:
-                rays, z_inliers, sigma_z = rays[inliers], z[inliers], sigma_z[inliers]
-                plane_normal = normal
-                angles = [np.degrees(np.arccos(np.clip(T[:3, 2] @ normal, -1.0, 1.0))) for T in candidates]
-                chosen = int(np.argmin(angles))
-                depth_used = True
-                sigma_z = sigma_z * np.sqrt(config.depth_correlation_factor)
-            else:
-                rays = None
-        else:
-            rays = None
-    if not depth_used:
-        rays = z_inliers = sigma_z = None
-    T, covariance = _refine(candidates[chosen], corners_marker, corners_px, rays, z_inliers,
-                            config.corner_sigma_px, sigma_z, camera)
+            plane = _fit_depth_plane(rays, z, sigma_z, config)
+            if plane is not None:
+                normal = plane.normal
+                chosen = int(np.argmax([T[:3, 2] @ normal for T in candidates]))
+    depth_used = plane is not None
+    T, scale, covariance = _refine(candidates[chosen], corners_marker, corners_px, plane, config.corner_sigma_px,
+                                   camera, fit_scale=depth_used and config.fit_corner_scale)
     if covariance is None:
         return RejectedObservation(view, detection.marker_id, "pose covariance is singular (degenerate geometry)")
     rms = corner_residual_rms_px(T, corners_px, length_m, camera)
     if depth_used:
         # consistency of corners and depth after the joint fit
-        normal_angle = float(np.degrees(np.arccos(np.clip(T[:3, 2] @ plane_normal, -1.0, 1.0))))
-        offset = float(np.median(z_inliers - _plane_depths(T, rays)))
+        normal_angle = float(np.degrees(np.arccos(np.clip(T[:3, 2] @ plane.normal, -1.0, 1.0))))
+        offset = float(np.median(plane.z - _plane_depths(T, plane.rays)))
         if normal_angle > config.flip_max_normal_angle_deg:
             return RejectedObservation(
                 view, detection.marker_id,
@@ -323,6 +440,12 @@ def observe_marker(detection: MarkerDetection, *, view: int, length_m: float, ca
                 view, detection.marker_id,
                 f"inconsistent with depth: marker {offset * 1000:.1f} mm off the depth plane along the ray "
                 f"(limit {config.depth_max_offset_m * 1000:.0f} mm)")
+        if abs(scale) > config.max_corner_scale_error:
+            return RejectedObservation(
+                view, detection.marker_id,
+                f"corners and depth disagree: at the depth-measured range the marker looks {100 * scale:+.1f} % "
+                f"larger than its {length_m * 1000:.1f} mm in markers.json (limit "
+                f"{100 * config.max_corner_scale_error:.0f} %); wrong marker length, or a bad detection")
         if rms > config.max_corner_rms_px:
             return RejectedObservation(
                 view, detection.marker_id,
@@ -335,6 +458,6 @@ def observe_marker(detection: MarkerDetection, *, view: int, length_m: float, ca
         view=view, marker_id=detection.marker_id, length_m=float(length_m), corners_px=corners_px,
         T_camera_marker=T, covariance=covariance, candidates=candidates, chosen=chosen, depth_used=depth_used,
         flip_ambiguous=bool(ambiguous), normal_angle_deg=normal_angle,
-        depth_points=0 if z_inliers is None else int(len(z_inliers)),
-        reprojection_rms_px=rms,
+        depth_points=0 if plane is None else int(len(plane.z)),
+        reprojection_rms_px=rms, corner_scale=float(scale),
     )
