@@ -86,3 +86,9 @@ def test_rerun_recording_has_cameras_images_depth_and_points(dataset, tmp_path):
         z = np.reshape(positions, (-1, 3))[:, 2]
         np.testing.assert_allclose(z, DEPTHS_M[i], atol=1e-6)  # the plane, in the camera frame
         assert _column(chunks[camera], "frame") == [i]
+
+
+def test_max_frames_must_be_positive(dataset, capsys):
+    root, _ = dataset
+    assert main(["info", str(root), "--max-frames", "0"]) == 2
+    assert "--max-frames must be at least 1, got 0" in capsys.readouterr().err

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ..datasets import open_dataset
+from ..errors import ConfigError
 from ..progress import track
 from ..viz import Recorder
 
@@ -79,6 +80,8 @@ def summarise(dataset, *, max_frames: int | None = None, recorder: Recorder | No
 
 
 def run(args: argparse.Namespace, recorder: Recorder) -> int:
+    if args.max_frames is not None and args.max_frames < 1:
+        raise ConfigError(f"--max-frames must be at least 1, got {args.max_frames}")
     dataset = open_dataset(args.dataset)
     summary = summarise(dataset, max_frames=args.max_frames, recorder=recorder)
     if args.json:
