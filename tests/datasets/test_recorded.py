@@ -205,7 +205,8 @@ def test_colour_frame_without_depth_file(tmp_path):
 
 @pytest.mark.parametrize("depth_scale, suggested", [(1.0, "1000"), (100000.0, "1000")])
 def test_implausible_depth_unit_names_a_scale_that_fits(tmp_path, depth_scale, suggested):
-    """Millimetre depth (median ~1.6 m; random 0.3-3 m with holes) declared as metres (1600 m) or as 1/100000 m (1.6 cm)."""
+    """Millimetre depth (median ~1.6 m: random 0.3-3 m with holes) declared as metres (1600 m) or as
+    1/100000 m (1.6 cm)."""
     root = tmp_path / "ds"
     write_dataset(root, 1)
     data = json.loads((root / "camera.json").read_text())

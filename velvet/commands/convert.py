@@ -176,7 +176,8 @@ def _parse_intrinsics(values: list[str], distortion: list[float] | None):
         fx, fy, cx, cy, preset_distortion = INTRINSICS_PRESETS[values[0]]
         return (fx, fy, cx, cy), tuple(distortion) if distortion is not None else preset_distortion
     if len(values) != 4:
-        raise ConfigError(f"--intrinsics takes FX FY CX CY (pixels) or one preset name ({', '.join(INTRINSICS_PRESETS)}), "
+        raise ConfigError(f"--intrinsics takes FX FY CX CY (pixels) or one preset name "
+                          f"({', '.join(INTRINSICS_PRESETS)}), "
                           f"got {' '.join(values)!r}")
     try:
         numbers = tuple(float(v) for v in values)

@@ -75,7 +75,8 @@ def summarise(dataset, *, max_frames: int | None = None, recorder: Recorder | No
         },
         "markers": None if dataset.markers is None else dataset.markers.to_dict(),
         "poses": None if poses is None else int(np.isfinite(poses[:, 0, 0]).sum()),
-        "groundtruth": sorted(p.name for p in dataset.groundtruth_dir.iterdir()) if dataset.groundtruth_dir.is_dir() else [],
+        "groundtruth": (sorted(p.name for p in dataset.groundtruth_dir.iterdir())
+                        if dataset.groundtruth_dir.is_dir() else []),
     }
 
 

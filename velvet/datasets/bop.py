@@ -481,7 +481,8 @@ def read_bop_models_info(models_dir: str | Path) -> dict[int, BopModelInfo]:
                 tuple(float(entry[f"min_{a}"]) / MM_PER_M for a in "xyz"),
                 tuple(float(entry[f"size_{a}"]) / MM_PER_M for a in "xyz"))
         except (KeyError, TypeError, ValueError) as error:
-            raise DatasetError(f"{path}: object {key}: needs diameter, min_x/y/z, size_x/y/z in mm ({error!r})") from None
+            raise DatasetError(f"{path}: object {key}: needs diameter, min_x/y/z, size_x/y/z in mm "
+                               f"({error!r})") from None
     return out
 
 
@@ -611,7 +612,8 @@ class BopScene:
                 obj_id = int(entry["obj_id"])
                 T = _pose_from_bop(entry["cam_R_m2c"], entry["cam_t_m2c"], source=f"{source}, object {index}")
             except (KeyError, TypeError) as error:
-                raise DatasetError(f"{source}, object {index}: needs obj_id, cam_R_m2c, cam_t_m2c ({error!r})") from None
+                raise DatasetError(f"{source}, object {index}: needs obj_id, cam_R_m2c, cam_t_m2c "
+                                   f"({error!r})") from None
             info = (BopGtInfo.from_dict(infos[index], source=f"{self.scene_dir / 'scene_gt_info.json'}: image "
                                         f"{image_id}, object {index}") if index < len(infos) else None)
             masks = [None, None]
@@ -702,7 +704,8 @@ def convert_bop_scene(scene_dir: str | Path, out: str | Path, *, depth_scale: fl
         for image_id in track(image_ids, description="converting BOP scene", total=len(image_ids), unit="frame"):
             cam = scene.camera(image_id)
             if not np.allclose(cam.K, camera.K, atol=_K_TOLERANCE_PX):
-                raise DatasetError(f"{scene.scene_dir / 'scene_camera.json'}: image {image_id} has cam_K {cam.K.tolist()}"
+                raise DatasetError(f"{scene.scene_dir / 'scene_camera.json'}: image {image_id} has cam_K "
+                                   f"{cam.K.tolist()}"
                                    f" but image {first} has {camera.K.tolist()}; the project format holds one camera "
                                    "per dataset: convert images with different intrinsics separately")
             frame = scene.frame(image_id)
