@@ -1,0 +1,91 @@
+"""TSDF volume: allocation limits, integration of exact synthetic depth, trilinear lookup, ray casting."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from velvet.errors import ConfigError, ReconstructionError
+from velvet.tsdf import TSDFConfig, allocate_volume, extract_mesh, integrate, raycast, sample_sdf
+from velvet.tsdf.config import MeshConfig
+
+from tsdf_scenes import orbit_poses, render_depth, small_camera
+
+#: The issue's bound for ideal frames: the fused surface within half a voxel of the object.
+HALF_VOXEL = 0.5
+SPHERE = ((0.0, 0.0, 0.05), 0.04)
+BOX = ((0.05, -0.03, 0.0), (0.09, 0.03, 0.05))
+
+
+def _sdf_scene(points: np.ndarray) -> np.ndarray:
+    centre, radius = SPHERE
+    sphere = np.linalg.norm(points - np.asarray(centre), axis=1) - radius
+    lo, hi = (np.asarray(b) for b in BOX)
+    mid, half = (lo + hi) / 2, (hi - lo) / 2
+    q = np.abs(points - mid) - half
+    box = np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(axis=1), 0)
+    return np.minimum(sphere, box)
+
+
+@pytest.fixture(scope="module")
+def fused():
+    camera = small_camera(320, 240)
+    poses = orbit_poses([0.02, 0.0, 0.04], radius=0.45, elevations_deg=[25, 60], count=6)
+    config = TSDFConfig(voxel_size_m=0.003, truncation_m=0.012, truncation_neg_m=0.006, integrate_color=False)
+    volume = allocate_volume([-0.06, -0.06, config.support_clearance_m], [0.11, 0.06, 0.11], config=config)
+    for T in poses:
+        depth = render_depth(camera, T, spheres=[SPHERE], boxes=[BOX], plane_z=0.0)
+        stats = integrate(volume, depth, camera, T, config=config)
+        assert stats.voxels_updated > 0
+        assert stats.blocks_active < stats.blocks_total
+    return camera, poses, config, volume
+
+
+def test_fused_surface_within_half_a_voxel(fused):
+    _, _, config, volume = fused
+    result = extract_mesh(volume, config=MeshConfig(taubin_iterations=0, close_bottom=False))
+    d = np.abs(_sdf_scene(result.mesh.vertices))
+    assert np.median(d) < 0.25 * config.voxel_size_m
+    assert np.percentile(d, 99) < HALF_VOXEL * config.voxel_size_m
+
+
+def test_trilinear_lookup_matches_the_scene(fused):
+    _, _, config, volume = fused
+    rng = np.random.default_rng(3)
+    centre, radius = SPHERE
+    directions = rng.normal(size=(500, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    directions[:, 2] = np.abs(directions[:, 2])  # upper half: seen by the cameras
+    points = np.asarray(centre) + (radius + rng.uniform(-0.002, 0.004, size=(500, 1))) * directions
+    values, gradients, valid = sample_sdf(volume, points)
+    assert valid.mean() > 0.9
+    truth = _sdf_scene(points)
+    # projective distances stretch by 1/cos of the viewing angle away from the surface, not at it
+    near = valid & (np.abs(truth) < 0.0015)
+    assert np.median(np.abs(values[near] - truth[near])) < HALF_VOXEL * config.voxel_size_m
+    g = gradients[valid] / np.linalg.norm(gradients[valid], axis=1, keepdims=True)
+    assert np.median(np.einsum("ij,ij->i", g, directions[valid])) > 0.97  # gradient = outward normal
+
+
+def test_raycast_renders_the_input_depth(fused):
+    camera, poses, config, volume = fused
+    T = poses[1]
+    expected = render_depth(camera, T, spheres=[SPHERE], boxes=[BOX])  # object only: the table is cut away
+    depth, normals = raycast(volume, camera, T)
+    both = (expected > 0) & (depth > 0)
+    assert both.sum() > 0.9 * (expected > 0).sum()
+    assert np.median(np.abs(depth[both] - expected[both])) < HALF_VOXEL * config.voxel_size_m
+    n = normals[both]
+    assert np.allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-3)
+    assert np.median(n[:, 2]) < -0.5, "normals face the camera"
+
+
+def test_unobserved_volume_has_no_surface():
+    volume = allocate_volume([0, 0, 0], [0.05, 0.05, 0.05], config=TSDFConfig())
+    with pytest.raises(ReconstructionError, match="holds no surface"):
+        extract_mesh(volume)
+
+
+def test_refuses_a_volume_too_large_for_memory():
+    with pytest.raises(ConfigError, match=r"GiB.*voxel size of at least"):
+        allocate_volume([0, 0, 0], [2.0, 2.0, 2.0], config=TSDFConfig(voxel_size_m=0.002))

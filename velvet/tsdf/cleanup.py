@@ -1,0 +1,264 @@
+"""Mesh clean-up after marching tetrahedra: small components, Taubin smoothing, decimation, closing the bottom.
+
+All functions are pure: Mesh in, Mesh out (metres, the mesh's own frame).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from numba import njit
+from scipy.sparse.csgraph import connected_components
+
+from ..mesh import Mesh
+
+log = logging.getLogger(__name__)
+
+__all__ = ["remove_small_components", "taubin_smooth", "decimate", "boundary_loops", "close_bottom",
+           "BottomClosure"]
+
+
+def _vertex_adjacency(mesh: Mesh) -> sp.csr_matrix:
+    f = mesh.faces
+    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0]])
+    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2]])
+    n = len(mesh.vertices)
+    A = sp.csr_matrix((np.ones(len(rows), dtype=np.float64), (rows, cols)), shape=(n, n))
+    A.data[:] = 1.0  # duplicates summed by csr: back to a 0/1 adjacency
+    return A
+
+
+def _subset(mesh: Mesh, face_keep: np.ndarray) -> Mesh:
+    faces = mesh.faces[face_keep]
+    used = np.zeros(len(mesh.vertices), dtype=bool)
+    used[faces.ravel()] = True
+    remap = np.cumsum(used) - 1
+    colors = None if mesh.vertex_colors is None else mesh.vertex_colors[used]
+    return Mesh(mesh.vertices[used], remap[faces], colors)
+
+
+def remove_small_components(mesh: Mesh, *, min_fraction: float) -> Mesh:
+    """Drop connected components with fewer faces than ``min_fraction`` of the largest component's."""
+    if mesh.is_empty:
+        return mesh
+    n_comp, labels = connected_components(_vertex_adjacency(mesh), directed=False)
+    if n_comp <= 1:
+        return mesh
+    face_label = labels[mesh.faces[:, 0]]
+    sizes = np.bincount(face_label, minlength=n_comp)
+    keep_label = sizes >= min_fraction * sizes.max()
+    log.debug("components: %d, kept %d", n_comp, int(keep_label.sum()))
+    return _subset(mesh, keep_label[face_label])
+
+
+def _boundary_edges(faces: np.ndarray) -> np.ndarray:
+    """(B, 2) directed edges (as they run in their face) that belong to exactly one face."""
+    directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    key = np.sort(directed, axis=1)
+    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    return directed[counts[inverse.ravel()] == 1]
+
+
+def taubin_smooth(mesh: Mesh, *, iterations: int, lam: float, mu: float, fix_boundary: bool = True) -> Mesh:
+    """Taubin's lambda/mu smoothing with the uniform umbrella operator (volume-preserving low-pass).
+
+    Boundary vertices stay fixed when ``fix_boundary`` (the open bottom stays on its plane).
+    """
+    if iterations <= 0 or mesh.is_empty:
+        return mesh
+    A = _vertex_adjacency(mesh)
+    degree = np.asarray(A.sum(axis=1)).ravel()
+    degree[degree == 0] = 1.0
+    W = sp.diags(1.0 / degree) @ A
+    movable = np.ones(len(mesh.vertices), dtype=bool)
+    if fix_boundary:
+        movable[_boundary_edges(mesh.faces).ravel()] = False
+    factor = movable[:, None].astype(np.float64)
+    v = mesh.vertices.copy()
+    for _ in range(iterations):
+        for step in (lam, mu):
+            v = v + step * factor * (W @ v - v)
+    return Mesh(v, mesh.faces, mesh.vertex_colors)
+
+
+def decimate(mesh: Mesh, *, target_faces: int) -> Mesh:
+    """Quadric decimation to about ``target_faces`` faces (open3d); no-op when already smaller."""
+    if target_faces <= 0 or len(mesh.faces) <= target_faces:
+        return mesh
+    import open3d as o3d
+
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices),
+                                  o3d.utility.Vector3iVector(mesh.faces.astype(np.int32)))
+    if mesh.vertex_colors is not None:
+        m.vertex_colors = o3d.utility.Vector3dVector(mesh.vertex_colors / 255.0)
+    m = m.simplify_quadric_decimation(int(target_faces))
+    m.remove_unreferenced_vertices()
+    colors = None
+    if mesh.vertex_colors is not None and m.has_vertex_colors():
+        colors = np.clip(np.round(np.asarray(m.vertex_colors) * 255), 0, 255).astype(np.uint8)
+    return Mesh(np.asarray(m.vertices), np.asarray(m.triangles), colors)
+
+
+def boundary_loops(mesh: Mesh) -> list[np.ndarray]:
+    """Closed loops of boundary vertices, each ordered along its directed boundary edges.
+
+    Loops through a vertex with more than one outgoing boundary edge (non-manifold) are left out.
+    """
+    edges = _boundary_edges(mesh.faces)
+    if len(edges) == 0:
+        return []
+    out_degree = np.bincount(edges[:, 0], minlength=len(mesh.vertices))
+    nxt = np.full(len(mesh.vertices), -1, dtype=np.int64)
+    nxt[edges[:, 0]] = edges[:, 1]
+    visited = np.zeros(len(mesh.vertices), dtype=bool)
+    loops = []
+    for start in edges[:, 0]:
+        if visited[start]:
+            continue
+        loop = [start]
+        visited[start] = True
+        ok = out_degree[start] == 1
+        v = nxt[start]
+        while v != start:
+            if v < 0 or visited[v]:
+                ok = False
+                break
+            visited[v] = True
+            ok = ok and out_degree[v] == 1
+            loop.append(v)
+            v = nxt[v]
+        if ok and len(loop) >= 3:
+            loops.append(np.array(loop, dtype=np.int64))
+    return loops
+
+
+@njit(cache=True)
+def _ear_clip(xy):
+    """Triangulate a simple polygon (N, 2) given counter-clockwise; returns (N - 2, 3) indices (CCW)."""
+    n = xy.shape[0]
+    prev = np.empty(n, dtype=np.int64)
+    nxt = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        prev[i] = (i - 1) % n
+        nxt[i] = (i + 1) % n
+    out = np.empty((max(n - 2, 0), 3), dtype=np.int64)
+    count = 0
+    remaining = n
+    i = 0
+    guard = 0
+    while remaining > 3 and guard < 4 * n * n:
+        guard += 1
+        a, b, c = prev[i], i, nxt[i]
+        ax, ay = xy[a, 0], xy[a, 1]
+        bx, by = xy[b, 0], xy[b, 1]
+        cx, cy = xy[c, 0], xy[c, 1]
+        cross = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+        ear = cross > 0
+        if ear:
+            p = nxt[c]
+            while p != a:
+                px, py = xy[p, 0], xy[p, 1]
+                d1 = (bx - ax) * (py - ay) - (by - ay) * (px - ax)
+                d2 = (cx - bx) * (py - by) - (cy - by) * (px - bx)
+                d3 = (ax - cx) * (py - cy) - (ay - cy) * (px - cx)
+                if d1 >= 0 and d2 >= 0 and d3 >= 0:
+                    ear = False
+                    break
+                p = nxt[p]
+        if ear:
+            out[count, 0] = a
+            out[count, 1] = b
+            out[count, 2] = c
+            count += 1
+            nxt[a] = c
+            prev[c] = a
+            remaining -= 1
+            i = c
+        else:
+            i = nxt[i]
+    if remaining == 3:
+        a = i
+        out[count, 0] = prev[a]
+        out[count, 1] = a
+        out[count, 2] = nxt[a]
+        count += 1
+    return out[:count]
+
+
+@dataclass(frozen=True)
+class BottomClosure:
+    """What :func:`close_bottom` did: loops found near the bottom plane, loops closed, faces added."""
+
+    loops_found: int
+    loops_closed: int
+    faces_added: int
+
+
+def _signed_area(xy: np.ndarray) -> float:
+    x, y = xy[:, 0], xy[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
+
+
+def close_bottom(mesh: Mesh, *, bottom_z: float, support_z: float, tolerance: float) -> tuple[Mesh, BottomClosure]:
+    """Close the open bottom of a scanned object on the support plane z = ``support_z`` (mesh frame, z up).
+
+    Boundary loops whose vertices all lie within ``tolerance`` of z = ``bottom_z`` (where the volume was
+    cut above the support) get a vertical skirt down to the support plane and a flat cap facing down, so
+    the mesh becomes watertight. Nested loops (a hollow base) are left open and reported.
+    """
+    loops = [loop for loop in boundary_loops(mesh) if np.all(np.abs(mesh.vertices[loop, 2] - bottom_z) <= tolerance)]
+    if not loops:
+        return mesh, BottomClosure(0, 0, 0)
+    polygons = [mesh.vertices[loop, :2] for loop in loops]
+
+    vertices = [mesh.vertices]
+    colors = None if mesh.vertex_colors is None else [mesh.vertex_colors]
+    faces = [mesh.faces]
+    n = len(mesh.vertices)
+    closed = 0
+    added = 0
+    for index, (loop, xy) in enumerate(zip(loops, polygons)):
+        nested = any(other is not xy and _point_in_polygon(xy[0], other) for other in polygons)
+        if nested:
+            log.warning("bottom loop %d lies inside another loop (hollow base): left open", index)
+            continue
+        ring = mesh.vertices[loop].copy()
+        ring[:, 2] = support_z
+        ring_index = n + np.arange(len(loop))
+        # skirt: boundary edge a -> b (as in its face) gets triangles (b, a, a') and (b, a', b')
+        a = loop
+        b = np.roll(loop, -1)
+        a_ring = ring_index
+        b_ring = np.roll(ring_index, -1)
+        skirt = np.concatenate([np.stack([b, a, a_ring], axis=1), np.stack([b, a_ring, b_ring], axis=1)])
+        # cap: clockwise seen from above (normal -z, out of the object through the support); an outward
+        # wound mesh has its bottom loop counter-clockwise from above, so the cap runs it backwards
+        perm = np.arange(len(loop))
+        if _signed_area(xy) < 0:
+            perm = perm[::-1]
+        tris = _ear_clip(np.ascontiguousarray(xy[perm]))
+        cap = ring_index[perm[tris]][:, ::-1]
+        if len(tris) != len(loop) - 2:
+            log.warning("bottom loop %d could not be triangulated (self-intersecting outline): left open", index)
+            continue
+        vertices.append(ring)
+        if colors is not None:
+            colors.append(mesh.vertex_colors[loop])
+        faces.extend([skirt, cap])
+        n += len(loop)
+        closed += 1
+        added += len(skirt) + len(cap)
+    out = Mesh(np.concatenate(vertices), np.concatenate(faces), None if colors is None else np.concatenate(colors))
+    return out, BottomClosure(len(loops), closed, added)
+
+
+def _point_in_polygon(point: np.ndarray, polygon: np.ndarray) -> bool:
+    """Even-odd rule for a (2,) point and a (N, 2) polygon."""
+    x, y = point
+    xs, ys = polygon[:, 0], polygon[:, 1]
+    xs2, ys2 = np.roll(xs, -1), np.roll(ys, -1)
+    crosses = ((ys > y) != (ys2 > y)) & (x < (xs2 - xs) * (y - ys) / np.where(ys2 != ys, ys2 - ys, 1.0) + xs)
+    return bool(np.count_nonzero(crosses) % 2)

@@ -1,0 +1,150 @@
+"""Configuration of the TSDF stage: fusion, SDF-tracker refinement, meshing and clean-up.
+
+One :class:`TSDFConfig` for the stage, with nested parts for the tracker and the mesh. Defaults follow
+the SDF tracker (Canelhas, Stoyanov, Lilienthal 2013, see ../shared/NOTES.md) scaled to object work:
+the same lab used 3 mm voxels with truncation +12 / -6 mm (+4 / -2 voxels) for objects; at velvet's 2 mm
+voxels we use +10 / -6 mm (+5 / -3 voxels), so that depth noise of a few mm at 0.6-0.8 m stays inside the
+band. All lengths are metres, angles radians.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import ConfigError
+
+__all__ = ["TrackerConfig", "MeshConfig", "TSDFConfig"]
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """SDF-tracker pose refinement (point-to-SDF Gauss-Newton, Huber weights, coarse to fine).
+
+    Attributes:
+        enabled: refine each view's pose against the model fused so far.
+        pixel_steps: coarse-to-fine pixel strides (the paper's {4, 2, 1}).
+        max_iterations: Gauss-Newton iterations per stride (the paper's {12, 8, 2}).
+        huber_delta_m: Huber threshold on the SDF residual; the paper's c = 0.02 * Dmax with Dmax = 0.10 m.
+        damping: Levenberg damping added to the normalised normal equations (the paper's lambda = 0.01).
+        min_step: stop when the twist update's norm falls below this (the paper's 1e-4).
+        min_points: fewer valid points than this at a stride and the view is not refined.
+        min_weight: model voxels with less accumulated weight do not count (half-seen voxels are noisy).
+        flag_translation_m, flag_rotation_rad: a correction larger than either is flagged in the report.
+        reject_translation_m, reject_rotation_rad: a correction larger than either is rejected (the marker
+            pose is kept): the tracker converges locally, so such a step means it slid along a symmetric
+            surface, not that the markers were that wrong.
+    """
+
+    enabled: bool = True
+    pixel_steps: tuple[int, ...] = (4, 2, 1)
+    max_iterations: tuple[int, ...] = (12, 8, 2)
+    huber_delta_m: float = 0.02 * 0.10
+    damping: float = 0.01
+    min_step: float = 1e-4
+    min_points: int = 200
+    min_weight: float = 0.5
+    flag_translation_m: float = 0.005
+    flag_rotation_rad: float = float(np.deg2rad(2.0))
+    reject_translation_m: float = 0.03
+    reject_rotation_rad: float = float(np.deg2rad(10.0))
+
+    def __post_init__(self) -> None:
+        if len(self.pixel_steps) != len(self.max_iterations) or not self.pixel_steps:
+            raise ConfigError(f"TrackerConfig: pixel_steps {self.pixel_steps} and max_iterations "
+                              f"{self.max_iterations} must be non-empty and of equal length")
+        if any(s < 1 for s in self.pixel_steps) or any(i < 0 for i in self.max_iterations):
+            raise ConfigError("TrackerConfig: pixel steps must be >= 1 and iteration counts >= 0")
+        if not self.huber_delta_m > 0:
+            raise ConfigError(f"TrackerConfig: huber_delta_m must be positive, got {self.huber_delta_m}")
+
+
+@dataclass(frozen=True)
+class MeshConfig:
+    """Marching tetrahedra and clean-up.
+
+    Attributes:
+        min_weight: voxels with less accumulated weight count as unobserved (no surface across them).
+        min_component_fraction: connected components with fewer faces than this fraction of the largest
+            one are removed (sensor outliers, bits of the table).
+        taubin_iterations: Taubin smoothing passes (the paper stores smoothed meshes); 0 = none.
+        taubin_lambda, taubin_mu: Taubin's shrink / inflate factors (lambda > 0 > mu, |mu| > lambda;
+            0.5 / -0.53 are Taubin's classic values).
+        target_faces: decimate to about this many faces (open3d quadric decimation); 0 = no decimation.
+        close_bottom: close the unseen bottom of the object on the support plane (watertight model).
+    """
+
+    min_weight: float = 0.0
+    min_component_fraction: float = 0.05
+    taubin_iterations: int = 10
+    taubin_lambda: float = 0.5
+    taubin_mu: float = -0.53
+    target_faces: int = 0
+    close_bottom: bool = True
+
+    def __post_init__(self) -> None:
+        if not (self.taubin_lambda > 0 > self.taubin_mu and -self.taubin_mu >= self.taubin_lambda):
+            raise ConfigError(f"MeshConfig: Taubin needs lambda > 0 > mu and |mu| >= lambda, got "
+                              f"{self.taubin_lambda}, {self.taubin_mu}")
+        if self.taubin_iterations < 0 or self.target_faces < 0:
+            raise ConfigError("MeshConfig: taubin_iterations and target_faces must be >= 0")
+
+
+@dataclass(frozen=True)
+class TSDFConfig:
+    """The TSDF stage: volume, projective integration, tracker and mesh.
+
+    Attributes:
+        voxel_size_m: edge of a voxel (2 mm: the accuracy goals are stated at 2 mm).
+        truncation_m: positive truncation Dmax (in front of the surface), metres.
+        truncation_neg_m: negative truncation |Dmin| (behind the surface); voxels further behind the
+            measured surface are not updated (they may be inside the object or occluded).
+        max_weight: cap of the running-average weight (the SDF tracker's 64), so the model can adapt.
+        weight_mode: "inverse_square" (1 / (1 + z)^2 per measurement, as in the SDF tracker's ROS node:
+            near measurements count more) or "constant" (1 per measurement).
+        depth_min_m, depth_max_m: measurements outside this range are ignored (sensor's working range).
+        integrate_color: keep a running-average RGB per voxel (meshes get vertex colours).
+        max_memory_bytes: refuse a volume whose arrays would need more than this (a wrong box or a
+            unit mistake would otherwise exhaust memory).
+        box_padding_m: margin added around an automatically found object box on every side but the bottom.
+        support_clearance_m: the volume starts this far above the support plane, so the table itself
+            leaves no surface inside (depth noise on the table stays below it); the bottom is closed on
+            the plane afterwards.
+        threads: numba threads for the kernels when they are built multi-threaded (VELVET_TSDF_PARALLEL=1;
+            0 = all). The default build is serial: on the shared 2-core machine OpenMP's barriers made 2
+            threads 2-5x slower than 1 whenever the other core was busy (measured here).
+        tracker, mesh: the parts below.
+    """
+
+    voxel_size_m: float = 0.002
+    truncation_m: float = 0.010
+    truncation_neg_m: float = 0.006
+    max_weight: float = 64.0
+    weight_mode: str = "inverse_square"
+    depth_min_m: float = 0.1
+    depth_max_m: float = 3.0
+    integrate_color: bool = True
+    max_memory_bytes: int = 2 * 1024**3
+    box_padding_m: float = 0.02
+    support_clearance_m: float = 0.003
+    threads: int = 1
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    mesh: MeshConfig = field(default_factory=MeshConfig)
+
+    def __post_init__(self) -> None:
+        if not self.voxel_size_m > 0:
+            raise ConfigError(f"TSDFConfig: voxel_size_m must be positive, got {self.voxel_size_m}")
+        if not (self.truncation_m >= 2 * self.voxel_size_m and self.truncation_neg_m >= self.voxel_size_m):
+            raise ConfigError(
+                f"TSDFConfig: truncation +{self.truncation_m} / -{self.truncation_neg_m} m must span at least "
+                f"2 / 1 voxels of {self.voxel_size_m} m, or the zero crossing cannot be interpolated"
+            )
+        if self.weight_mode not in ("inverse_square", "constant"):
+            raise ConfigError(f"TSDFConfig: weight_mode must be 'inverse_square' or 'constant', got "
+                              f"{self.weight_mode!r}")
+        if not 0 < self.depth_min_m < self.depth_max_m:
+            raise ConfigError(f"TSDFConfig: need 0 < depth_min_m < depth_max_m, got {self.depth_min_m}, "
+                              f"{self.depth_max_m}")
+        if not self.max_weight > 0:
+            raise ConfigError(f"TSDFConfig: max_weight must be positive, got {self.max_weight}")

@@ -1,0 +1,213 @@
+"""A dense TSDF volume bounded to a box, projective integration, trilinear lookup and ray casting.
+
+The volume lives in its own frame ("volume"), placed in the world by ``T_world_volume``; inside it the
+grid is axis aligned: voxel (i, j, k) has its centre at ``origin_volume + voxel_size_m * (i, j, k)``.
+For a scan the volume frame is the support (table) frame: z up out of the support plane.
+
+Integration follows the SDF tracker (Canelhas et al. 2013): for a voxel at camera depth z that projects
+to pixel (u, v) with measured depth d, eta = d - z; the voxel is updated when -truncation_neg <= eta <=
+truncation (the band; voxels further in front are not touched, which is what makes the update cheap),
+with a weighted running average and a weight cap. Voxels never updated keep weight 0 = unobserved.
+
+Only blocks of 8^3 voxels whose projection meets valid depth at a depth range overlapping the band
+are visited (a coarse pass against a min/max depth tile map), so the cost scales with the observed
+surface, not with the box.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import geometry
+from ..camera import PinholeCamera
+from ..errors import ConfigError, ReconstructionError
+from . import _kernels
+from .config import TSDFConfig
+
+log = logging.getLogger(__name__)
+
+__all__ = ["TSDFVolume", "IntegrationStats", "allocate_volume", "volume_memory_bytes", "integrate",
+           "sample_sdf", "raycast"]
+
+#: Bytes per voxel: float32 SDF + float32 weight (+ 3 uint8 colour).
+_BYTES_PER_VOXEL = 8
+_BYTES_PER_VOXEL_COLOR = 3
+
+
+@dataclass(frozen=True, eq=False)
+class TSDFVolume:
+    """A truncated signed distance volume (an accumulator: :func:`integrate` updates its arrays in place).
+
+    Attributes:
+        voxel_size_m: voxel edge, metres.
+        truncation_m: positive truncation (in front of surfaces), metres.
+        truncation_neg_m: negative truncation (behind surfaces), metres.
+        T_world_volume: (4, 4) pose of the volume frame in the world.
+        origin_volume: (3,) centre of voxel (0, 0, 0) in the volume frame, metres.
+        sdf: (nx, ny, nz) float32 signed distance along the optical axis, metres (positive in front).
+        weight: (nx, ny, nz) float32 accumulated weights; 0 = never observed.
+        color: (nx, ny, nz, 3) uint8 running-average RGB, or None.
+    """
+
+    voxel_size_m: float
+    truncation_m: float
+    truncation_neg_m: float
+    T_world_volume: np.ndarray
+    origin_volume: np.ndarray
+    sdf: np.ndarray
+    weight: np.ndarray
+    color: np.ndarray | None = None
+
+    @property
+    def dims(self) -> tuple[int, int, int]:
+        """(nx, ny, nz) voxels."""
+        return tuple(int(n) for n in self.sdf.shape)
+
+    @property
+    def bounds_volume(self) -> np.ndarray:
+        """(2, 3) min / max voxel centres in the volume frame, metres."""
+        return np.stack([self.origin_volume,
+                         self.origin_volume + self.voxel_size_m * (np.array(self.dims) - 1)])
+
+    def grid_points_volume(self) -> np.ndarray:
+        """(nx, ny, nz, 3) voxel centres in the volume frame (allocates; for tests and small volumes)."""
+        axes = [self.origin_volume[a] + self.voxel_size_m * np.arange(n) for a, n in enumerate(self.dims)]
+        return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+
+    def observed_fraction(self) -> float:
+        return float(np.count_nonzero(self.weight) / self.weight.size)
+
+
+@dataclass(frozen=True)
+class IntegrationStats:
+    """What one :func:`integrate` call did: active blocks and updated voxels."""
+
+    blocks_active: int
+    blocks_total: int
+    voxels_updated: int
+
+
+def volume_memory_bytes(dims, *, color: bool) -> int:
+    """Bytes needed by a volume of ``dims`` voxels."""
+    n = int(np.prod(np.asarray(dims, dtype=np.int64)))
+    return n * (_BYTES_PER_VOXEL + (_BYTES_PER_VOXEL_COLOR if color else 0))
+
+
+def allocate_volume(box_min_volume: np.ndarray, box_max_volume: np.ndarray, *, config: TSDFConfig = TSDFConfig(),
+                    T_world_volume: np.ndarray | None = None) -> TSDFVolume:
+    """An empty (unobserved) volume covering the box [box_min, box_max] (volume frame, metres).
+
+    Raises ReconstructionError when the box is empty and ConfigError when the arrays would exceed
+    ``config.max_memory_bytes`` (the message gives the estimate and a voxel size that would fit).
+    """
+    box_min = np.asarray(box_min_volume, dtype=np.float64).reshape(3)
+    box_max = np.asarray(box_max_volume, dtype=np.float64).reshape(3)
+    extent = box_max - box_min
+    if not np.all(np.isfinite(extent)) or np.any(extent <= 0):
+        raise ReconstructionError(f"TSDF box {box_min.tolist()} .. {box_max.tolist()} m is empty; give a box with "
+                                  "max > min on every axis")
+    vs = config.voxel_size_m
+    dims = np.maximum(2, np.ceil(extent / vs).astype(np.int64) + 1)
+    need = volume_memory_bytes(dims, color=config.integrate_color)
+    if need > config.max_memory_bytes:
+        factor = (need / config.max_memory_bytes) ** (1.0 / 3.0)
+        raise ConfigError(
+            f"TSDF volume of {dims.tolist()} voxels ({extent.round(3).tolist()} m at {vs * 1000:g} mm) needs "
+            f"{need / 1024**3:.2f} GiB, over the limit of {config.max_memory_bytes / 1024**3:.2f} GiB; use a voxel "
+            f"size of at least {vs * factor * 1000:.1f} mm, a smaller box (--box), or raise the memory limit"
+        )
+    T = np.eye(4) if T_world_volume is None else np.asarray(T_world_volume, dtype=np.float64)
+    shape = tuple(int(n) for n in dims)
+    return TSDFVolume(
+        voxel_size_m=vs,
+        truncation_m=config.truncation_m,
+        truncation_neg_m=config.truncation_neg_m,
+        T_world_volume=T,
+        origin_volume=box_min.copy(),
+        sdf=np.full(shape, np.float32(config.truncation_m), dtype=np.float32),
+        weight=np.zeros(shape, dtype=np.float32),
+        color=np.zeros(shape + (3,), dtype=np.uint8) if config.integrate_color else None,
+    )
+
+
+def integrate(volume: TSDFVolume, depth_m: np.ndarray, camera: PinholeCamera, T_world_camera: np.ndarray, *,
+              config: TSDFConfig = TSDFConfig(), color: np.ndarray | None = None) -> IntegrationStats:
+    """Fuse one depth image (H, W) float32 metres (0 / NaN = none) seen from ``T_world_camera`` into ``volume``.
+
+    ``color`` (H, W, 3) uint8 RGB registered to the depth is averaged into the volume's colour when both
+    exist. Updates ``volume.sdf``, ``volume.weight`` (and ``volume.color``) in place.
+    """
+    depth = np.ascontiguousarray(np.nan_to_num(np.asarray(depth_m, dtype=np.float32), nan=0.0))
+    if depth.shape != camera.shape:
+        raise ReconstructionError(f"depth image of shape {depth.shape} does not match the camera's {camera.shape}")
+    with _kernels.threads(config.threads):
+        return _integrate(volume, depth, camera, T_world_camera, config=config, color=color)
+
+
+def _integrate(volume, depth, camera, T_world_camera, *, config, color):
+    T_camera_volume = geometry.invert(T_world_camera) @ volume.T_world_volume
+    R = np.ascontiguousarray(T_camera_volume[:3, :3])
+    t = np.ascontiguousarray(T_camera_volume[:3, 3])
+    tmin, tmax = _kernels.depth_tiles(depth, np.float32(config.depth_min_m), np.float32(config.depth_max_m),
+                                      _kernels.TILE)
+    dims = np.array(volume.dims, dtype=np.int64)
+    flags = _kernels.active_blocks(dims, volume.origin_volume, volume.voxel_size_m, R, t, camera.fx, camera.fy,
+                                   camera.cx, camera.cy, camera.width, camera.height, tmin, tmax, _kernels.TILE,
+                                   volume.truncation_m, volume.truncation_neg_m, _kernels.BLOCK)
+    blocks = np.argwhere(flags).astype(np.int64)
+    use_color = volume.color is not None and color is not None
+    if use_color:
+        image = np.ascontiguousarray(color, dtype=np.uint8)
+        if image.shape != camera.shape + (3,):
+            raise ReconstructionError(f"colour image of shape {image.shape} does not match the camera's "
+                                      f"{camera.shape + (3,)}")
+        vol_color = volume.color
+    else:
+        image = np.zeros((1, 1, 3), dtype=np.uint8)
+        vol_color = np.zeros((1, 1, 1, 3), dtype=np.uint8)
+    updated = 0
+    if len(blocks):
+        updated = int(_kernels.integrate_blocks(
+            volume.sdf, volume.weight, vol_color, use_color, blocks, volume.origin_volume, volume.voxel_size_m,
+            R, t, camera.fx, camera.fy, camera.cx, camera.cy, depth, image, config.depth_min_m, config.depth_max_m,
+            volume.truncation_m, volume.truncation_neg_m, config.max_weight, config.weight_mode == "inverse_square",
+            _kernels.BLOCK, tmin, tmax, _kernels.TILE))
+    return IntegrationStats(blocks_active=len(blocks), blocks_total=int(flags.size), voxels_updated=updated)
+
+
+def sample_sdf(volume: TSDFVolume, points_world: np.ndarray, *, min_weight: float = 0.0, threads: int = 1
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Trilinear SDF at (N, 3) world points.
+
+    Returns (values (N,) metres, gradients (N, 3) in the world frame, valid (N,) bool); a point is valid
+    when the 8 voxels around it have weight > ``min_weight``.
+    """
+    T_volume_world = geometry.invert(volume.T_world_volume)
+    p = np.ascontiguousarray(geometry.transform_points(T_volume_world, np.asarray(points_world, dtype=np.float64)))
+    with _kernels.threads(threads):
+        values, grads, valid = _kernels.sample_points(volume.sdf, volume.weight, p, volume.origin_volume,
+                                                      volume.voxel_size_m, float(min_weight))
+    return values, geometry.rotate_vectors(volume.T_world_volume, grads), valid
+
+
+def raycast(volume: TSDFVolume, camera: PinholeCamera, T_world_camera: np.ndarray, *,
+            depth_range_m: tuple[float, float] = (0.05, 10.0), min_weight: float = 0.0, threads: int = 1
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Render the volume's zero level from a camera.
+
+    Returns (depth (H, W) float32 metres along the optical axis, 0 = no surface; normals (H, W, 3) float32
+    unit outward normals in the camera frame, 0 where no surface).
+    """
+    near, far = depth_range_m
+    if not 0 < near < far:
+        raise ConfigError(f"raycast: depth_range_m must satisfy 0 < near < far, got {depth_range_m}")
+    T_volume_camera = geometry.invert(volume.T_world_volume) @ np.asarray(T_world_camera, dtype=np.float64)
+    with _kernels.threads(threads):
+        return _kernels.raycast(volume.sdf, volume.weight, volume.origin_volume, volume.voxel_size_m,
+                                np.ascontiguousarray(T_volume_camera[:3, :3]),
+                                np.ascontiguousarray(T_volume_camera[:3, 3]), camera.fx, camera.fy, camera.cx,
+                                camera.cy, camera.width, camera.height, near, far, volume.truncation_m,
+                                float(min_weight))
