@@ -48,6 +48,10 @@ def test_convert_pairs_then_info(realdata, tmp_path, capsys):
     assert main(["info", str(out), "--json", "-q"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["frames"] == 2 and summary["intrinsics"]["cx"] == 320.0
+    source = json.loads((out / "source.json").read_text())
+    assert source["converter"] == "velvet convert pairs"
+    assert source["source"].endswith("grabber_sequences/tiff")
+    assert source["options"]["intrinsics"] == ["525", "525", "320", "240"] and source["options"]["depth_scale"] == 1000
 
 
 def test_convert_tum_frame_with_a_preset(realdata, tmp_path, capsys):

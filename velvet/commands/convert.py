@@ -19,6 +19,7 @@ from ..datasets.readers import (
     convert_tum,
     find_image_pairs,
 )
+from .. import __version__
 from ..errors import ConfigError
 from ..viz import Recorder
 
@@ -29,13 +30,17 @@ _OUTPUT_HELP = textwrap.dedent("""\
     (the depth values are copied unchanged, with their scale), timestamps.txt where the source has
     timestamps, and poses.txt (TUM lines of T_world_camera) where the source comes with camera poses:
     those are the recording's own poses (SLAM or motion capture), input to the pipeline, not ground truth.
-    Nothing is written unless the whole conversion succeeds. Check the result with `velvet info DIR`.
+    source.json records the converter, the source and the options. Nothing is written unless the whole
+    conversion succeeds. Check the result with `velvet info DIR`.
 """)
 
 
-def _common(parser: argparse.ArgumentParser) -> None:
+def _common(parser: argparse.ArgumentParser, *, frames: bool = True) -> None:
     parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="the new dataset folder")
     parser.add_argument("--force", action="store_true", help="replace DIR if it exists")
+    if not frames:
+        parser.set_defaults(stride=1, max_frames=None)
+        return
     parser.add_argument("--stride", type=int, default=1, help="keep every n-th frame (default 1)")
     parser.add_argument("--max-frames", type=int, default=None, help="convert at most this many frames")
 
@@ -167,7 +172,7 @@ def register(subparsers, parents) -> None:
                      help="use these instead of fitting them to the cloud")
     pcd.add_argument("--depth-scale", type=float, default=1000.0,
                      help="stored depth units per metre of the output (default 1000: millimetres)")
-    _common(pcd)
+    _common(pcd, frames=False)
     pcd.set_defaults(func=run)
 
 
@@ -187,8 +192,17 @@ def _parse_intrinsics(values: list[str], distortion: list[float] | None):
     return numbers, tuple(distortion) if distortion is not None else (0.0,) * 5
 
 
+def _provenance(args: argparse.Namespace) -> dict:
+    """What source.json records: the converter, the resolved source path and every option."""
+    skip = {"func", "command", "kind", "src", "out", "force", "rerun", "rerun_spawn", "verbose", "quiet"}
+    options = {k: (str(v) if isinstance(v, Path) else v) for k, v in sorted(vars(args).items()) if k not in skip}
+    return {"converter": f"velvet convert {args.kind}", "velvet_version": __version__,
+            "source": str(Path(args.src).resolve()), "options": options}
+
+
 def run(args: argparse.Namespace, recorder: Recorder) -> int:
-    common = dict(stride=args.stride, max_frames=args.max_frames, overwrite=args.force)
+    common = dict(stride=args.stride, max_frames=args.max_frames, overwrite=args.force,
+                  provenance=_provenance(args))
     if args.kind == "tum":
         intrinsics, distortion = _parse_intrinsics(args.intrinsics, args.distortion)
         out = convert_tum(args.src, args.out, intrinsics=intrinsics, distortion=distortion,
@@ -199,14 +213,11 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
                              config_path=args.config, trajectory_path=args.trajectory,
                              use_trajectory=not args.no_poses, **common)
     elif args.kind == "bop":
-        if args.stride != 1:
-            raise ConfigError("velvet convert bop: --stride is not supported; use --max-frames")
-        out = convert_bop_scene(args.src, args.out, depth_scale=args.depth_scale, max_frames=args.max_frames,
-                                overwrite=args.force)
+        out = convert_bop_scene(args.src, args.out, depth_scale=args.depth_scale, **common)
     elif args.kind == "pcd":
         out = convert_organized_pcd(args.src, args.out, depth_scale=args.depth_scale,
                                     intrinsics=None if args.intrinsics is None else tuple(args.intrinsics),
-                                    overwrite=args.force)
+                                    overwrite=args.force, provenance=common["provenance"])
     else:
         intrinsics, distortion = _parse_intrinsics(args.intrinsics, args.distortion)
         pairs = find_image_pairs(args.src, pattern=args.pattern)

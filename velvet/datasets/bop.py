@@ -679,18 +679,23 @@ def read_bop_scene(scene_dir: str | Path) -> BopScene:
 
 
 def convert_bop_scene(scene_dir: str | Path, out: str | Path, *, depth_scale: float = 1000.0,
-                      max_frames: int | None = None, overwrite: bool = False) -> Path:
+                      stride: int = 1, max_frames: int | None = None, overwrite: bool = False,
+                      provenance: dict | None = None) -> Path:
     """Convert a BOP scene into the project format (atomically).
 
     Depth is converted per image to metres with that image's depth_scale and stored at
-    ``depth_scale`` units per metre. The project format has one camera per dataset: images whose
-    cam_K differs from the first raise DatasetError. Camera poses (cam_R_w2c/cam_t_w2c), where
+    ``depth_scale`` units per metre; every ``stride``-th image is kept, at most ``max_frames``. The
+    project format has one camera per dataset: images whose cam_K differs from the first raise
+    DatasetError. Camera poses (cam_R_w2c/cam_t_w2c), where
     present, become ``poses.txt`` (TUM lines of T_world_camera, the recording's own poses); the
     object annotations go to ``groundtruth/bop_gt.json`` (evaluation only: ``{"frames": [[{"obj_id",
-    "T_camera_object"}...] per frame], "image_ids": [...]}``, metres).
+    "T_camera_object"}...] per frame], "image_ids": [...]}``, metres). ``provenance`` (JSON-able), if
+    given, is written to source.json.
     """
     scene = read_bop_scene(scene_dir)
-    image_ids = scene.image_ids[:max_frames] if max_frames is not None else scene.image_ids
+    if stride < 1 or (max_frames is not None and max_frames < 1):
+        raise DatasetError(f"stride and max_frames must be at least 1, got {stride} and {max_frames}")
+    image_ids = scene.image_ids[::stride][:max_frames]
     first = image_ids[0]
     camera = scene.camera(first)
     _check_depth_unit(scene.read_depth_raw(first), scene.depth_scale_mm(first),
@@ -700,6 +705,8 @@ def convert_bop_scene(scene_dir: str | Path, out: str | Path, *, depth_scale: fl
     if not have_poses and any(p is not None for p in poses):
         log.warning("%s: only some images have camera poses; poses.txt not written", scene.scene_dir)
     with DatasetWriter(out, camera, depth_scale=depth_scale, overwrite=overwrite) as writer:
+        if provenance is not None:
+            writer.write_json("source.json", provenance)
         gt_frames = []
         for image_id in track(image_ids, description="converting BOP scene", total=len(image_ids), unit="frame"):
             cam = scene.camera(image_id)

@@ -79,6 +79,8 @@ TUM_MAX_DT_S = 0.02
 TUM_MAX_POSE_GAP_S = 0.1
 #: Default depth unit of the Open3D reconstruction system (config "depth_scale": millimetre PNGs).
 OPEN3D_DEPTH_SCALE = 1000.0
+#: Written into a converted dataset when the caller gives provenance (the CLI does).
+SOURCE_FILE = "source.json"
 #: An organized cloud from a pinhole sensor reprojects to its own pixel grid to round-off (measured
 #: 0.0002 px on PCL's Kinect scene, 0.02 px on its stereo scene); beyond half a pixel it is not one.
 ORGANIZED_FIT_MAX_RESIDUAL_PX = 0.5
@@ -366,9 +368,10 @@ def find_image_pairs(src: str | Path, *, pattern: str = "*") -> list[ImagePair]:
 
 def _write_frames(out: Path, camera: PinholeCamera, depth_scale: float, pairs: Sequence[ImagePair], *,
                   timestamps: Sequence[float] | None, T_world_camera: np.ndarray | None, overwrite: bool,
-                  scale_fix: str, description: str) -> Path:
+                  scale_fix: str, description: str, provenance: dict | None) -> Path:
     """Copy pairs into a new dataset: sizes and the depth unit checked per frame; poses to poses.txt."""
     with DatasetWriter(out, camera, depth_scale=depth_scale, overwrite=overwrite) as writer:
+        _write_provenance(writer, provenance)
         for i, pair in enumerate(track(pairs, description=description, total=len(pairs), unit="frame")):
             color = read_color_image(pair.color)
             raw = read_depth_raw(pair.depth)
@@ -392,6 +395,12 @@ def _write_frames(out: Path, camera: PinholeCamera, depth_scale: float, pairs: S
     return out
 
 
+def _write_provenance(writer: DatasetWriter, provenance: dict | None) -> None:
+    """source.json: where the dataset came from (converter, source path, options), if given."""
+    if provenance is not None:
+        writer.write_json(SOURCE_FILE, provenance)
+
+
 def _select(items: list, *, stride: int, max_frames: int | None) -> list:
     if stride < 1:
         raise DatasetError(f"stride must be at least 1, got {stride}")
@@ -403,7 +412,8 @@ def _select(items: list, *, stride: int, max_frames: int | None) -> list:
 def convert_tum(src: str | Path, out: str | Path, *, intrinsics: tuple[float, float, float, float],
                 distortion: Sequence[float] = (0.0,) * 5, depth_scale: float = TUM_DEPTH_SCALE,
                 max_dt_s: float = TUM_MAX_DT_S, skip_unmatched: bool = False, use_groundtruth: bool = True,
-                stride: int = 1, max_frames: int | None = None, overwrite: bool = False) -> Path:
+                stride: int = 1, max_frames: int | None = None, overwrite: bool = False,
+                provenance: dict | None = None) -> Path:
     """Convert a TUM RGB-D sequence folder (rgb.txt, depth.txt, optional groundtruth.txt).
 
     Args:
@@ -417,6 +427,7 @@ def convert_tum(src: str | Path, out: str | Path, *, intrinsics: tuple[float, fl
         use_groundtruth: write groundtruth.txt, interpolated to the colour timestamps, to poses.txt.
         stride, max_frames: keep every stride-th associated frame, at most max_frames of them.
         overwrite: replace an existing dataset at ``out``.
+        provenance: JSON-able record of where the data came from, written to source.json.
     Returns:
         the dataset folder. Frame timestamps (timestamps.txt) are the colour timestamps.
     """
@@ -455,13 +466,14 @@ def convert_tum(src: str | Path, out: str | Path, *, intrinsics: tuple[float, fl
     camera = camera_for_image(pairs[0].color, *intrinsics, distortion)
     return _write_frames(out, camera, depth_scale, pairs, timestamps=times, T_world_camera=poses,
                          overwrite=overwrite, scale_fix="Pass the right --depth-scale (stored units per metre).",
-                         description="converting TUM sequence")
+                         description="converting TUM sequence", provenance=provenance)
 
 
 def convert_open3d(src: str | Path, out: str | Path, *, intrinsics_path: str | Path | None = None,
                    depth_scale: float | None = None, config_path: str | Path | None = None,
                    trajectory_path: str | Path | None = None, use_trajectory: bool = True,
-                   stride: int = 1, max_frames: int | None = None, overwrite: bool = False) -> Path:
+                   stride: int = 1, max_frames: int | None = None, overwrite: bool = False,
+                   provenance: dict | None = None) -> Path:
     """Convert the Open3D reconstruction-system layout (color/, depth/, intrinsics JSON, trajectory.log).
 
     Args:
@@ -473,7 +485,7 @@ def convert_open3d(src: str | Path, out: str | Path, *, intrinsics_path: str | P
         config_path: an Open3D reconstruction-system config JSON (path_intrinsic, depth_scale).
         trajectory_path: a .log of camera-to-world poses, one per frame; default src/trajectory.log.
         use_trajectory: write the trajectory to poses.txt.
-        stride, max_frames, overwrite: as for :func:`convert_tum`.
+        stride, max_frames, overwrite, provenance: as for :func:`convert_tum`.
     """
     src, out = Path(src), Path(out)
     config = {}
@@ -540,13 +552,13 @@ def convert_open3d(src: str | Path, out: str | Path, *, intrinsics_path: str | P
                            f"{camera.width}x{camera.height}")
     return _write_frames(out, camera, depth_scale, pairs, timestamps=None, T_world_camera=poses,
                          overwrite=overwrite, scale_fix="Pass the right --depth-scale (stored units per metre).",
-                         description="converting Open3D dataset")
+                         description="converting Open3D dataset", provenance=provenance)
 
 
 def convert_pairs(pairs: Sequence[ImagePair], out: str | Path, *, intrinsics: tuple[float, float, float, float],
                   depth_scale: float, distortion: Sequence[float] = (0.0,) * 5,
                   poses_path: str | Path | None = None, stride: int = 1, max_frames: int | None = None,
-                  overwrite: bool = False) -> Path:
+                  overwrite: bool = False, provenance: dict | None = None) -> Path:
     """Convert plain colour/depth pairs (see :func:`find_image_pairs`) with given intrinsics and scale.
 
     Args:
@@ -556,7 +568,7 @@ def convert_pairs(pairs: Sequence[ImagePair], out: str | Path, *, intrinsics: tu
         depth_scale: stored depth units per metre (required: 1000 for millimetres, 5000 TUM, 10000 YCB-Video).
         poses_path: optional pose file (see :func:`read_pose_file`): 7 columns = T_world_camera per frame in
             order (slambook2 pose.txt); 8 columns = TUM lines matched to frames by timestamp = frame index.
-        stride, max_frames, overwrite: as for :func:`convert_tum`.
+        stride, max_frames, overwrite, provenance: as for :func:`convert_tum`.
     """
     pairs = list(pairs)
     if not pairs:
@@ -576,7 +588,7 @@ def convert_pairs(pairs: Sequence[ImagePair], out: str | Path, *, intrinsics: tu
                          timestamps=[float(k) for k in keep] if stride > 1 else None,
                          T_world_camera=None if poses is None else poses[keep], overwrite=overwrite,
                          scale_fix="Pass the right --depth-scale (stored units per metre).",
-                         description="converting image pairs")
+                         description="converting image pairs", provenance=provenance)
 
 
 # ------------------------------------------------------------------------------------ organized clouds
@@ -621,7 +633,7 @@ def fit_intrinsics_to_organized_cloud(points_camera: np.ndarray) -> tuple[tuple[
 
 def convert_organized_pcd(path: str | Path, out: str | Path, *, depth_scale: float = 1000.0,
                           intrinsics: tuple[float, float, float, float] | None = None,
-                          overwrite: bool = False) -> Path:
+                          overwrite: bool = False, provenance: dict | None = None) -> Path:
     """Convert one organized PCD cloud (x y z rgb(a), WIDTH x HEIGHT > 1 rows, camera frame) to a 1-frame dataset.
 
     Depth = each pixel's z (metres, NaN = no data) stored at ``depth_scale`` units per metre; colour =
@@ -673,5 +685,6 @@ def convert_organized_pcd(path: str | Path, out: str | Path, *, depth_scale: flo
     except ValueError as error:
         raise DatasetError(f"{path}: intrinsics {intrinsics}: {error}") from None
     with DatasetWriter(out, camera, depth_scale=depth_scale, overwrite=overwrite) as writer:
+        _write_provenance(writer, provenance)
         writer.add_raw_depth(color, raw)
     return out
