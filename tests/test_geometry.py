@@ -178,6 +178,13 @@ def test_interpolation_endpoints_and_midpoint(T0, T1):
     np.testing.assert_allclose(stack[1], mid, atol=ATOL)
 
 
+def test_interpolate_clamps_outside_the_endpoints():
+    T0 = geometry.from_rotvec([0, 0, 0.2], [0, 0, 0])
+    T1 = geometry.from_rotvec([0, 0, 1.0], [1, 0, 0])
+    np.testing.assert_allclose(geometry.interpolate(T0, T1, 1.5), T1, atol=ATOL)
+    np.testing.assert_allclose(geometry.interpolate(T0, T1, -0.5), T0, atol=ATOL)
+
+
 def test_interpolate_rotation_about_one_axis_is_linear_in_angle():
     T0 = geometry.from_rotvec([0, 0, 0.2])
     T1 = geometry.from_rotvec([0, 0, 1.0])

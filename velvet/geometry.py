@@ -167,12 +167,13 @@ def interpolate(T_start: np.ndarray, T_end: np.ndarray, fraction: float | np.nda
     """Interpolate between two transforms: slerp on rotation, linear on translation.
 
     ``fraction`` 0 gives T_start, 1 gives T_end; an array of fractions gives a (K, 4, 4) stack.
+    Fractions outside [0, 1] are clamped (no extrapolation, for rotation and translation alike).
     """
     f = np.asarray(fraction, dtype=np.float64)
     scalar = f.ndim == 0
-    f = np.atleast_1d(f)
+    f = np.clip(np.atleast_1d(f), 0.0, 1.0)
     rots = Rotation.from_matrix(np.stack([rotation_of(T_start), rotation_of(T_end)]))
-    R = Slerp([0.0, 1.0], rots)(np.clip(f, 0.0, 1.0)).as_matrix()
+    R = Slerp([0.0, 1.0], rots)(f).as_matrix()
     t = (1.0 - f)[:, None] * translation_of(T_start) + f[:, None] * translation_of(T_end)
     out = np.tile(np.eye(4), (len(f), 1, 1))
     out[:, :3, :3] = R
