@@ -27,7 +27,8 @@ class TrackerConfig:
         pixel_steps: coarse-to-fine pixel strides (the paper's {4, 2, 1}).
         max_iterations: Gauss-Newton iterations per stride (the paper's {12, 8, 2}).
         huber_delta_m: Huber threshold on the SDF residual; the paper's c = 0.02 * Dmax with Dmax = 0.10 m.
-        damping: Levenberg damping added to the normalised normal equations (the paper's lambda = 0.01).
+        damping: damping lambda of the normal equations (the paper's 0.01), applied Marquardt-style as
+            H + lambda diag(H), so rotation and translation are damped alike.
         min_step: stop when the twist update's norm falls below this (the paper's 1e-4).
         min_points: fewer valid points than this at a stride and the view is not refined.
         min_weight: model voxels with less accumulated weight do not count (half-seen voxels are noisy).
