@@ -158,6 +158,24 @@ def test_models_round_trip(tmp_path):
         read_bop_model(models, 2)
 
 
+def test_model_symmetries_round_trip(tmp_path):
+    """A box: 180 degrees about z (discrete); a can-like object: any angle about its z axis (continuous)."""
+    box = Mesh(np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.1]]), np.array([[0, 1, 2]]))
+    flip = geometry.from_rotvec([0, 0, np.pi], [0.01, 0.0, 0.0])
+    models = write_bop_models(tmp_path / "models", {1: box, 2: box},
+                              symmetries_discrete={1: [flip]}, symmetries_continuous={2: [((0, 0, 2), (0, 0, 0.05))]})
+    info = json.loads((models / "models_info.json").read_text())
+    values = np.asarray(info["1"]["symmetries_discrete"][0]).reshape(4, 4)  # 16 row-major values, mm
+    np.testing.assert_allclose(values[:3, :3], flip[:3, :3], atol=1e-12)
+    np.testing.assert_allclose(values[:3, 3], [10.0, 0.0, 0.0], atol=1e-9)
+    assert info["2"]["symmetries_continuous"] == [{"axis": [0.0, 0.0, 1.0], "offset": [0.0, 0.0, 50.0]}]
+    assert "symmetries_continuous" not in info["1"]
+    parsed = read_bop_models_info(models)
+    np.testing.assert_allclose(parsed[1].symmetries_discrete[0], flip, atol=1e-12)
+    assert parsed[2].symmetries_continuous == (((0.0, 0.0, 1.0), (0.0, 0.0, 0.05)),)
+    assert parsed[2].symmetries_discrete == ()
+
+
 # ------------------------------------------------------------------------------------------ bad input
 
 

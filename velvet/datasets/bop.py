@@ -76,6 +76,7 @@ _COMMON_BOP_DEPTH_SCALES_MM = (1.0, 0.1, 0.2, 0.5, 10.0)
 #: (JSON round trips of float K entries).
 _K_TOLERANCE_PX = 1e-6
 _COLOR_FOLDERS = ("rgb", "gray")
+_AxisOffset = tuple[Sequence[float], Sequence[float]]  # a continuous symmetry: axis (3,), offset (3,) metres
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
 
 
@@ -143,12 +144,17 @@ class BopModelInfo:
         diameter_m: largest distance between two model vertices, metres.
         min_m: (3,) minimum corner of the axis-aligned bounding box, model frame, metres.
         size_m: (3,) extent of that box, metres.
+        symmetries_continuous: (axis (3,), offset (3,) metres) pairs: the model looks the same rotated by
+            any angle about that axis through that point (e.g. a can about its z axis).
+        symmetries_discrete: (4, 4) T_object_object transforms (metres) that leave the model's look unchanged.
     """
 
     obj_id: int
     diameter_m: float
     min_m: tuple[float, float, float]
     size_m: tuple[float, float, float]
+    symmetries_continuous: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...] = ()
+    symmetries_discrete: tuple[np.ndarray, ...] = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -434,11 +440,19 @@ def write_bop_camera(dataset_dir: str | Path, camera: PinholeCamera, *,
                               "fx": camera.fx, "fy": camera.fy, "height": camera.height, "width": camera.width})
 
 
-def write_bop_models(models_dir: str | Path, meshes: Mapping[int, Mesh], *, overwrite: bool = False) -> Path:
+def write_bop_models(models_dir: str | Path, meshes: Mapping[int, Mesh], *,
+                     symmetries_continuous: Mapping[int, Sequence[_AxisOffset]] | None = None,
+                     symmetries_discrete: Mapping[int, Sequence[np.ndarray]] | None = None,
+                     overwrite: bool = False) -> Path:
     """Write object models (meshes in metres) as models/obj_<id:06d>.ply in millimetres + models_info.json.
 
-    The folder is written atomically. Returns it.
+    ``symmetries_continuous[obj_id]``: (axis, offset in metres) pairs; ``symmetries_discrete[obj_id]``:
+    (4, 4) T_object_object in metres; both stored as BOP does (offsets/translations in mm, matrices
+    as 16 row-major values), for symmetry-aware pose errors. The folder is written atomically.
+    Returns it.
     """
+    symmetries_continuous = symmetries_continuous or {}
+    symmetries_discrete = symmetries_discrete or {}
     models_dir = Path(models_dir)
     if not meshes:
         raise DatasetError(f"{models_dir}: no meshes given; nothing written")
@@ -455,9 +469,24 @@ def write_bop_models(models_dir: str | Path, meshes: Mapping[int, Mesh], *, over
             (staging / f"obj_{int(obj_id):06d}.ply").write_bytes(mesh_mm.to_ply_bytes())
             low, high = mesh_mm.bounds()
             size = high - low
-            info[str(int(obj_id))] = {"diameter": mesh_mm.diameter(),
-                                      "min_x": low[0], "min_y": low[1], "min_z": low[2],
-                                      "size_x": size[0], "size_y": size[1], "size_z": size[2]}
+            entry = {"diameter": mesh_mm.diameter(), "min_x": low[0], "min_y": low[1], "min_z": low[2],
+                     "size_x": size[0], "size_y": size[1], "size_z": size[2]}
+            continuous = []
+            for axis, offset_m in symmetries_continuous.get(obj_id, ()):
+                axis = np.asarray(axis, dtype=np.float64).reshape(3)
+                if not np.linalg.norm(axis) > 0:
+                    raise DatasetError(f"{models_dir}: object {obj_id}: a symmetry axis must not be zero")
+                continuous.append({"axis": (axis / np.linalg.norm(axis)).tolist(),
+                                   "offset": (np.asarray(offset_m, dtype=np.float64).reshape(3) * MM_PER_M).tolist()})
+            discrete = []
+            for T in symmetries_discrete.get(obj_id, ()):
+                R, t_mm = _pose_to_bop(T)
+                discrete.append(R[:3] + [t_mm[0]] + R[3:6] + [t_mm[1]] + R[6:] + [t_mm[2], 0.0, 0.0, 0.0, 1.0])
+            if continuous:
+                entry["symmetries_continuous"] = continuous
+            if discrete:
+                entry["symmetries_discrete"] = discrete
+            info[str(int(obj_id))] = entry
         atomic_write_json(staging / "models_info.json", info)
         _publish(staging, models_dir)
     except BaseException:
@@ -476,10 +505,18 @@ def read_bop_models_info(models_dir: str | Path) -> dict[int, BopModelInfo]:
     out = {}
     for key, entry in data.items():
         try:
+            continuous = tuple(
+                (tuple(float(v) for v in sym["axis"]), tuple(float(v) / MM_PER_M for v in sym["offset"]))
+                for sym in entry.get("symmetries_continuous", []))
+            discrete = []
+            for values in entry.get("symmetries_discrete", []):
+                T = np.asarray(values, dtype=np.float64).reshape(4, 4).copy()
+                T[:3, 3] /= MM_PER_M
+                discrete.append(T)
             out[int(key)] = BopModelInfo(
                 int(key), float(entry["diameter"]) / MM_PER_M,
                 tuple(float(entry[f"min_{a}"]) / MM_PER_M for a in "xyz"),
-                tuple(float(entry[f"size_{a}"]) / MM_PER_M for a in "xyz"))
+                tuple(float(entry[f"size_{a}"]) / MM_PER_M for a in "xyz"), continuous, tuple(discrete))
         except (KeyError, TypeError, ValueError) as error:
             raise DatasetError(f"{path}: object {key}: needs diameter, min_x/y/z, size_x/y/z in mm "
                                f"({error!r})") from None
