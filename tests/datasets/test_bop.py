@@ -17,9 +17,11 @@ from velvet.datasets.bop import (
     BopSceneWriter,
     convert_bop_scene,
     gt_info_from_masks,
+    read_bop_camera,
     read_bop_model,
     read_bop_models_info,
     read_bop_scene,
+    write_bop_camera,
     write_bop_models,
     write_bop_scene,
 )
@@ -240,3 +242,10 @@ def test_different_intrinsics_cannot_share_one_dataset(scene, tmp_path):
         convert_bop_scene(root, tmp_path / "project")
     assert not (tmp_path / "project").exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".project")]
+
+
+def test_dataset_camera_round_trip(tmp_path):
+    write_bop_camera(tmp_path, CAMERA, depth_scale_mm=0.1)
+    assert json.loads((tmp_path / "camera.json").read_text()) == {
+        "cx": 31.5, "cy": 23.5, "depth_scale": 0.1, "fx": 60.0, "fy": 61.0, "height": 48, "width": 64}
+    assert read_bop_camera(tmp_path) == (CAMERA, 0.1)

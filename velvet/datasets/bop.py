@@ -60,6 +60,7 @@ __all__ = [
     "read_bop_models_info",
     "read_bop_model",
     "write_bop_camera",
+    "read_bop_camera",
     "gt_info_from_masks",
     "convert_bop_scene",
 ]
@@ -438,6 +439,21 @@ def write_bop_camera(dataset_dir: str | Path, camera: PinholeCamera, *,
     return atomic_write_json(Path(dataset_dir) / "camera.json",
                              {"cx": camera.cx, "cy": camera.cy, "depth_scale": float(depth_scale_mm),
                               "fx": camera.fx, "fy": camera.fy, "height": camera.height, "width": camera.width})
+
+
+def read_bop_camera(dataset_dir: str | Path) -> tuple[PinholeCamera, float]:
+    """The dataset-level camera.json of a BOP dataset -> (camera, depth_scale in mm per stored unit)."""
+    path = Path(dataset_dir) / "camera.json"
+    data = _load_json(path)
+    try:
+        camera = PinholeCamera(int(data["width"]), int(data["height"]), float(data["fx"]), float(data["fy"]),
+                               float(data["cx"]), float(data["cy"]))
+        return camera, float(data.get("depth_scale", 1.0))
+    except KeyError as error:
+        raise DatasetError(f"{path}: missing {error} (a BOP camera.json has width, height, fx, fy, cx, cy, "
+                           "depth_scale)") from None
+    except (TypeError, ValueError) as error:
+        raise DatasetError(f"{path}: {error}") from None
 
 
 def write_bop_models(models_dir: str | Path, meshes: Mapping[int, Mesh], *,
