@@ -52,8 +52,10 @@ def _errors(reg, markers, cameras):
 def test_simulate_then_recover_meets_the_goals():
     markers, cameras, obs = _scene(1, camera=FULL_CAMERA)
     reg = _solve(obs, cameras, FULL_CAMERA)
-    assert reg.marker_map.reference_id == 0
-    assert np.allclose(reg.marker_map.T_world_marker[0], np.eye(4), atol=1e-6)
+    views_of = {m: sum(o.marker_id == m for o in obs) for m in markers}
+    ref = reg.marker_map.reference_id
+    assert views_of[ref] == max(views_of.values()) and ref == min(m for m, n in views_of.items() if n == views_of[ref])
+    assert np.allclose(reg.marker_map.T_world_marker[ref], np.eye(4), atol=1e-6)
     assert sorted(reg.marker_map.ids) == sorted(markers)
     assert not reg.unregistered and len(reg.views) == len(cameras)
     map_pos, map_rot, view_pos, view_rot = _errors(reg, markers, cameras)
@@ -63,8 +65,8 @@ def test_simulate_then_recover_meets_the_goals():
     assert not reg.report["dropped_observations"]
     # marginal covariances: the reference is pinned, the others carry the stated uncertainty
     cov = reg.marker_map.covariance
-    assert np.sqrt(np.trace(cov[0][3:, 3:])) < 1e-5
-    sigmas = np.array([np.sqrt(np.trace(cov[m][3:, 3:])) for m in markers if m != 0])
+    assert np.sqrt(np.trace(cov[ref][3:, 3:])) < 1e-5
+    sigmas = np.array([np.sqrt(np.trace(cov[m][3:, 3:])) for m in markers if m != ref])
     assert np.all(sigmas > 1e-5) and np.all(sigmas < 5e-3)
     assert all(v.reprojection_rms_px < 1.0 for v in reg.views)
 

@@ -3,6 +3,8 @@ a calibrated covariance, and rejection of observations that contradict the depth
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -10,6 +12,7 @@ from markers_sim import MARKER_LENGTH_M, SIM_CAMERA, table_depth
 from velvet import geometry
 from velvet.acquisition import AcquisitionConfig, MarkerDetection, MarkerObservation, observe_marker
 from velvet.acquisition.observation import RejectedObservation, ippe_solutions, marker_corners_marker
+from velvet.camera import PinholeCamera
 
 #: Noiseless corners: the better IPPE solution is the truth to numerical precision.
 EXACT_ROTATION_TOL_RAD = 1e-6
@@ -23,6 +26,8 @@ TRIALS = 60
 CLEAR_FLIP_DEG = 5.0
 #: ... and the depth-refined pose must be right (no flip left) in every trial.
 REFINED_MAX_ERROR_DEG = 5.0
+#: Median tilt error with the sensor-range margin over that without, at most (measured 0.58).
+CUTOFF_IMPROVEMENT = 0.75
 
 
 def _view(rng, distance_m, tilt_rad=0.0):
@@ -153,3 +158,31 @@ def test_distorted_corners_are_undistorted_before_pnp(distortion):
     obs = observe_marker(MarkerDetection(2, uv.reshape(4, 2)), view=0, length_m=MARKER_LENGTH_M, camera=camera,
                          depth_m=table_depth(T_wc, camera, None))
     assert geometry.translation_distance(obs.T_camera_marker, T_cm) < 1e-4
+
+
+def test_sensor_range_cutoff_does_not_tilt_the_plane():
+    """A marker straddling the sensor's 0.5 m minimum range: readings below it are dropped, so near
+    the cut only noise pointing away survives; the fit must not follow that biased band. (Seen on
+    the synthetic Xtion recordings: a close-up at 0.5 m was 1 deg off.) Corners get a large sigma so
+    that the tilt is the depth plane's; full resolution, as there."""
+    camera = PinholeCamera(640, 480, 570.3, 570.3, 319.5, 239.5)
+    length = 0.06
+    rng = np.random.default_rng(12)
+    config = AcquisitionConfig(corner_sigma_px=3.0)
+    naive = replace(config, depth_min_range_m=0.0)  # pretends the sensor has no range limit
+    tilts_used, tilts_naive = [], []
+    for _ in range(10):
+        T_wc, T_cm = _view(rng, 0.52, tilt_rad=0.7)
+        depth = table_depth(T_wc, camera, rng, config)
+        depth[depth < config.depth_min_range_m] = 0.0
+        uv, _ = camera.project(geometry.transform_points(T_cm, marker_corners_marker(length)))
+        for cfg, out in ((config, tilts_used), (naive, tilts_naive)):
+            obs = observe_marker(MarkerDetection(1, uv), view=0, length_m=length, camera=camera, depth_m=depth, config=cfg)
+            if isinstance(obs, RejectedObservation):  # the biased plane can be far enough off to be refused
+                assert cfg is naive
+                out.append(90.0)
+                continue
+            error = geometry.log_se3(geometry.invert(obs.T_camera_marker) @ T_cm)
+            out.append(np.degrees(np.linalg.norm(error[:2])))
+    # measured: 0.10 deg with the range margin, 0.18 deg without
+    assert np.median(tilts_used) < CUTOFF_IMPROVEMENT * np.median(tilts_naive)

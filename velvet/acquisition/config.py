@@ -50,12 +50,18 @@ class AcquisitionConfig:
         depth_sample_fraction: the grid spans this fraction of the marker's side (keeps samples
             off the edges, where depth mixes marker and background).
         depth_min_points: fewer valid depth samples than this -> the observation has no depth.
+        depth_min_range_m, depth_max_range_m: the depth sensor's measuring range (Xtion / Kinect v1:
+            0.5-3.5 m); samples whose plane depth lies within depth_inlier_sigmas sigma_z of a limit
+            are not used (the sensor's cut-off there keeps only the noise pointing inwards).
         depth_inlier_sigmas: depth samples farther than this many sigma_z from the fitted plane are
             dropped (holes, edges, occluders).
         flip_max_normal_angle_deg: the depth-refined pose's normal must agree with the fitted depth
             plane within this angle, else the observation is rejected as inconsistent with depth
             (occluded marker, bad depth).
         depth_max_offset_m: ... and lie within this distance of the depth plane along the rays.
+        depth_plane_chi2: both checks apply only where the pose's plane is significantly off the
+            fitted one under its information (3-dof chi-square; 16.27 = 99.9 %), so a plane that
+            the depth determines poorly (a thin strip of valid pixels) does not reject a pose.
         max_corner_rms_px: ... and reproject its corners within this RMS, pixels.
         fit_corner_scale: with depth, fit the apparent size of the corner quad as a nuisance
             parameter (blurred corners sit 0.2-0.4 px inside the black square; range then comes
@@ -66,8 +72,9 @@ class AcquisitionConfig:
             to every observation covariance for what the model leaves out (paper not flat,
             printing scale, calibration); keep them small against the goals (0.2 deg, 0.5 mm).
     Marker graph:
-        reference_id: the marker whose frame is the world frame; None = lowest id of the largest
-            connected component.
+        reference_id: the marker whose frame is the world frame; None = the marker seen in the
+            most views of the largest connected component (lowest id on ties): every other pose is
+            expressed in its frame, so its own orientation error should be the smallest.
         min_views_per_marker: markers seen in fewer views are left out of the map and reported
             (a single view cannot be checked against anything).
         robust_kernel, robust_threshold: M-estimator on the whitened 6-D factor error.
@@ -95,9 +102,12 @@ class AcquisitionConfig:
     depth_grid_max: int = 40
     depth_sample_fraction: float = 0.8
     depth_min_points: int = 12
+    depth_min_range_m: float = 0.5
+    depth_max_range_m: float = 3.5
     depth_inlier_sigmas: float = 3.0
     flip_max_normal_angle_deg: float = 20.0
     depth_max_offset_m: float = 0.02
+    depth_plane_chi2: float = 16.27
     max_corner_rms_px: float = 1.5
     fit_corner_scale: bool = True
     max_corner_scale_error: float = 0.05

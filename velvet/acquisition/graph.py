@@ -216,14 +216,15 @@ def _choose_reference(observations: Sequence[MarkerObservation], config: Acquisi
     if config.reference_id is not None:
         if config.reference_id not in seen:
             raise AcquisitionError(f"reference_id {config.reference_id} is not seen in any view (markers seen: {seen}); "
-                                   "pick one of those or omit it to use the lowest id")
+                                   "pick one of those or omit it to use the most-observed marker")
         return int(config.reference_id)
     views_of = defaultdict(set)
     for o in observations:
         views_of[o.marker_id].add(o.view)
-    views_seen, markers_seen = _components(observations)[0]
-    multi = sorted(m for m in markers_seen if len(views_of[m]) >= config.min_views_per_marker)
-    return multi[0] if multi else min(markers_seen)
+    _views, markers_seen = _components(observations)[0]
+    # the most-observed marker: its orientation (which every other pose is expressed in) is the best
+    # determined; ties go to the lowest id
+    return min(markers_seen, key=lambda m: (-len(views_of[m]), m))
 
 
 def solve_marker_graph(observations: Sequence[MarkerObservation], *, frames: Sequence[int], camera: PinholeCamera,

@@ -11,12 +11,15 @@ Pose pipeline per observation
 2. The depth image is sampled on a regular grid inside the marker (mapped into the image by the
    corner homography, about one sample per pixel); a plane is fitted in inverse-depth form,
    1/z = p . (x_n, y_n, 1), which is linear in p: weighted least squares with
-   sigma(1/z) = sigma_z / z^2, samples beyond ``depth_inlier_sigmas`` sigma_z dropped and refitted.
+   sigma(1/z) = sigma_z / z^2, samples beyond ``depth_inlier_sigmas`` sigma_z dropped and refitted,
+   and so are samples within that margin of the sensor's range limits (there the sensor keeps only
+   the readings whose noise points inwards, which tilts the plane by ~1 deg on a marker at 0.5 m).
    Its 3x3 information matrix summarises all samples for the pose (exactly, to first order), so the
    refinement costs the same for 20 or 2 000 samples.
-3. The IPPE solution whose marker normal agrees best with the plane normal is chosen (small, far
+3. The IPPE solution whose marker plane agrees best with the depth plane in orientation (the
+   Mahalanobis distance under the plane's information, range factored out) is chosen (small, far
    markers: the corners alone often prefer the wrong one, and both can be tens of degrees and
-   centimetres off).
+   centimetres off; a plane seen over part of the marker only is weighed by what it determines).
 4. The chosen pose is refined by Gauss-Newton on the joint residuals: the 8 corner coordinates
    (sigma ``corner_sigma_px``) and the pose's plane p(T) = n / (n . t) against the fitted one,
    whitened by its information (per-sample sigma_z(z) = 0.0012 + 0.0019 (z - 0.4)^2 m by default,
@@ -25,8 +28,9 @@ Pose pipeline per observation
    marginalised out of the covariance): sub-pixel corners of a blurred black square sit 0.2-0.4 px
    inside it (measured on the synthetic Xtion renders), ink spreads on paper, and a 1 % size error
    would otherwise fight the depth-measured range and tilt the pose. Range comes from depth.
-5. The fit is checked: the refined normal must agree with the depth plane within
-   ``flip_max_normal_angle_deg``, lie within ``depth_max_offset_m`` of it, and reproject its corners
+5. The fit is checked: where the refined pose's plane is significantly off the depth plane
+   (chi-square beyond ``depth_plane_chi2``) its normal must still agree within
+   ``flip_max_normal_angle_deg`` and its centre within ``depth_max_offset_m``; it must reproject its corners
    within ``max_corner_rms_px``, and its corner scale must stay within ``max_corner_scale_error``
    (a wrong marker length in markers.json makes corners and depth disagree); otherwise the observation is rejected with the reason.
 
@@ -270,7 +274,11 @@ def _fit_depth_plane(rays: np.ndarray, z: np.ndarray, sigma_z: np.ndarray, confi
             return None
         with np.errstate(divide="ignore", invalid="ignore"):
             predicted = 1.0 / (rays @ p)
-        new = np.abs(z - predicted) <= config.depth_inlier_sigmas * sigma_z
+        margin = config.depth_inlier_sigmas * sigma_z
+        # a sensor drops readings beyond its range: near a limit only the noise that stays inside
+        # survives, which biases (tilts) the plane - keep samples whose true depth is well inside
+        new = ((np.abs(z - predicted) <= margin) & (predicted >= config.depth_min_range_m + margin)
+               & (predicted <= config.depth_max_range_m - margin))
         if np.array_equal(new, inliers):
             break
         inliers = new
@@ -282,6 +290,23 @@ def _fit_depth_plane(rays: np.ndarray, z: np.ndarray, sigma_z: np.ndarray, confi
         p = np.linalg.solve(information, (g * w[:, None]).T @ inverse[new])
         inliers = new
     return _DepthPlane(p, information, rays[inliers], z[inliers])
+
+
+def _plane_chi2(p: np.ndarray, plane: _DepthPlane) -> float:
+    """Mahalanobis distance^2 of plane parameters p from the fitted depth plane."""
+    d = p - plane.p
+    return float(d @ plane.information @ d)
+
+
+def _direction_chi2(p: np.ndarray, plane: _DepthPlane) -> float:
+    """Like :func:`_plane_chi2` for the best positive rescaling of p: compares orientation only.
+
+    Used to settle the flip: the range of an IPPE solution is off by the corners' size bias, its
+    normal is what tells the two solutions apart.
+    """
+    info_p = plane.information @ p
+    alpha = max(float(info_p @ plane.p) / float(info_p @ p), 0.0)
+    return _plane_chi2(alpha * p, plane)
 
 
 def _plane_of(T_camera_marker: np.ndarray) -> np.ndarray:
@@ -418,8 +443,7 @@ def observe_marker(detection: MarkerDetection, *, view: int, length_m: float, ca
                                     np.ones(len(uv))])
             plane = _fit_depth_plane(rays, z, sigma_z, config)
             if plane is not None:
-                normal = plane.normal
-                chosen = int(np.argmax([T[:3, 2] @ normal for T in candidates]))
+                chosen = int(np.argmin([_direction_chi2(_plane_of(T), plane) for T in candidates]))
     depth_used = plane is not None
     T, scale, covariance = _refine(candidates[chosen], corners_marker, corners_px, plane, config.corner_sigma_px,
                                    camera, fit_scale=depth_used and config.fit_corner_scale)
@@ -430,12 +454,13 @@ def observe_marker(detection: MarkerDetection, *, view: int, length_m: float, ca
         # consistency of corners and depth after the joint fit
         normal_angle = float(np.degrees(np.arccos(np.clip(T[:3, 2] @ plane.normal, -1.0, 1.0))))
         offset = float(np.median(plane.z - _plane_depths(T, plane.rays)))
-        if normal_angle > config.flip_max_normal_angle_deg:
+        plane_chi2 = _plane_chi2(_plane_of(T), plane)
+        if plane_chi2 > config.depth_plane_chi2 and normal_angle > config.flip_max_normal_angle_deg:
             return RejectedObservation(
                 view, detection.marker_id,
                 f"inconsistent with depth: marker normal {normal_angle:.1f} deg from the depth plane "
                 f"(limit {config.flip_max_normal_angle_deg} deg; occluded marker or bad depth)")
-        if abs(offset) > config.depth_max_offset_m:
+        if plane_chi2 > config.depth_plane_chi2 and abs(offset) > config.depth_max_offset_m:
             return RejectedObservation(
                 view, detection.marker_id,
                 f"inconsistent with depth: marker {offset * 1000:.1f} mm off the depth plane along the ray "

@@ -1,0 +1,172 @@
+#!/usr/bin/env python
+"""Accuracy of the marker map and of registered views on synthetic recordings (sensor model on),
+side by side with the naive baseline (first IPPE solution, no depth, averaging of transforms).
+
+For each seed: a training sequence (`synth markers`) builds the map; a scan of an object among the
+same markers (`synth scan --markers-from`) is registered against that fixed map; the scan is also
+solved on its own (single-sequence mode). Errors are measured after aligning on the reference marker
+(world = reference marker frame): T_truth_world = ground-truth T_world_marker of the reference.
+
+Goals (issue 4): map median position <= 0.5 mm and rotation <= 0.2 deg; registered views median
+<= 1 mm and <= 0.2 deg, none beyond 1 cm or 2 deg.
+
+    .venv/bin/python scripts/eval_markers.py --out out/eval_markers.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from velvet import geometry
+from velvet.acquisition import AcquisitionConfig, collect_observations, register_with_map, solve_marker_graph
+from velvet.acquisition.baseline import naive_marker_map, naive_register
+from velvet.datasets import open_dataset
+from velvet.datasets.synth.generate import SynthConfig, synth_markers, synth_scan
+from velvet.fileio import atomic_write_json
+
+GOALS = {"map_position_median_m": 0.5e-3, "map_rotation_median_deg": 0.2, "view_position_median_m": 1e-3,
+         "view_rotation_median_deg": 0.2, "view_position_max_m": 0.01, "view_rotation_max_deg": 2.0}
+SCAN_OBJECTS = ("box_tall", "keg", "drum", "ball", "box_flat")
+
+
+def _errors(estimated: dict[int, np.ndarray], truth: dict[int, np.ndarray], T_truth_world: np.ndarray) -> dict:
+    pos = [geometry.translation_distance(T_truth_world @ T, truth[k]) for k, T in estimated.items()]
+    rot = [np.degrees(geometry.rotation_distance(T_truth_world @ T, truth[k])) for k, T in estimated.items()]
+    return {"position_m": pos, "rotation_deg": rot}
+
+
+def _summary(errors: list[dict], *, views: bool) -> dict:
+    pos = np.concatenate([e["position_m"] for e in errors]) if errors else np.zeros(0)
+    rot = np.concatenate([e["rotation_deg"] for e in errors]) if errors else np.zeros(0)
+    if not len(pos):
+        return {"count": 0}
+    out = {"count": int(len(pos)), "position_median_m": float(np.median(pos)), "position_p90_m": float(np.percentile(pos, 90)),
+           "position_max_m": float(pos.max()), "rotation_median_deg": float(np.median(rot)),
+           "rotation_p90_deg": float(np.percentile(rot, 90)), "rotation_max_deg": float(rot.max())}
+    if views:
+        out["beyond_1cm_or_2deg"] = int(np.sum((pos > GOALS["view_position_max_m"]) | (rot > GOALS["view_rotation_max_deg"])))
+    return out
+
+
+def _truth(dataset) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
+    gt = json.loads((dataset.groundtruth_dir / "markers.json").read_text())["markers"]
+    markers = {int(k): np.array(v["T_world_marker"]) for k, v in gt.items()}
+    cameras = dict(enumerate(dataset.groundtruth_trajectory()))
+    return markers, cameras
+
+
+def evaluate_seed(seed: int, work: Path, *, views: int, synth: SynthConfig, config: AcquisitionConfig,
+                  reuse: bool) -> dict:
+    train_dir, scan_dir = work / f"train_{seed}", work / f"scan_{seed}"
+    obj = SCAN_OBJECTS[seed % len(SCAN_OBJECTS)]
+    t0 = time.perf_counter()
+    if not (reuse and (train_dir / "camera.json").exists()):
+        synth_markers(train_dir, config=replace(synth, n_views=views), seed=seed, overwrite=True)
+    if not (reuse and (scan_dir / "camera.json").exists()):
+        synth_scan(scan_dir, object_name=obj, config=replace(synth, n_views=views), seed=seed + 1000,
+                   markers_from=train_dir, overwrite=True)
+    render_s = time.perf_counter() - t0
+    train, scan = open_dataset(train_dir), open_dataset(scan_dir)
+    markers_true, train_true = _truth(train)
+    _, scan_true = _truth(scan)
+    dictionary = train.markers.dictionary
+
+    train_obs = collect_observations(train, config=config)
+    built = solve_marker_graph(train_obs.observations, frames=train_obs.frames, camera=train.camera,
+                               dictionary=dictionary, config=config, unregistered=train_obs.unregistered_reasons())
+    ref = built.marker_map.reference_id
+    T_truth_world = markers_true[ref]
+    scan_obs = collect_observations(scan, config=config)
+    registered = register_with_map(scan_obs.observations, built.marker_map, frames=scan_obs.frames,
+                                   camera=scan.camera, config=config, unregistered=scan_obs.unregistered_reasons())
+    single = solve_marker_graph(scan_obs.observations, frames=scan_obs.frames, camera=scan.camera,
+                                dictionary=dictionary, config=replace(config, reference_id=ref),
+                                unregistered=scan_obs.unregistered_reasons())
+
+    naive_markers, naive_train_views = naive_marker_map(train_obs.observations, ref)
+    naive_scan_views = naive_register(scan_obs.observations, naive_markers)
+    naive_single_markers, naive_single_views = naive_marker_map(scan_obs.observations, ref)
+
+    ours = {
+        "map": _errors(built.marker_map.T_world_marker, markers_true, T_truth_world),
+        "training_views": _errors({v.index: v.T_world_camera for v in built.views}, train_true, T_truth_world),
+        "scan_views_against_map": _errors({v.index: v.T_world_camera for v in registered.views}, scan_true, T_truth_world),
+        "scan_views_single_sequence": _errors({v.index: v.T_world_camera for v in single.views}, scan_true, T_truth_world),
+    }
+    naive = {
+        "map": _errors(naive_markers, markers_true, T_truth_world),
+        "training_views": _errors(naive_train_views, train_true, T_truth_world),
+        "scan_views_against_map": _errors(naive_scan_views, scan_true, T_truth_world),
+        "scan_views_single_sequence": _errors(naive_single_views, scan_true, T_truth_world),
+    }
+    info = {
+        "seed": seed, "object": obj, "render_s": render_s, "reference_id": ref,
+        "markers_true": len(markers_true), "markers_mapped": len(built.marker_map.ids),
+        "training_frames": len(train), "training_registered": len(built.views),
+        "scan_frames": len(scan), "scan_registered": len(registered.views),
+        "scan_single_registered": len(single.views),
+        "scan_unregistered": {str(k): v for k, v in registered.unregistered.items()},
+        "training_unregistered": {str(k): v for k, v in built.unregistered.items()},
+        "observations": {"training": len(train_obs.observations), "scan": len(scan_obs.observations),
+                         "training_rejected": len(train_obs.rejected), "scan_rejected": len(scan_obs.rejected),
+                         "flips_corrected_by_depth": int(sum(o.chosen != 0 for o in train_obs.observations)
+                                                         + sum(o.chosen != 0 for o in scan_obs.observations)),
+                         "dropped_training": len(built.report["dropped_observations"]),
+                         "dropped_scan": len(registered.report["dropped_observations"])},
+    }
+    return {"info": info, "ours": ours, "naive": naive}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, default=Path("out/eval_markers.json"))
+    parser.add_argument("--work", type=Path, default=Path("out/eval_markers_data"), help="where recordings go")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--views", type=int, default=60, help="frames per recording")
+    parser.add_argument("--supersampling", type=int, default=None, help="renderer anti-aliasing (default: synth's)")
+    parser.add_argument("--reuse", action="store_true", help="reuse recordings already in --work")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    synth = SynthConfig()
+    if args.supersampling is not None:
+        synth = replace(synth, render=replace(synth.render, supersampling=args.supersampling))
+    config = AcquisitionConfig()
+    per_seed = [evaluate_seed(s, args.work, views=args.views, synth=synth, config=config, reuse=args.reuse)
+                for s in args.seeds]
+    result = {"description": __doc__.strip().splitlines()[0], "goals": GOALS, "seeds": args.seeds,
+              "views_per_recording": args.views, "sensor_model": "on (velvet.datasets.synth.sensor defaults)",
+              "config": config.to_dict(), "per_seed": [r["info"] for r in per_seed]}
+    for method in ("ours", "naive"):
+        result[method] = {key: _summary([r[method][key] for r in per_seed], views=key != "map")
+                          for key in ("map", "training_views", "scan_views_against_map", "scan_views_single_sequence")}
+    ratios = {}
+    for key in result["ours"]:
+        o, n = result["ours"][key], result["naive"][key]
+        if o.get("count") and n.get("count"):
+            ratios[key] = {"position_median": n["position_median_m"] / max(o["position_median_m"], 1e-12),
+                           "rotation_median": n["rotation_median_deg"] / max(o["rotation_median_deg"], 1e-12)}
+    result["naive_over_ours"] = ratios
+    m, v = result["ours"]["map"], result["ours"]["scan_views_against_map"]
+    t = result["ours"]["training_views"]
+    result["goals_met"] = {
+        "map_position_median": m["position_median_m"] <= GOALS["map_position_median_m"],
+        "map_rotation_median": m["rotation_median_deg"] <= GOALS["map_rotation_median_deg"],
+        "views_position_median": max(v["position_median_m"], t["position_median_m"]) <= GOALS["view_position_median_m"],
+        "views_rotation_median": max(v["rotation_median_deg"], t["rotation_median_deg"]) <= GOALS["view_rotation_median_deg"],
+        "no_view_beyond_1cm_2deg": v["beyond_1cm_or_2deg"] == 0 and t["beyond_1cm_or_2deg"] == 0,
+    }
+    atomic_write_json(args.out, result)
+    print(json.dumps({k: result[k] for k in ("ours", "naive", "naive_over_ours", "goals_met")}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
