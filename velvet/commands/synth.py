@@ -17,8 +17,8 @@ def _common(parser: argparse.ArgumentParser, *, views: int | None) -> None:
     parser.add_argument("--ideal", action="store_true",
                         help="switch the sensor model off: exact depth (rounded to mm) and noiseless colour")
     parser.add_argument("--force", action="store_true", help="replace an existing output folder")
-    parser.add_argument("--supersampling", type=int, default=3,
-                        help="colour samples per pixel side (anti-aliasing; default 3)")
+    parser.add_argument("--supersampling", type=int, default=2,
+                        help="colour samples per pixel side (anti-aliasing; default 2)")
     if views is not None:
         parser.add_argument("--views", type=int, default=views, help=f"number of frames (default {views})")
 

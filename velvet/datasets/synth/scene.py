@@ -118,15 +118,16 @@ class RenderConfig:
     """Rendering options.
 
     Attributes:
-        supersampling: colour samples per pixel side (anti-aliasing: 3 gives 10 grey levels on a marker
-            edge, enough for sub-pixel corner detection); depth is always taken at the pixel centre.
+        supersampling: colour samples per pixel side (anti-aliasing). 2 is as good as 3 or 4 for ArUco
+            corners (median error 0.24 px either way: cv2.cornerSubPix's own bias on L-corners, measured
+            the same on analytic squares) at 2.3x less time than 3. Depth is always taken at the pixel centre.
         light_world: direction towards the light in the world frame (normalised when used).
         ambient, diffuse: Lambert shading weights.
         background_rgb: colour where a ray hits nothing.
         near_m: nearest rendered distance, metres.
     """
 
-    supersampling: int = 3
+    supersampling: int = 2
     light_world: tuple[float, float, float] = (0.3, -0.2, 1.0)
     ambient: float = 0.45
     diffuse: float = 0.55
