@@ -23,6 +23,8 @@ COMMAND_MODULES = [
     "velvet.commands.db",
     "velvet.commands.markers",
     "velvet.commands.synth",
+    "velvet.commands.scan",
+    "velvet.commands.fuse",
 ]
 
 log = logging.getLogger("velvet")

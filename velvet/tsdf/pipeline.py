@@ -1,0 +1,254 @@
+"""Fuse registered RGB-D views into a TSDF (with SDF-tracker refinement), find the object's box, mesh it.
+
+Frames come from a RecordedDataset (read lazily, one at a time) with a T_world_camera per view (marker
+registration, or a recording's own poses). The volume frame is the *support frame*: z up out of the
+support plane (the table the markers lie on), origin on that plane; the box starts
+``support_clearance_m`` above the plane so the table leaves no surface in the volume, and the mesh's
+open bottom is closed on the plane afterwards.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Iterable, Sequence
+
+import numpy as np
+from scipy import ndimage
+
+from .. import geometry
+from ..errors import ReconstructionError
+from ..mesh import Mesh
+from ..progress import track
+from ..viz import NullRecorder, Recorder
+from .config import TSDFConfig
+from .meshing import MeshResult, extract_mesh
+from .tracker import TrackingResult, refine_pose
+from .volume import TSDFVolume, allocate_volume, integrate
+
+log = logging.getLogger(__name__)
+
+__all__ = ["FusionResult", "fuse_views", "support_frame", "find_object_box", "object_frame", "BoxEstimate",
+           "valid_depth_fraction"]
+
+#: Object points are those at least this high above the support plane (clear of depth noise on the table:
+#: the Xtion model's sigma_z is ~1.5-3 mm at 0.5-0.9 m, so 4 sigma).
+_OBJECT_MIN_HEIGHT_M = 0.008
+#: ... and at most this high (a table-top object; people and shelves above are not the object).
+_OBJECT_MAX_HEIGHT_M = 0.6
+#: Pixel stride of the point clouds used to find the box (every 4th pixel: ~19k points per 640x480 view).
+_BOX_PIXEL_STRIDE = 4
+#: Views used to find the box (spread over the sequence).
+_BOX_VIEWS = 12
+#: The object lies within this fraction of the markers' median distance from their centre.
+_MARKER_RADIUS_FRACTION = 0.85
+#: Cell of the occupancy grid (m) whose connected components separate the object from clutter.
+_BOX_GRID_M = 0.01
+#: Robust extent of the object's points: percentiles (ignores the odd flying pixel).
+_BOX_PERCENTILES = (0.5, 99.5)
+#: A view needs at least this fraction of pixels with depth in range to be fused.
+_MIN_VALID_DEPTH_FRACTION = 0.001
+#: The tracker starts once the model holds surface from this many views (frame-to-model needs a model).
+_TRACK_AFTER_VIEWS = 1
+#: Log the growing surface to rerun every this many views (a mesh per view would flood the recording).
+_RERUN_SURFACE_EVERY = 10
+
+
+def valid_depth_fraction(depth_m: np.ndarray, config: TSDFConfig) -> float:
+    d = np.asarray(depth_m)
+    return float(np.count_nonzero((d >= config.depth_min_m) & (d <= config.depth_max_m)) / d.size)
+
+
+@dataclass(frozen=True)
+class FusionResult:
+    """The fused volume and what happened per view.
+
+    Attributes:
+        volume: the TSDF (an accumulator, now final).
+        T_world_camera: view index -> (4, 4) pose used for integration (refined where the tracker was accepted).
+        tracking: view index -> TrackingResult (views the tracker ran on).
+        skipped: view index -> reason the view was not fused.
+        timings_s: seconds spent integrating / tracking / reading.
+    """
+
+    volume: TSDFVolume
+    T_world_camera: dict[int, np.ndarray]
+    tracking: dict[int, TrackingResult]
+    skipped: dict[int, str]
+    timings_s: dict = field(default_factory=dict)
+
+    def tracking_report(self) -> dict:
+        corrections = [t for t in self.tracking.values() if t.accepted]
+        return {
+            "views_tracked": len(self.tracking),
+            "views_refined": len(corrections),
+            "views_flagged": sorted(int(i) for i, t in self.tracking.items() if t.flagged),
+            "median_correction_mm": float(np.median([1000 * t.translation_m for t in corrections])) if corrections else 0.0,
+            "median_correction_deg": float(np.median([np.rad2deg(t.rotation_rad) for t in corrections])) if corrections else 0.0,
+            "per_view": {str(i): t.to_dict() for i, t in sorted(self.tracking.items())},
+        }
+
+
+def fuse_views(dataset, views: Sequence[tuple[int, np.ndarray]], volume: TSDFVolume, *,
+               config: TSDFConfig = TSDFConfig(), track_poses: bool | None = None,
+               recorder: Recorder = NullRecorder()) -> FusionResult:
+    """Integrate the dataset frames ``views`` = [(index, T_world_camera)] into ``volume`` in that order.
+
+    With the tracker on (``config.tracker.enabled`` unless ``track_poses`` says otherwise), every view after
+    the first is first refined against the model fused so far. Views without valid depth are skipped.
+    """
+    track_on = config.tracker.enabled if track_poses is None else track_poses
+    camera = dataset.camera
+    poses: dict[int, np.ndarray] = {}
+    tracking: dict[int, TrackingResult] = {}
+    skipped: dict[int, str] = {}
+    t_read = t_track = t_integrate = 0.0
+    fused = 0
+    for index, T_world_camera in track(views, description="fusing views", total=len(views), unit="view"):
+        t0 = time.perf_counter()
+        frame = dataset[index]
+        t1 = time.perf_counter()
+        t_read += t1 - t0
+        fraction = valid_depth_fraction(frame.depth_m, config)
+        if fraction < _MIN_VALID_DEPTH_FRACTION:
+            skipped[int(index)] = (f"no valid depth ({100 * fraction:.2f}% of pixels within "
+                                   f"{config.depth_min_m}-{config.depth_max_m} m)")
+            log.warning("view %d skipped: %s", index, skipped[int(index)])
+            continue
+        T = np.asarray(T_world_camera, dtype=np.float64)
+        if track_on and fused >= _TRACK_AFTER_VIEWS:
+            result = refine_pose(volume, frame.depth_m, camera, T, config=config.tracker,
+                                 depth_range_m=(config.depth_min_m, config.depth_max_m))
+            tracking[int(index)] = result
+            T = result.T_world_camera
+            if result.flagged:
+                log.warning("view %d: large tracker correction %.1f mm / %.2f deg (%s)", index,
+                            1000 * result.translation_m, np.rad2deg(result.rotation_rad),
+                            "applied" if result.accepted else "not applied: " + result.reason)
+        t2 = time.perf_counter()
+        t_track += t2 - t1
+        stats = integrate(volume, frame.depth_m, camera, T, config=config, color=frame.color)
+        t_integrate += time.perf_counter() - t2
+        poses[int(index)] = T
+        if stats.voxels_updated == 0:
+            log.info("view %d: no voxel of the box in its truncation band", index)
+        fused += 1
+        if recorder.enabled:
+            recorder.set_frame(int(index))
+            recorder.transform(f"world/cameras/{index}", T)
+            if int(index) in tracking:
+                recorder.scalar("tsdf/tracker/correction_mm", 1000 * tracking[int(index)].translation_m)
+            if fused % _RERUN_SURFACE_EVERY == 0:
+                try:
+                    partial = extract_mesh(volume, config=config.mesh)
+                    recorder.mesh("world/tsdf/surface", *_world_mesh(partial.mesh, volume))
+                except ReconstructionError:
+                    pass
+    if not poses:
+        raise ReconstructionError(
+            f"{dataset.root}: none of the {len(views)} registered view(s) could be fused "
+            f"({'; '.join(f'{k}: {v}' for k, v in list(skipped.items())[:3])}); check the depth images"
+        )
+    return FusionResult(volume, poses, tracking, skipped,
+                        {"read": t_read, "track": t_track, "integrate": t_integrate,
+                         "integrate_ms_per_view": 1000 * t_integrate / max(fused, 1)})
+
+
+def _world_mesh(mesh: Mesh, volume: TSDFVolume):
+    world = mesh.transformed(volume.T_world_volume)
+    return world.vertices, world.faces
+
+
+def support_frame(T_world_marker: dict[int, np.ndarray]) -> np.ndarray:
+    """T_world_support: the plane through the markers' centres (z up, towards the markers' +z), origin at
+    their centroid projected on it, x along the world x axis projected on the plane.
+
+    With fewer than 3 markers, or collinear ones, the reference plane is the first marker's own plane.
+    """
+    centres = np.array([geometry.translation_of(T) for T in T_world_marker.values()])
+    mean_z = np.mean([geometry.rotation_of(T)[:, 2] for T in T_world_marker.values()], axis=0)
+    mean_z /= np.linalg.norm(mean_z)
+    normal = mean_z
+    if len(centres) >= 3:
+        _, s, vt = np.linalg.svd(centres - centres.mean(axis=0))
+        if s[1] > 1e-3 * max(s[0], 1e-12):  # not collinear
+            normal = vt[2] if np.dot(vt[2], mean_z) > 0 else -vt[2]
+    origin = centres.mean(axis=0)
+    x = np.array([1.0, 0.0, 0.0]) - normal[0] * normal
+    if np.linalg.norm(x) < 1e-6:
+        x = np.array([0.0, 1.0, 0.0]) - normal[1] * normal
+    x /= np.linalg.norm(x)
+    y = np.cross(normal, x)
+    return geometry.make_transform(np.stack([x, y, normal], axis=1), origin)
+
+
+@dataclass(frozen=True)
+class BoxEstimate:
+    """An object box in the support frame (metres) and how it was found."""
+
+    box_min: np.ndarray
+    box_max: np.ndarray
+    points_used: int
+    views_used: int
+
+
+def find_object_box(dataset, views: Sequence[tuple[int, np.ndarray]], T_world_support: np.ndarray, *,
+                    marker_centres_support: np.ndarray | None, config: TSDFConfig = TSDFConfig()) -> BoxEstimate:
+    """The box around the object on the support: points above the plane near the markers' centre.
+
+    Back-projects a few views, keeps points between _OBJECT_MIN_HEIGHT_M and _OBJECT_MAX_HEIGHT_M above the
+    plane and (when marker centres are given) within the markers' ring, takes the connected blob of an
+    occupancy grid that is nearest the centre, and pads its robust extent by ``config.box_padding_m``.
+    """
+    picks = [views[i] for i in np.unique(np.linspace(0, len(views) - 1, min(_BOX_VIEWS, len(views))).astype(int))]
+    T_support_world = geometry.invert(T_world_support)
+    clouds = []
+    for index, T_world_camera in picks:
+        depth = dataset.read_depth(index)
+        depth = np.where((depth >= config.depth_min_m) & (depth <= config.depth_max_m), depth, 0.0)
+        points_camera = dataset.camera.backproject_depth(depth, stride=_BOX_PIXEL_STRIDE)[0]
+        clouds.append(geometry.transform_points(T_support_world @ T_world_camera, points_camera))
+    points = np.concatenate(clouds) if clouds else np.zeros((0, 3))
+    keep = (points[:, 2] > _OBJECT_MIN_HEIGHT_M) & (points[:, 2] < _OBJECT_MAX_HEIGHT_M)
+    centre = np.zeros(2)
+    if marker_centres_support is not None and len(marker_centres_support):
+        centre = marker_centres_support[:, :2].mean(axis=0)
+        radius = _MARKER_RADIUS_FRACTION * np.median(np.linalg.norm(marker_centres_support[:, :2] - centre, axis=1))
+        if radius > 0:
+            keep &= np.linalg.norm(points[:, :2] - centre, axis=1) < radius
+    points = points[keep]
+    if len(points) == 0:
+        raise ReconstructionError(
+            f"{dataset.root}: no depth point lies above the marker plane near the markers' centre, so there is "
+            "no object to bound; check that the object stands among the markers, or give a box (--box)"
+        )
+    # connected blobs of an occupancy grid in the plane: keep the one nearest the centre
+    lo = points[:, :2].min(axis=0)
+    cells = np.floor((points[:, :2] - lo) / _BOX_GRID_M).astype(int)
+    grid = np.zeros(cells.max(axis=0) + 1, dtype=bool)
+    grid[cells[:, 0], cells[:, 1]] = True
+    labels, n = ndimage.label(ndimage.binary_closing(grid, iterations=1) | grid)
+    point_label = labels[cells[:, 0], cells[:, 1]]
+    if n > 1:
+        best, best_d = 1, np.inf
+        for label in range(1, n + 1):
+            member = points[point_label == label, :2]
+            if len(member) < 0.01 * len(points):
+                continue
+            d = np.linalg.norm(np.median(member, axis=0) - centre)
+            if d < best_d:
+                best, best_d = label, d
+        points = points[point_label == best]
+    low = np.percentile(points, _BOX_PERCENTILES[0], axis=0)
+    high = np.percentile(points, _BOX_PERCENTILES[1], axis=0)
+    pad = config.box_padding_m
+    box_min = np.array([low[0] - pad, low[1] - pad, config.support_clearance_m])
+    box_max = np.array([high[0] + pad, high[1] + pad, high[2] + pad])
+    return BoxEstimate(box_min, box_max, len(points), len(picks))
+
+
+def object_frame(mesh_support: Mesh) -> np.ndarray:
+    """T_support_object: the base centre of the mesh on the support plane (centre of its xy bounds), z up."""
+    lo, hi = mesh_support.bounds()
+    return geometry.make_transform(translation=[(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, 0.0])
