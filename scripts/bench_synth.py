@@ -9,7 +9,8 @@ Side by side in one run, on the same scene (marker table + keg) and the same 60 
   at ((W-1)/2, (H-1)/2), linear depth) a user would assume, with the corrected model of NOTES.md
   (cx = W/2, cy = H/2 - 1) and for velvet's ideal images.
 
-Usage: .venv/bin/python scripts/bench_synth.py [--views 60] [--out out/bench_synth.json]
+Usage: .venv/bin/python scripts/bench_synth.py [--views 60] [--out out/bench_synth.json] [--figures docs]
+(--figures DIR also renders the README figures DIR/synth_markers.png, synth_scan.png, synth_clutter.png)
 Goal (issue 3): <= 20 s for the 60-view recording on 2 cores.
 """
 
@@ -30,7 +31,7 @@ import numpy as np
 from velvet import geometry
 from velvet.datasets import read_tum_trajectory
 from velvet.datasets.synth import (SynthConfig, build_scene, load_marker_layout, make_object, make_table_surfaces,
-                                   render, synth_scan, visible_marker_corners, xtion_camera)
+                                   render, synth_markers, synth_scan, visible_marker_corners, xtion_camera)
 from velvet.datasets.synth.scene import Surface
 
 OBJECT = "keg"
@@ -96,11 +97,90 @@ def _corner_errors(detector, rgb, gt_corners, shift=(0.0, 0.0)):
     return out
 
 
+def _depth_colormap(depth_m: np.ndarray, near: float = 0.4, far: float = 1.6) -> np.ndarray:
+    scaled = np.clip((depth_m - near) / (far - near) * 255, 0, 255).astype(np.uint8)
+    rgb = cv2.cvtColor(cv2.applyColorMap(scaled, cv2.COLORMAP_TURBO), cv2.COLOR_BGR2RGB)
+    rgb[depth_m <= 0] = 0
+    return rgb
+
+
+def _label(image: np.ndarray, text: str) -> np.ndarray:
+    out = image.copy()
+    cv2.rectangle(out, (0, 0), (8 + 9 * len(text), 24), (0, 0, 0), -1)
+    cv2.putText(out, text, (4, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    return out
+
+
+def _grid(tiles: list[np.ndarray], columns: int, scale: float = 0.5) -> np.ndarray:
+    small = [cv2.resize(t, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) for t in tiles]
+    while len(small) % columns:
+        small.append(np.zeros_like(small[0]))
+    rows = [np.hstack(small[i:i + columns]) for i in range(0, len(small), columns)]
+    return np.vstack(rows)
+
+
+def make_figures(folder: Path) -> None:
+    """The README figures: one image of each recording kind with its ground truth drawn in."""
+    from velvet.datasets import open_dataset
+    from velvet.datasets.bop import read_bop_scene
+    from velvet.datasets.synth import object_names
+    from velvet.datasets.synth.clutter import ClutterConfig, synth_clutter
+
+    folder.mkdir(parents=True, exist_ok=True)
+    detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50))
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        rec = synth_markers(tmp / "markers", config=SynthConfig(n_views=12), seed=1)
+        ds = open_dataset(rec)
+        frames = json.loads((rec / "groundtruth" / "marker_corners.json").read_text())["frames"]
+        tiles = []
+        for k in (0, 3, 7):  # an overview, a close-up with one marker, a tilted view
+            color = ds.read_color(k)
+            corners, ids, _ = detector.detectMarkers(cv2.cvtColor(color, cv2.COLOR_RGB2GRAY))
+            if ids is not None:
+                cv2.aruco.drawDetectedMarkers(color, corners, ids, (255, 0, 0))
+            for gt in frames[k].values():
+                for u, v in gt["corners_px"]:
+                    cv2.circle(color, (int(round(u)), int(round(v))), 4, (0, 255, 0), 1, cv2.LINE_AA)
+            depth = ds.read_depth(k)
+            note = "" if np.count_nonzero(depth) else " (none: closer than 0.5 m)"
+            tiles += [_label(color, f"frame {k}: detections (red), GT corners (green)"),
+                      _label(_depth_colormap(depth), f"frame {k}: sensor depth 0.4-1.6 m{note}")]
+        cv2.imwrite(str(folder / "synth_markers.png"), cv2.cvtColor(_grid(tiles, 2), cv2.COLOR_RGB2BGR))
+
+        tiles = []
+        for name in object_names():
+            rec = synth_scan(tmp / name, object_name=name, config=SynthConfig(n_views=6), seed=2)
+            ds = open_dataset(rec)
+            tiles.append(_label(ds.read_color(4), f"scan {name}"))
+        tiles.append(_label(_depth_colormap(ds.read_depth(4)), f"scan {name}: sensor depth"))
+        cv2.imwrite(str(folder / "synth_scan.png"), cv2.cvtColor(_grid(tiles, 3), cv2.COLOR_RGB2BGR))
+
+        out = synth_clutter(tmp / "clutter", config=ClutterConfig(isolated_per_object=1, cluttered_scenes=1), seed=3)
+        scene = read_bop_scene(out / "test" / "000006")
+        tiles = []
+        for im_id in range(len(scene)):
+            color = scene.read_color(im_id)
+            tiles.append(_label(color, f"S^C observation {im_id}: {len(scene.objects(im_id))} objects"))
+        overlay = scene.read_color(0).astype(np.float32)
+        palette = np.array([[255, 0, 0], [0, 255, 0], [0, 0, 255], [255, 255, 0], [255, 0, 255]], np.float32)
+        for k, obj in enumerate(scene.objects(0, with_masks=True)):
+            overlay[obj.mask_visib] = 0.5 * overlay[obj.mask_visib] + 0.5 * palette[k % len(palette)]
+        tiles.append(_label(overlay.astype(np.uint8), "GT mask_visib"))
+        depth = scene.read_depth(0)
+        tiles.append(_label(_depth_colormap(depth, 0.6, 1.4), "sensor depth 0.6-1.4 m"))
+        cv2.imwrite(str(folder / "synth_clutter.png"), cv2.cvtColor(_grid(tiles, 3), cv2.COLOR_RGB2BGR))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--views", type=int, default=60)
     parser.add_argument("--out", type=Path, default=Path("out/bench_synth.json"))
+    parser.add_argument("--figures", type=Path, default=None, help="only render the README figures into this folder")
     args = parser.parse_args()
+    if args.figures is not None:
+        make_figures(args.figures)
+        return
     config = SynthConfig(n_views=args.views)
     camera = xtion_camera(config)
     load_before = os.getloadavg()

@@ -104,7 +104,7 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
         out = synth.synth_scan(args.out, object_name=args.object, config=config, seed=args.seed,
                                markers_from=args.markers_from, obj=obj, overwrite=args.force)
     else:
-        from ..datasets.synth.clutter import ClutterConfig, synth_clutter
+        from ..datasets.synth import ClutterConfig, synth_clutter
 
         extras = []
         for path in args.extra_mesh:

@@ -6,6 +6,7 @@ Python API (see each function's docstring)::
     synth_markers(out, *, config=SynthConfig(), seed=0, markers_from=None, overwrite=False) -> Path
     synth_scan(out, *, object_name="box_tall", config=..., seed=0, markers_from=None, obj=None, overwrite=False)
     synth_clutter(out, *, config=ClutterConfig(), seed=0, extra_objects=(), overwrite=False) -> Path (BOP)
+    SynthObject(name, mesh, texture); SynthObject.builtin(name); load_mesh_object(path) -> (Mesh, Texture)
     objects.object_names() -> list[str];  objects.make_object(name) -> (Mesh, Texture)
 
 ``SynthConfig().ideal()`` switches the sensor model off. Rendering is an exact CPU ray-cast
@@ -20,11 +21,13 @@ from .scene import (MarkerConfig, MarkerLayout, RenderConfig, RenderedFrame, Sce
                     build_scene, make_marker_layout, make_table_surfaces, marker_corners_marker, render,
                     render_labels)
 from .sensor import SensorConfig, apply_color_model, apply_depth_model, axial_sigma_m
+from .clutter import ClutterConfig, place_objects, synth_clutter  # after .generate, which it uses
 
 __all__ = [
     "SynthConfig", "SynthObject", "SensorConfig", "MarkerConfig", "MarkerLayout", "RenderConfig", "TableConfig",
     "HandheldPathConfig", "HemispherePathConfig", "Texture", "Surface", "Scene", "RenderedFrame",
-    "synth_markers", "synth_scan", "render_recording", "visible_marker_corners", "load_marker_layout",
+    "synth_markers", "synth_scan", "synth_clutter", "ClutterConfig", "place_objects", "render_recording",
+    "visible_marker_corners", "load_marker_layout",
     "xtion_camera", "object_names", "make_object", "object_dimensions", "load_mesh_object",
     "camera_looking_at", "handheld_path", "hemisphere_path", "build_scene", "make_marker_layout",
     "make_table_surfaces", "marker_corners_marker", "render", "render_labels", "apply_color_model",

@@ -55,7 +55,9 @@ class ClutterConfig:
         cluttered_scenes: scenes in S^C (paper: 15).
         min_objects: stop clearing when this many objects remain (paper: observations with >= 2 objects).
         with_markers: print the marker table of ``synth.markers`` under the objects (default: a plain table).
-        region_radius_m: object base centres lie within this radius of the table centre, metres.
+        region_radius_m: object base centres lie within this radius of the table centre, metres; None =
+            0.25 m for the five built-in objects, growing with the square root of the total footprint
+            area when more objects are added (same crowding).
         gap_m: minimum clearance between the footprints (bounding circles) of two objects, metres.
         distance_m, elevation_deg: ranges of the camera's distance from and elevation above the scene centre.
         depth_scale_mm: BOP depth unit (mm per stored unit).
@@ -66,15 +68,28 @@ class ClutterConfig:
     cluttered_scenes: int = 15
     min_objects: int = 2
     with_markers: bool = False
-    region_radius_m: float = 0.25
+    region_radius_m: float | None = None
     gap_m: float = 0.01
     distance_m: tuple[float, float] = (0.75, 1.05)
     elevation_deg: tuple[float, float] = (40.0, 70.0)
     depth_scale_mm: float = DEFAULT_BOP_DEPTH_SCALE_MM
 
 
+#: Region radius (m) that holds the five built-in objects in clutter (touching-close, never overlapping)...
+_BASE_REGION_RADIUS_M = 0.25
+#: ...and the sum of their squared footprint radii (m^2) it was chosen for.
+_BASE_FOOTPRINT_SQ_M2 = 0.047
+
+
 def _footprint_radius(obj: SynthObject) -> float:
     return float(np.linalg.norm(obj.mesh.vertices[:, :2], axis=1).max())
+
+
+def _region_radius(config: "ClutterConfig", objects: list[SynthObject]) -> float:
+    if config.region_radius_m is not None:
+        return float(config.region_radius_m)
+    total = sum(_footprint_radius(o) ** 2 for o in objects)
+    return _BASE_REGION_RADIUS_M * max(1.0, np.sqrt(total / _BASE_FOOTPRINT_SQ_M2))
 
 
 def place_objects(objects: list[SynthObject], *, region_radius_m: float, gap_m: float,
@@ -173,7 +188,7 @@ def synth_clutter(out: str | Path, *, config: ClutterConfig = ClutterConfig(), s
             with BopSceneWriter(staging / "test" / f"{scene_id:06d}", camera,
                                 depth_scale_mm=config.depth_scale_mm) as writer:
                 for _ in range(config.isolated_per_object):
-                    T_world_object = place_objects([obj], region_radius_m=config.region_radius_m * 0.4,
+                    T_world_object = place_objects([obj], region_radius_m=_region_radius(config, objects) * 0.4,
                                                    gap_m=config.gap_m, rng=rng_place)
                     centre = T_world_object[0][:3, 3] + [0.0, 0.0, obj.mesh.vertices[:, 2].max() / 2]
                     T_world_camera = _camera_pose(config, centre, rng_place)
@@ -184,8 +199,8 @@ def synth_clutter(out: str | Path, *, config: ClutterConfig = ClutterConfig(), s
             scenes["isolated"].append({"scene_id": scene_id, "object": obj.name, "obj_id": obj_ids[k]})
         for _ in range(config.cluttered_scenes):
             scene_id += 1
-            T_world_objects = place_objects(objects, region_radius_m=config.region_radius_m, gap_m=config.gap_m,
-                                            rng=rng_place)
+            T_world_objects = place_objects(objects, region_radius_m=_region_radius(config, objects),
+                                            gap_m=config.gap_m, rng=rng_place)
             T_world_camera = _camera_pose(config, np.array([0.0, 0.0, 0.05]), rng_place)
             order = [int(i) for i in rng_place.permutation(len(objects))]
             observations = []

@@ -250,9 +250,12 @@ def _shade(face, bary, face_uv, face_tex, corner_normals, tex_data, tex_offset, 
                     w01 = fs * (1.0 - fr) * gain
                     w10 = (1.0 - fs) * fr * gain
                     w11 = fs * fr * gain
-                    acc0 += tex_data[k00, 0] * w00 + tex_data[k01, 0] * w01 + tex_data[k10, 0] * w10 + tex_data[k11, 0] * w11
-                    acc1 += tex_data[k00, 1] * w00 + tex_data[k01, 1] * w01 + tex_data[k10, 1] * w10 + tex_data[k11, 1] * w11
-                    acc2 += tex_data[k00, 2] * w00 + tex_data[k01, 2] * w01 + tex_data[k10, 2] * w10 + tex_data[k11, 2] * w11
+                    acc0 += (tex_data[k00, 0] * w00 + tex_data[k01, 0] * w01
+                             + tex_data[k10, 0] * w10 + tex_data[k11, 0] * w11)
+                    acc1 += (tex_data[k00, 1] * w00 + tex_data[k01, 1] * w01
+                             + tex_data[k10, 1] * w10 + tex_data[k11, 1] * w11)
+                    acc2 += (tex_data[k00, 2] * w00 + tex_data[k01, 2] * w01
+                             + tex_data[k10, 2] * w10 + tex_data[k11, 2] * w11)
             color[v, u, 0] = acc0 * weight
             color[v, u, 1] = acc1 * weight
             color[v, u, 2] = acc2 * weight
