@@ -47,8 +47,10 @@ class AcquisitionConfig:
         use_depth: False ignores the depth image (flip chosen by reprojection error only).
         depth_grid_max: the depth image is sampled on a grid over the marker with about one sample
             per pixel of its image side, at most depth_grid_max x depth_grid_max.
-        depth_sample_fraction: the grid spans this fraction of the marker's side (keeps samples
-            off the edges, where depth mixes marker and background).
+        depth_sample_fraction: the grid spans this fraction of the marker's side. A printed marker
+            is flat across its black square, so nearly all of it is used (the tilt precision of a
+            plane fit grows with the square of its extent: 0.95 vs 0.8 is 1.4x); the margin keeps
+            samples off the quad's own localisation error.
         depth_min_points: fewer valid depth samples than this -> the observation has no depth.
         depth_min_range_m, depth_max_range_m: the depth sensor's measuring range (Xtion / Kinect v1:
             0.5-3.5 m); samples whose plane depth lies within depth_inlier_sigmas sigma_z of a limit
@@ -100,7 +102,7 @@ class AcquisitionConfig:
     depth_correlation_factor: float = 1.0
     use_depth: bool = True
     depth_grid_max: int = 40
-    depth_sample_fraction: float = 0.8
+    depth_sample_fraction: float = 0.95
     depth_min_points: int = 12
     depth_min_range_m: float = 0.5
     depth_max_range_m: float = 3.5

@@ -56,6 +56,7 @@ import numpy as np
 from .. import geometry
 from ..camera import PinholeCamera
 from .config import AcquisitionConfig
+from . import _kernels
 from .detection import MarkerDetection
 
 log = logging.getLogger(__name__)
@@ -72,6 +73,8 @@ REFINE_STEP_TOL = 1e-8
 AMBIGUOUS_REPROJECTION_RATIO = 2.0
 #: An IPPE solution reprojecting worse than this (RMS px) is a solver failure, not noise.
 IPPE_FAILURE_PX = 5.0
+#: Fit / reject / refit rounds of the depth plane.
+PLANE_FIT_ROUNDS = 3
 #: Fewest depth samples per marker side, however small the marker looks (a plane needs a spread).
 DEPTH_GRID_MIN = 4
 
@@ -210,31 +213,6 @@ def corner_residual_rms_px(T_camera_marker: np.ndarray, corners_px: np.ndarray, 
     return float(np.sqrt(np.mean(np.sum((uv - corners_px) ** 2, axis=1))))
 
 
-def _depth_samples(corners_px: np.ndarray, length_m: float, depth_m: np.ndarray, config: AcquisitionConfig):
-    """Integer pixels (N, 2) (u, v) and depths (N,) m of a grid over the marker; invalid depths removed.
-
-    The grid has about one sample per pixel of the marker's shorter image side (at most
-    ``depth_grid_max`` per side); samples falling on the same pixel count once.
-    """
-    obj = marker_corners_marker(length_m)[:, :2].astype(np.float32)
-    H = cv2.getPerspectiveTransform(obj, np.asarray(corners_px, dtype=np.float32))
-    side_px = float(np.min(np.linalg.norm(np.roll(corners_px, -1, axis=0) - corners_px, axis=1)))
-    n = int(np.clip(np.ceil(side_px * config.depth_sample_fraction), DEPTH_GRID_MIN, config.depth_grid_max))
-    half = 0.5 * length_m * config.depth_sample_fraction
-    g = np.linspace(-half, half, n)
-    gx, gy = np.meshgrid(g, g)
-    projected = np.stack([gx.ravel(), gy.ravel(), np.ones(gx.size)], axis=1) @ H.T
-    u = np.rint(projected[:, 0] / projected[:, 2]).astype(np.int64)
-    v = np.rint(projected[:, 1] / projected[:, 2]).astype(np.int64)
-    height, width = depth_m.shape
-    inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
-    linear = np.unique(v[inside] * width + u[inside])
-    v, u = np.divmod(linear, width)
-    z = depth_m.reshape(-1)[linear].astype(np.float64)
-    valid = np.isfinite(z) & (z > 0)
-    return np.stack([u[valid], v[valid]], axis=1), z[valid]
-
-
 @dataclass(frozen=True)
 class _DepthPlane:
     """The depth image's plane over one marker, in inverse-depth form: 1/z = p . (x_n, y_n, 1).
@@ -254,42 +232,6 @@ class _DepthPlane:
         """Unit normal pointing at the camera (the side a visible marker's z axis points to)."""
         n = self.p / np.linalg.norm(self.p)
         return -n  # d = n . X < 0 for a normal facing the camera at the origin, so p = n / d = -|p| n
-
-
-def _fit_depth_plane(rays: np.ndarray, z: np.ndarray, sigma_z: np.ndarray, config: AcquisitionConfig,
-                     ) -> _DepthPlane | None:
-    """Weighted LS of 1/z = p . g with sigma(1/z) = sigma_z / z^2; samples beyond k sigma dropped, refitted."""
-    inverse = 1.0 / z
-    weights = (z * z / sigma_z) ** 2 / config.depth_correlation_factor
-    inliers = np.ones(len(z), dtype=bool)
-    p = information = None
-    for _ in range(3):
-        if inliers.sum() < config.depth_min_points:
-            return None
-        g, w = rays[inliers], weights[inliers]
-        information = (g * w[:, None]).T @ g
-        try:
-            p = np.linalg.solve(information, (g * w[:, None]).T @ inverse[inliers])
-        except np.linalg.LinAlgError:
-            return None
-        with np.errstate(divide="ignore", invalid="ignore"):
-            predicted = 1.0 / (rays @ p)
-        margin = config.depth_inlier_sigmas * sigma_z
-        # a sensor drops readings beyond its range: near a limit only the noise that stays inside
-        # survives, which biases (tilts) the plane - keep samples whose true depth is well inside
-        new = ((np.abs(z - predicted) <= margin) & (predicted >= config.depth_min_range_m + margin)
-               & (predicted <= config.depth_max_range_m - margin))
-        if np.array_equal(new, inliers):
-            break
-        inliers = new
-    if inliers.sum() < config.depth_min_points or not np.all(np.isfinite(p)):
-        return None
-    if not np.array_equal(new, inliers):  # the loop ended on a changed mask: refit on it
-        g, w = rays[new], weights[new]
-        information = (g * w[:, None]).T @ g
-        p = np.linalg.solve(information, (g * w[:, None]).T @ inverse[new])
-        inliers = new
-    return _DepthPlane(p, information, rays[inliers], z[inliers])
 
 
 def _plane_chi2(p: np.ndarray, plane: _DepthPlane) -> float:
@@ -321,92 +263,55 @@ def _plane_depths(T_camera_marker: np.ndarray, rays: np.ndarray) -> np.ndarray:
         return 1.0 / (rays @ _plane_of(T_camera_marker))
 
 
-#: d(omega x e3)/d omega: omega x e3 = (omega_y, -omega_x, 0).
-_CROSS_E3 = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
-
-
-def _residuals_jacobian(T, scale, corners_marker, corners_px, plane, plane_sqrt_info, sigma_px, camera, fit_scale):
-    """Whitened residuals (8 [+ 3],) and Jacobian (8 [+ 3], 6 or 7) w.r.t. xi in T Exp(xi) (and the scale).
-
-    Corner rows: projection of the (scaled) corners minus the detected ones, / sigma_px. Plane rows:
-    U (p(T) - p_hat) with U^T U the information of the fitted depth plane.
-    """
-    R, t = T[:3, :3], T[:3, 3]
-    scaled = (1.0 + scale) * corners_marker
-    pc = scaled @ R.T + t
-    x, y, z = pc[:, 0], pc[:, 1], pc[:, 2]
-    u = camera.fx * x / z + camera.cx
-    v = camera.fy * y / z + camera.cy
-    r_corners = (np.stack([u, v], axis=1) - corners_px).reshape(-1) / sigma_px
-    d_proj = np.zeros((4, 2, 3))
-    d_proj[:, 0, 0] = camera.fx / z
-    d_proj[:, 0, 2] = -camera.fx * x / z**2
-    d_proj[:, 1, 1] = camera.fy / z
-    d_proj[:, 1, 2] = -camera.fy * y / z**2
-    n_params = 7 if fit_scale else 6
-    d_point = np.zeros((4, 3, n_params))
-    # d(R p)/d omega = -R [p]x  (right perturbation); [p]x built for all corners at once
-    skew = np.zeros((4, 3, 3))
-    skew[:, 0, 1], skew[:, 0, 2] = -scaled[:, 2], scaled[:, 1]
-    skew[:, 1, 0], skew[:, 1, 2] = scaled[:, 2], -scaled[:, 0]
-    skew[:, 2, 0], skew[:, 2, 1] = -scaled[:, 1], scaled[:, 0]
-    d_point[:, :, :3] = -np.einsum("ij,njk->nik", R, skew)
-    d_point[:, :, 3:6] = R
-    if fit_scale:
-        d_point[:, :, 6] = corners_marker @ R.T
-    J_corners = np.einsum("nij,njk->nik", d_proj, d_point).reshape(8, n_params) / sigma_px
-    if plane is None:
-        return r_corners, J_corners
-    # p = n / d, n = R e3, d = n . t; n' = n + R (omega x e3), d' = d + (omega x e3) . R^T t + v_z
-    n = R[:, 2]
-    d = n @ t
-    dn_domega = R @ _CROSS_E3
-    dd_domega = _CROSS_E3.T @ (R.T @ t)
-    J_plane = np.zeros((3, n_params))
-    J_plane[:, :3] = dn_domega / d - np.outer(n, dd_domega) / d**2
-    J_plane[:, 5] = -n / d**2
-    r_plane = plane_sqrt_info @ (n / d - plane.p)
-    return np.concatenate([r_corners, r_plane]), np.vstack([J_corners, plane_sqrt_info @ J_plane])
+def _depth_plane(corners_px, length_m, depth_m, camera, depth_quantum_m, config) -> _DepthPlane | None:
+    """Sample the depth image over the marker and fit its plane (None: too few valid samples)."""
+    obj = marker_corners_marker(length_m)[:, :2].astype(np.float32)
+    H = cv2.getPerspectiveTransform(obj, np.asarray(corners_px, dtype=np.float32))
+    side_px = float(np.min(np.linalg.norm(np.roll(corners_px, -1, axis=0) - corners_px, axis=1)))
+    # about one sample per pixel of the shorter side: more samples than pixels would repeat pixels
+    n = int(np.clip(np.floor(side_px * config.depth_sample_fraction), DEPTH_GRID_MIN, config.depth_grid_max))
+    u, v, z = _kernels.depth_samples(H.astype(np.float64), 0.5 * length_m * config.depth_sample_fraction, n,
+                                     depth_m, 0.0)
+    if len(z) < config.depth_min_points:
+        return None
+    sigma_z = np.sqrt(config.depth_sigma_m(z) ** 2 + depth_quantum_m**2 / 12.0)
+    rays = np.column_stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones(len(u))])
+    p, information, inliers, ok = _kernels.fit_plane(
+        rays, z, sigma_z, config.depth_correlation_factor, config.depth_inlier_sigmas, config.depth_min_range_m,
+        config.depth_max_range_m, config.depth_min_points, PLANE_FIT_ROUNDS)
+    if not ok or not np.all(np.isfinite(p)):
+        return None
+    return _DepthPlane(p, information, rays[inliers], z[inliers])
 
 
 def _refine(T0, corners_marker, corners_px, plane, sigma_px, camera, *, fit_scale):
     """Gauss-Newton on T Exp(xi) (and the corner scale); returns (T, scale, covariance (6, 6) of xi or None).
 
-    The covariance of xi is the pose block of the inverse information matrix: the scale, when fitted,
-    is marginalised out.
+    Residuals: the 8 corner coordinates / sigma_px and, with a plane, U (p(T) - p_hat) with
+    U^T U its information. The covariance of xi is the pose block of the inverse information
+    matrix: the scale, when fitted, is marginalised out.
     """
-    sqrt_info = None
     if plane is not None:
         try:
             sqrt_info = np.linalg.cholesky(plane.information).T  # U with U^T U = information
         except np.linalg.LinAlgError:
             return T0, 0.0, None
-    T, scale = T0.copy(), 0.0
-    args = (corners_marker, corners_px, plane, sqrt_info, sigma_px, camera, fit_scale)
-    for _ in range(REFINE_MAX_ITERATIONS):
-        r, J = _residuals_jacobian(T, scale, *args)
-        H = J.T @ J
-        try:
-            step = -np.linalg.solve(H, J.T @ r)
-        except np.linalg.LinAlgError:
-            return T0, 0.0, None
-        T = T @ geometry.exp_se3(step[:6])
-        if fit_scale:
-            scale += step[6]
-        if np.linalg.norm(step) < REFINE_STEP_TOL:
-            break  # the step is negligible: H at the previous point is H at the optimum
+        plane_p = plane.p
     else:
-        _, J = _residuals_jacobian(T, scale, *args)
-        H = J.T @ J
-    if not np.all(np.isfinite(H)):
-        return T, scale, None
+        sqrt_info, plane_p = np.zeros((3, 3)), np.zeros(3)
+    T, scale, H, ok = _kernels.refine(np.ascontiguousarray(T0, dtype=np.float64), corners_marker,
+                                      np.ascontiguousarray(corners_px, dtype=np.float64), camera.fx, camera.fy,
+                                      camera.cx, camera.cy, float(sigma_px), plane is not None, plane_p, sqrt_info,
+                                      bool(fit_scale), REFINE_MAX_ITERATIONS, REFINE_STEP_TOL)
+    if not ok or not np.all(np.isfinite(H)):
+        return T0, 0.0, None
     try:
         covariance = np.linalg.inv(H)[:6, :6]
     except np.linalg.LinAlgError:
         return T, scale, None
     if not np.all(np.isfinite(covariance)) or np.any(np.diag(covariance) <= 0):
         return T, scale, None
-    return T, scale, covariance
+    return T, float(scale), covariance
 
 
 def observe_marker(detection: MarkerDetection, *, view: int, length_m: float, camera: PinholeCamera,
@@ -436,14 +341,9 @@ def observe_marker(detection: MarkerDetection, *, view: int, length_m: float, ca
     chosen, normal_angle = 0, float("nan")
     plane = None
     if config.use_depth and depth_m is not None:
-        uv, z = _depth_samples(corners_px, length_m, depth_m, config)
-        if len(z) >= config.depth_min_points:
-            sigma_z = np.sqrt(config.depth_sigma_m(z) ** 2 + depth_quantum_m**2 / 12.0)
-            rays = np.column_stack([(uv[:, 0] - camera.cx) / camera.fx, (uv[:, 1] - camera.cy) / camera.fy,
-                                    np.ones(len(uv))])
-            plane = _fit_depth_plane(rays, z, sigma_z, config)
-            if plane is not None:
-                chosen = int(np.argmin([_direction_chi2(_plane_of(T), plane) for T in candidates]))
+        plane = _depth_plane(corners_px, length_m, depth_m, camera, depth_quantum_m, config)
+        if plane is not None:
+            chosen = int(np.argmin([_direction_chi2(_plane_of(T), plane) for T in candidates]))
     depth_used = plane is not None
     T, scale, covariance = _refine(candidates[chosen], corners_marker, corners_px, plane, config.corner_sigma_px,
                                    camera, fit_scale=depth_used and config.fit_corner_scale)
