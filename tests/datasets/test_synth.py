@@ -14,6 +14,7 @@ import pytest
 from velvet import geometry
 from velvet.cli import main
 from velvet.datasets import open_dataset
+from velvet.datasets.synth.sensor import disparity_step_m
 from velvet.datasets.synth import (SensorConfig, Surface, SynthConfig, TableConfig, Texture, apply_depth_model,
                                    axial_sigma_m, build_scene, camera_looking_at, load_mesh_object, make_object,
                                    object_dimensions, object_names, render, render_labels, synth_markers,
@@ -35,6 +36,10 @@ DETECTION_RATE_MIN = 0.95
 DETECTION_MIN_SIDE_PX = 20.0
 #: Measured sigma_z must match the model within 20 %.
 SIGMA_RELATIVE_TOLERANCE = 0.2
+#: Noisy depth: at least this fraction of points lies within 3 sigma_z(z) + one disparity step of the
+#: meshes along its ray (a Gaussian keeps 99.73 % within 3 sigma; lateral noise moves the few edge
+#: pixels, ~0.1-0.3 % of a frame, across depth jumps).
+NOISY_WITHIN_BOUND_MIN = 0.99
 #: ORB keypoints an object's texture must give in a close view (printed packaging gives hundreds).
 MIN_ORB_KEYPOINTS = 150
 
@@ -91,15 +96,8 @@ def test_recording_layout_loads_with_project_reader(ideal_scan):
 def test_ideal_depth_lies_on_ground_truth_meshes(ideal_scan):
     dataset = open_dataset(ideal_scan)
     trajectory = dataset.groundtruth_trajectory()
-    T_world_object = np.loadtxt(ideal_scan / "groundtruth" / "T_world_object.txt")
-    obj = o3d.io.read_triangle_mesh(str(ideal_scan / "groundtruth" / "object.ply"))
-    obj.transform(T_world_object)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(obj))
+    scene = _table_and_object_raycaster(ideal_scan)
     table = TableConfig()
-    top = o3d.geometry.TriangleMesh.create_box(table.size_m[0], table.size_m[1], table.thickness_m)
-    top.translate([-table.size_m[0] / 2, -table.size_m[1] / 2, -table.thickness_m])
-    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(top))
     on_object = 0
     for k in range(len(dataset)):
         points_camera, _ = dataset.camera.backproject_depth(dataset.read_depth(k), stride=2)
@@ -111,6 +109,41 @@ def test_ideal_depth_lies_on_ground_truth_meshes(ideal_scan):
         assert np.abs(floor[:, 2] - table.floor_z_m).max() < IDEAL_DEPTH_TOLERANCE_M
         on_object += int((points_world[near_table][:, 2] > 0.01).sum())
     assert on_object > 10000  # the object was in view
+
+
+def _table_and_object_raycaster(recording: Path) -> o3d.t.geometry.RaycastingScene:
+    T_world_object = np.loadtxt(recording / "groundtruth" / "T_world_object.txt")
+    obj = o3d.io.read_triangle_mesh(str(recording / "groundtruth" / "object.ply"))
+    obj.transform(T_world_object)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(obj))
+    table = TableConfig()
+    top = o3d.geometry.TriangleMesh.create_box(table.size_m[0], table.size_m[1], table.thickness_m)
+    top.translate([-table.size_m[0] / 2, -table.size_m[1] / 2, -table.thickness_m])
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(top))
+    return scene
+
+
+def test_noisy_depth_within_noise_model_bound(tmp_path):
+    recording = synth_scan(tmp_path / "scan_noisy", object_name="drum", config=SynthConfig(n_views=3), seed=14)
+    dataset = open_dataset(recording)
+    trajectory = dataset.groundtruth_trajectory()
+    scene = _table_and_object_raycaster(recording)
+    for k in range(len(dataset)):
+        points_camera, _ = dataset.camera.backproject_depth(dataset.read_depth(k), stride=2)
+        points_world = geometry.transform_points(trajectory[k], points_camera)
+        keep = np.abs(points_world[:, 2]) < 0.5  # table and object (the floor is beyond 3.5 m or plain)
+        origin = trajectory[k][:3, 3]
+        rays = points_world[keep] - origin
+        length = np.linalg.norm(rays, axis=1)
+        rays /= length[:, None]
+        hit = scene.cast_rays(o3d.core.Tensor(np.hstack([np.broadcast_to(origin, rays.shape), rays])
+                                              .astype(np.float32)))["t_hit"].numpy()
+        z = points_camera[keep][:, 2]
+        axial_residual = (length - hit) * z / length
+        bound = 3 * axial_sigma_m(z) + disparity_step_m(z, dataset.camera.fx)
+        within = float(np.mean(np.abs(axial_residual) < bound))
+        assert within >= NOISY_WITHIN_BOUND_MIN, f"frame {k}: {within:.4f}"
 
 
 def test_ideal_marker_corners_match_aruco(ideal_markers):
