@@ -25,6 +25,7 @@ COMMAND_MODULES = [
     "velvet.commands.synth",
     "velvet.commands.scan",
     "velvet.commands.fuse",
+    "velvet.commands.plan",
 ]
 
 log = logging.getLogger("velvet")

@@ -1,0 +1,262 @@
+"""The object side of planning: mesh repair, closest points, a signed-distance grid, principal axes.
+
+:func:`prepare_object` checks and repairs a mesh (trimesh) and builds an :class:`ObjectGeometry`:
+open3d's RaycastingScene for exact closest points (the energy) and occupancy, and a signed-distance
+grid (occupancy + Euclidean distance transform) for the fast legality tests of annealing. All
+coordinates are metres in the object frame.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import PlanningError
+from ..mesh import Mesh
+from ._kernels import trilinear
+
+__all__ = ["ObjectGeometryConfig", "ObjectGeometry", "repair_mesh", "prepare_object", "min_width_m"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ObjectGeometryConfig:
+    """How the object's mesh is checked and sampled.
+
+    Attributes:
+        repair: repair a mesh that is not watertight or has degenerate faces (merge duplicate
+            vertices, drop degenerate/duplicate faces, drop stray open pieces, fill holes, fix
+            winding) instead of refusing it.
+        max_dropped_area_fraction: repair may drop open pieces (stray triangles of a scan) only if
+            they hold at most this fraction of the surface area (1 %: anything more changes the shape).
+        degenerate_area_m2: a face with less area than this is degenerate (1e-12 m^2 = a triangle
+            of micrometre sides, far below any scan's resolution).
+        sdf_voxel_m: voxel size of the signed-distance grid (3 mm: legality tests tolerate about 2 mm
+            of penetration, and the grid's error is about half a voxel).
+        sdf_max_voxels: cap on the grid size (voxels get coarser for large objects; 2 M float32 = 8 MB).
+        sdf_margin_m: grid margin around the object (beyond it everything is "far outside").
+        sdf_exact_band_voxels: voxels closer to the surface than this many voxel sizes get the exact
+            distance to the mesh (open3d) instead of the distance transform's voxel-accurate one; 2.5
+            covers every trilinear cell that straddles the surface.
+        support_plane: the object rests on a table at its lowest point (the scan's object frame: z up,
+            base on the table); grasps must not put the gripper below that plane.
+    """
+
+    repair: bool = True
+    max_dropped_area_fraction: float = 0.01
+    degenerate_area_m2: float = 1e-12
+    sdf_voxel_m: float = 0.003
+    sdf_max_voxels: int = 2_000_000
+    sdf_margin_m: float = 0.02
+    sdf_exact_band_voxels: float = 2.5
+    support_plane: bool = True
+
+
+def repair_mesh(mesh: Mesh, *, config: ObjectGeometryConfig = ObjectGeometryConfig(),
+                name: str = "object") -> tuple[Mesh, list[str]]:
+    """A watertight, consistently wound copy of ``mesh`` and the list of repairs made.
+
+    Raises PlanningError naming the object when the mesh is empty, or not watertight and repair is
+    off, or cannot be repaired.
+    """
+    import trimesh
+
+    if mesh.is_empty or len(mesh.vertices) < 4:
+        raise PlanningError(f"object {name!r}: the mesh is empty ({len(mesh.faces)} faces); store a real model")
+    tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+    repairs: list[str] = []
+    area = tm.area_faces
+    degenerate = int(np.count_nonzero(area < config.degenerate_area_m2))
+    if tm.is_watertight and tm.is_winding_consistent and degenerate == 0 and tm.volume > 0:
+        return mesh, repairs
+    problems = []
+    if not tm.is_watertight:
+        problems.append("is not watertight")
+    if degenerate:
+        problems.append(f"has {degenerate} degenerate faces")
+    if not tm.is_winding_consistent:
+        problems.append("has inconsistent face winding")
+    if not config.repair:
+        raise PlanningError(f"object {name!r}: the mesh {' and '.join(problems) or 'is inside out'}; "
+                            "planning needs a closed surface: re-mesh the scan or enable repair")
+    n_vertices = len(tm.vertices)
+    tm.merge_vertices()
+    if len(tm.vertices) < n_vertices:
+        repairs.append(f"merged {n_vertices - len(tm.vertices)} duplicate vertices")
+    keep = tm.area_faces >= config.degenerate_area_m2
+    if not keep.all():
+        repairs.append(f"dropped {int((~keep).sum())} degenerate faces")
+        tm.update_faces(keep)
+    unique = tm.unique_faces()
+    if len(unique) < len(tm.faces):
+        repairs.append(f"dropped {len(tm.faces) - len(unique)} duplicate faces")
+        tm.update_faces(unique)
+    tm.remove_unreferenced_vertices()
+    if not tm.is_watertight:
+        parts = tm.split(only_watertight=False)
+        closed = [p for p in parts if p.is_watertight]
+        dropped = sum(p.area for p in parts if not p.is_watertight)
+        if closed and dropped <= config.max_dropped_area_fraction * tm.area:
+            if len(closed) < len(parts):
+                repairs.append(f"dropped {len(parts) - len(closed)} open pieces "
+                               f"({100 * dropped / tm.area:.2g} % of the area)")
+            tm = trimesh.util.concatenate(closed) if len(closed) > 1 else closed[0]
+        else:
+            trimesh.repair.fill_holes(tm)
+            repairs.append("filled holes")
+    trimesh.repair.fix_normals(tm)
+    if not tm.is_watertight or tm.volume <= 0:
+        raise PlanningError(f"object {name!r}: the mesh {' and '.join(problems)} and could not be repaired "
+                            f"({', '.join(repairs) or 'no repair applied'}); re-mesh the scan (e.g. from "
+                            "the TSDF with a closed volume) before planning")
+    repairs.append("fixed face winding / orientation")
+    return Mesh(np.asarray(tm.vertices), np.asarray(tm.faces)), repairs
+
+
+def min_width_m(vertices: np.ndarray) -> float:
+    """Width (m) of the object in its narrowest direction among the convex hull's face normals
+    (exact for the minimum over face normals; an upper bound of the true minimum width)."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        hull = ConvexHull(vertices)
+    except QhullError:
+        return 0.0
+    normals = hull.equations[:, :3]
+    points = vertices[hull.vertices]
+    proj = points @ normals.T
+    return float((proj.max(axis=0) - proj.min(axis=0)).min())
+
+
+@dataclass(eq=False)
+class ObjectGeometry:
+    """A repaired object mesh with its query structures (built by :func:`prepare_object`).
+
+    Attributes:
+        name: object name (for messages).
+        mesh: the repaired, watertight mesh (object frame, metres).
+        repairs: what repair changed (empty if nothing).
+        vertex_normals: (V, 3) outward unit normals (area-weighted face normals).
+        principal_axes: (3, 3) rows = principal directions of the surface, largest spread first.
+        centroid: (3,) area-weighted surface centroid.
+        support_z_m: height of the table plane (the lowest vertex) or None without a support plane.
+        min_width_m: narrowest width (see :func:`min_width_m`).
+        sdf_origin / sdf_voxel_m / sdf_values: signed-distance grid (negative inside), (nx, ny, nz)
+            float64 samples at ``origin + voxel * index``.
+        nthreads: threads for open3d queries (0 = all cores; 1 inside a process pool).
+    """
+
+    name: str
+    mesh: Mesh
+    repairs: list[str]
+    vertex_normals: np.ndarray
+    principal_axes: np.ndarray
+    centroid: np.ndarray
+    support_z_m: float | None
+    min_width_m: float
+    sdf_origin: np.ndarray
+    sdf_voxel_m: float
+    sdf_values: np.ndarray
+    nthreads: int = 0
+    _scene: object = field(default=None, repr=False)
+    closest_point_queries: int = 0
+
+    def closest_points(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) closest points on the mesh to (N, 3) query points (open3d RaycastingScene)."""
+        import open3d as o3d
+
+        points = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
+        self.closest_point_queries += len(points)
+        result = self._scene.compute_closest_points(o3d.core.Tensor(points), nthreads=self.nthreads)
+        return result["points"].numpy().astype(np.float64)
+
+    def occupancy(self, points: np.ndarray) -> np.ndarray:
+        """(N,) bool: query points inside the object (exact, ray parity of the watertight mesh)."""
+        import open3d as o3d
+
+        points = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
+        result = self._scene.compute_occupancy(o3d.core.Tensor(points), nthreads=self.nthreads)
+        return result.numpy().astype(bool)
+
+    def signed_distance(self, points: np.ndarray) -> np.ndarray:
+        """(N,) exact signed distance (m, negative inside) from open3d (slow: for checks, not loops)."""
+        import open3d as o3d
+
+        points = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
+        result = self._scene.compute_signed_distance(o3d.core.Tensor(points), nthreads=self.nthreads)
+        return result.numpy().astype(np.float64)
+
+    def grid_distance(self, points: np.ndarray) -> np.ndarray:
+        """(...,) signed distance (m) from the grid, trilinear; far outside beyond the grid."""
+        points = np.asarray(points, dtype=np.float64)
+        shape = points.shape[:-1]
+        flat = np.ascontiguousarray(points.reshape(-1, 3))
+        out = np.empty(len(flat))
+        trilinear(self.sdf_values, self.sdf_origin, 1.0 / self.sdf_voxel_m, flat,
+                            float(self.sdf_far_m), out)
+        return out.reshape(shape)
+
+    @property
+    def sdf_far_m(self) -> float:
+        """Distance reported outside the grid: the grid margin (a lower bound there)."""
+        return float(self.sdf_values.max())
+
+
+def prepare_object(mesh: Mesh, *, name: str = "object",
+                   config: ObjectGeometryConfig = ObjectGeometryConfig(), nthreads: int = 0) -> ObjectGeometry:
+    """Repair ``mesh`` (or refuse it) and build the query structures for planning."""
+    import open3d as o3d
+    import trimesh
+    from scipy import ndimage
+
+    repaired, repairs = repair_mesh(mesh, config=config, name=name)
+    for r in repairs:
+        log.info("object %r: %s", name, r)
+    tm = trimesh.Trimesh(repaired.vertices, repaired.faces, process=False)
+    normals = np.asarray(tm.vertex_normals, dtype=np.float64)
+    areas = tm.area_faces
+    centers = tm.triangles_center
+    centroid = (areas[:, None] * centers).sum(0) / areas.sum()
+    diffs = centers - centroid
+    cov = (areas[:, None, None] * diffs[:, :, None] * diffs[:, None, :]).sum(0) / areas.sum()
+    eigval, eigvec = np.linalg.eigh(cov)
+    axes = eigvec[:, ::-1].T.copy()
+
+    scene = o3d.t.geometry.RaycastingScene(nthreads=nthreads)
+    scene.add_triangles(o3d.core.Tensor(repaired.vertices.astype(np.float32)),
+                        o3d.core.Tensor(repaired.faces.astype(np.uint32)))
+
+    lo = repaired.vertices.min(0) - config.sdf_margin_m
+    hi = repaired.vertices.max(0) + config.sdf_margin_m
+    voxel = config.sdf_voxel_m
+    extent = hi - lo
+    if np.prod(np.ceil(extent / voxel) + 1) > config.sdf_max_voxels:
+        voxel = float((np.prod(extent) / config.sdf_max_voxels) ** (1.0 / 3.0)) * 1.05
+    counts = (np.ceil(extent / voxel) + 1).astype(int)
+    axes_xyz = [lo[i] + voxel * np.arange(counts[i]) for i in range(3)]
+    grid = np.stack(np.meshgrid(*axes_xyz, indexing="ij"), axis=-1).astype(np.float32)
+    inside = scene.compute_occupancy(o3d.core.Tensor(grid.reshape(-1, 3)), nthreads=nthreads)
+    inside = inside.numpy().reshape(tuple(counts)).astype(bool)
+    if not inside.any():
+        raise PlanningError(f"object {name!r}: no {voxel * 1000:.1f} mm voxel lies inside the mesh; the object "
+                            "is thinner than the planner's distance grid (set a smaller sdf_voxel_m)")
+    outside_d = ndimage.distance_transform_edt(~inside) * voxel
+    inside_d = ndimage.distance_transform_edt(inside) * voxel
+    # The surface lies between an inside and an outside voxel centre: shift by half a voxel.
+    sdf = np.where(inside, -(inside_d - 0.5 * voxel), outside_d - 0.5 * voxel)
+    # Near the surface (where legality is decided) replace the transform's +-half-voxel estimate by
+    # the exact distance to the mesh, signed by the occupancy.
+    band = np.abs(sdf) < config.sdf_exact_band_voxels * voxel
+    band_points = grid[band]
+    exact = scene.compute_distance(o3d.core.Tensor(band_points), nthreads=nthreads).numpy().astype(np.float64)
+    sdf[band] = np.where(inside[band], -exact, exact)
+    support = float(repaired.vertices[:, 2].min()) if config.support_plane else None
+    return ObjectGeometry(name=name, mesh=repaired, repairs=repairs, vertex_normals=normals,
+                          principal_axes=axes, centroid=centroid, support_z_m=support,
+                          min_width_m=min_width_m(repaired.vertices), sdf_origin=lo.astype(np.float64),
+                          sdf_voxel_m=float(voxel), sdf_values=np.ascontiguousarray(sdf, dtype=np.float64),
+                          nthreads=nthreads, _scene=scene)
