@@ -14,7 +14,7 @@ import pytest
 from velvet import geometry
 from velvet.cli import main
 from velvet.datasets import open_dataset
-from velvet.datasets.synth.sensor import disparity_step_m
+from velvet.datasets.synth.sensor import T_camera_projector, disparity_step_m, projector_camera, projector_shadow
 from velvet.datasets.synth import (SensorConfig, Surface, SynthConfig, TableConfig, Texture, apply_depth_model,
                                    axial_sigma_m, build_scene, camera_looking_at, load_mesh_object, make_object,
                                    object_dimensions, object_names, render, render_labels, synth_markers,
@@ -189,14 +189,18 @@ def test_path_has_views_with_few_markers(ideal_markers):
     assert heights.min() > 0.2 and heights.max() < 1.0
 
 
-def _flat_wall(distance_m: float):
-    """A large textured plane at z = 0 and a camera straight above it at ``distance_m``."""
+def _wall_parts():
     image = np.full((8, 8, 3), 128, np.uint8)
     half = 4.0
     vertices = np.array([[-half, half, 0.0], [-half, -half, 0.0], [half, -half, 0.0], [half, half, 0.0]])
     faces = np.array([[0, 1, 2], [0, 2, 3]])
     texture = Texture(image, np.zeros((2, 3, 2)), np.broadcast_to([0.0, 0.0, 1.0], (2, 3, 3)).copy())
-    scene = build_scene([Surface(vertices, faces, texture)])
+    return vertices, faces, texture
+
+
+def _flat_wall(distance_m: float):
+    """A large textured plane at z = 0 and a camera straight above it at ``distance_m``."""
+    scene = build_scene([Surface(*_wall_parts())])
     T_world_camera = camera_looking_at([0.0, 0.0, distance_m], [0.0, 0.0, 0.0], up=(0.0, 1.0, 0.0))
     return scene, T_world_camera
 
@@ -236,6 +240,26 @@ def test_sensor_model_range_and_grazing():
     ideal = apply_depth_model(frame.depth_m, frame.normals_camera, camera, config=SensorConfig(enabled=False),
                               rng=np.random.default_rng(0))
     assert np.allclose(ideal, frame.depth_m, atol=1e-6)
+
+
+def test_projector_shadow_beside_a_box_has_the_structured_light_width():
+    camera = xtion_camera()
+    config = SensorConfig()
+    _, T_world_camera = _flat_wall(1.0)
+    mesh, texture = make_object("box_flat")  # 0.20 x 0.12 x 0.08 m, standing on the plane at the origin
+    scene = build_scene([Surface(*_wall_parts()), Surface(mesh.vertices, mesh.faces, texture, label=1)])
+    frame = render(scene, camera, T_world_camera)
+    projector = projector_camera(camera, config)
+    _, projector_depth = render_labels(scene, projector, T_world_camera @ T_camera_projector(config))
+    shadow = projector_shadow(frame.depth_m, projector_depth, camera, projector, config=config)
+    row = shadow[int(round(camera.cy))]
+    columns = np.nonzero(row)[0]
+    box_columns = np.nonzero(frame.label[int(round(camera.cy))] == 1)[0]
+    # the projector sits at +x, so the shadow falls on the -x (left) side of the box only
+    assert columns.size and columns.max() < box_columns.min()
+    # analytic width: f b (1 / (D - h) - 1 / D) with D = 1.0 m to the plane, h = 0.08 m box height
+    expected_px = camera.fx * config.baseline_m * (1 / (1.0 - 0.08) - 1 / 1.0)
+    assert abs(columns.size - expected_px) <= 1.0, (columns.size, expected_px)
 
 
 @pytest.mark.parametrize("name", object_names())

@@ -35,7 +35,7 @@ from .generate import SynthConfig, SynthObject, xtion_camera
 from .objects import object_names
 from .paths import camera_looking_at
 from .scene import Surface, build_scene, make_marker_layout, make_table_surfaces, render, render_labels
-from .sensor import apply_color_model, apply_depth_model
+from .sensor import apply_color_model, sensor_depth
 
 log = logging.getLogger(__name__)
 
@@ -140,8 +140,8 @@ def _render_observation(writer: BopSceneWriter, table_surfaces, objects, obj_ids
     scene = build_scene(surfaces, [np.eye(4)] * len(table_surfaces) + list(T_world_objects))
     frame = render(scene, camera, T_world_camera, config=synth.render)
     color = apply_color_model(frame.color, config=synth.sensor, rng=rng)
-    depth = apply_depth_model(frame.depth_m, frame.normals_camera, camera, config=synth.sensor, rng=rng,
-                              depth_unit_m=config.depth_scale_mm / _MM_PER_M)
+    depth = sensor_depth(scene, camera, T_world_camera, frame, config=synth.sensor, rng=rng,
+                         depth_unit_m=config.depth_scale_mm / _MM_PER_M, near_m=synth.render.near_m)
     T_camera_world = geometry.invert(T_world_camera)
     annotations = []
     for k, (obj_id, T_world_object) in enumerate(zip(obj_ids, T_world_objects)):

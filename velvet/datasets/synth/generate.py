@@ -32,7 +32,7 @@ from .objects import Texture, make_object, object_dimensions, object_names
 from .paths import HandheldPathConfig, HemispherePathConfig, handheld_path, hemisphere_path
 from .scene import (MarkerConfig, MarkerLayout, RenderConfig, Scene, Surface, TableConfig, build_scene,
                     make_marker_layout, make_table_surfaces, marker_corners_marker, render)
-from .sensor import SensorConfig, apply_color_model, apply_depth_model
+from .sensor import SensorConfig, apply_color_model, sensor_depth
 
 log = logging.getLogger(__name__)
 
@@ -171,8 +171,8 @@ def render_recording(out: str | Path, *, scene: Scene, layout: MarkerLayout | No
         for k in track(range(len(T_world_camera)), description=description, total=len(T_world_camera), unit="frame"):
             frame = render(scene, camera, T_world_camera[k], config=config.render)
             color = apply_color_model(frame.color, config=config.sensor, rng=rng)
-            depth = apply_depth_model(frame.depth_m, frame.normals_camera, camera, config=config.sensor, rng=rng,
-                                      depth_unit_m=1.0 / config.depth_scale)
+            depth = sensor_depth(scene, camera, T_world_camera[k], frame, config=config.sensor, rng=rng,
+                                 depth_unit_m=1.0 / config.depth_scale, near_m=config.render.near_m)
             writer.add(color, depth)
             if layout is not None:
                 visible = visible_marker_corners(layout, camera, T_world_camera[k], frame.depth_m, frame.label)

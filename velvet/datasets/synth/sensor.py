@@ -4,7 +4,8 @@ Depth (in this order):
   1. lateral noise at depth edges: pixels within ``edge_band_px`` of a depth jump take the depth of a
      neighbour displaced by N(0, lateral_sigma_px) (Nguyen et al. 2012 measured sigma_L ~ 0.8-1 px);
   2. missing data at grazing angles (beyond ``grazing_start_deg`` with a probability that rises to 1 at
-     ``grazing_max_deg``) and next to depth discontinuities (the projector's shadow);
+     ``grazing_max_deg``), next to depth discontinuities (mixed pixels), and where the projector,
+     ``baseline_m`` to the camera's right, cannot light the surface (its shadow);
   3. axial noise N(0, s) with s chosen so that, after disparity quantisation and storage in 16 bits,
      the standard deviation of the output is the model's sigma_z(z) = 0.0012 + 0.0019 (z - 0.4)^2 m
      (Nguyen et al. 2012 fitted sigma_z on quantised sensor output, so quantisation belongs to it);
@@ -25,7 +26,8 @@ import numpy as np
 
 from ...camera import PinholeCamera
 
-__all__ = ["SensorConfig", "axial_sigma_m", "apply_depth_model", "apply_color_model", "disparity_step_m"]
+__all__ = ["SensorConfig", "axial_sigma_m", "apply_depth_model", "apply_color_model", "disparity_step_m",
+           "T_camera_projector", "projector_camera", "projector_shadow", "sensor_depth"]
 
 
 @dataclass(frozen=True)
@@ -43,7 +45,11 @@ class SensorConfig:
         discontinuity_drop_prob: ...with this probability (projector shadow, mixed pixels).
         grazing_start_deg, grazing_max_deg: no depth where the viewing ray and the surface normal form an
             angle above max; between start and max it is missing with a linearly rising probability.
-        baseline_m: projector-camera baseline (Kinect v1 / Xtion: 7.5 cm).
+        baseline_m: projector-camera baseline (Kinect v1 / Xtion: 7.5 cm); the projector sits at +x.
+        projector_shadow: no depth where the projector's pattern is occluded (the structured-light shadow
+            beside every object), when the caller renders the projector's view.
+        shadow_tolerance_m, shadow_tolerance_rel: a point counts as lit when it is at most
+            tol_m + tol_rel * z behind the surface the projector sees (pixel-rounding slack on slopes).
         disparity_step_px: disparity resolution (1/8 px sub-pixel matching).
         min_range_m, max_range_m: measuring range; outside it there is no depth (Xtion: 0.5-3.5 m).
         color_noise_sigma: additive colour noise, 8-bit levels.
@@ -63,6 +69,9 @@ class SensorConfig:
     grazing_start_deg: float = 70.0
     grazing_max_deg: float = 82.0
     baseline_m: float = 0.075
+    projector_shadow: bool = True
+    shadow_tolerance_m: float = 0.004
+    shadow_tolerance_rel: float = 0.01
     disparity_step_px: float = 0.125
     min_range_m: float = 0.5
     max_range_m: float = 3.5
@@ -115,8 +124,50 @@ def _dilate(mask: np.ndarray, radius: int) -> np.ndarray:
     return cv2.dilate(mask.astype(np.uint8), kernel) > 0
 
 
+def T_camera_projector(config: SensorConfig = SensorConfig()) -> np.ndarray:
+    """(4, 4) pose of the IR projector in the (depth-registered) camera frame: ``baseline_m`` along +x."""
+    T = np.eye(4)
+    T[0, 3] = config.baseline_m
+    return T
+
+
+def projector_camera(camera: PinholeCamera, config: SensorConfig = SensorConfig()) -> PinholeCamera:
+    """The projector's view as a pinhole: the camera's focal length, widened sideways so that it lights
+    everything the camera sees from the minimum range on (real projectors cover the camera's field)."""
+    pad = int(np.ceil(camera.fx * config.baseline_m / config.min_range_m)) + 1
+    return PinholeCamera(camera.width + 2 * pad, camera.height, camera.fx, camera.fy, camera.cx + pad, camera.cy)
+
+
+def projector_shadow(depth_m: np.ndarray, projector_depth_m: np.ndarray, camera: PinholeCamera,
+                     projector: PinholeCamera, *, config: SensorConfig = SensorConfig()) -> np.ndarray:
+    """(H, W) bool: surface points the camera sees but the projector's pattern does not reach.
+
+    ``projector_depth_m`` is the ideal depth rendered by ``projector`` (:func:`projector_camera`) from
+    :func:`T_camera_projector`. A camera pixel is in shadow when its point, seen from the projector,
+    lies behind the surface the projector sees in that direction (beyond the tolerances).
+    """
+    h, w = depth_m.shape
+    ph, pw = projector_depth_m.shape
+    valid = depth_m > 0
+    vs, us = np.nonzero(valid)
+    z = depth_m[vs, us]
+    x = (us - camera.cx) / camera.fx * z - config.baseline_m  # into the projector frame (pure translation)
+    y = (vs - camera.cy) / camera.fy * z
+    u_p = np.rint(projector.fx * x / z + projector.cx).astype(np.int64)
+    v_p = np.rint(projector.fy * y / z + projector.cy).astype(np.int64)
+    inside = (u_p >= 0) & (u_p < pw) & (v_p >= 0) & (v_p < ph)
+    lit = np.zeros(z.shape, bool)
+    seen = projector_depth_m[v_p[inside], u_p[inside]]
+    lit[inside] = (seen > 0) & (z[inside] <= seen + config.shadow_tolerance_m + config.shadow_tolerance_rel * z[inside])
+    shadow = np.zeros((h, w), bool)
+    shadow[vs[~lit], us[~lit]] = True
+    return shadow
+
+
 def apply_depth_model(depth_m: np.ndarray, normals_camera: np.ndarray, camera: PinholeCamera, *,
-                      config: SensorConfig, rng: np.random.Generator, depth_unit_m: float = 0.001) -> np.ndarray:
+                      config: SensorConfig, rng: np.random.Generator, depth_unit_m: float = 0.001,
+                      projector_depth_m: np.ndarray | None = None,
+                      projector: PinholeCamera | None = None) -> np.ndarray:
     """Sensor depth (H, W) float32 metres (0 = missing) from the ideal depth and normals.
 
     Args:
@@ -124,6 +175,9 @@ def apply_depth_model(depth_m: np.ndarray, normals_camera: np.ndarray, camera: P
         normals_camera: (H, W, 3) unit surface normals, camera frame.
         camera: the intrinsics (fx sets the disparity quantisation).
         depth_unit_m: the storage unit the caller will round to (its variance is budgeted into sigma_z).
+        projector_depth_m, projector: ideal depth rendered by the projector pinhole (:func:`projector_camera`
+            at :func:`T_camera_projector`); when given (and ``config.projector_shadow``), points the
+            pattern cannot reach get no depth.
     """
     depth = np.asarray(depth_m, dtype=np.float64)
     if not config.enabled:
@@ -149,6 +203,8 @@ def apply_depth_model(depth_m: np.ndarray, normals_camera: np.ndarray, camera: P
     drop = rng.random((h, w)) < p_graze
     near_jump = _dilate(_discontinuities(out, config.edge_jump_m), config.discontinuity_band_px)
     drop |= near_jump & (rng.random((h, w)) < config.discontinuity_drop_prob)
+    if projector_depth_m is not None and projector is not None and config.projector_shadow:
+        drop |= projector_shadow(depth, projector_depth_m, camera, projector, config=config)
     # 3. axial noise, budgeted so that quantisation + storage bring the total to sigma_z
     z = out[valid]
     sigma = axial_sigma_m(z, config)
@@ -179,3 +235,18 @@ def apply_color_model(color: np.ndarray, *, config: SensorConfig, rng: np.random
             image = cv2.GaussianBlur(image, (0, 0), sigma)
         image = image + rng.standard_normal(image.shape, dtype=np.float32) * np.float32(config.color_noise_sigma)
     return np.clip(np.rint(image), 0, 255).astype(np.uint8)
+
+
+def sensor_depth(scene, camera: PinholeCamera, T_world_camera: np.ndarray, frame, *, config: SensorConfig,
+                 rng: np.random.Generator, depth_unit_m: float = 0.001, near_m: float = 0.05) -> np.ndarray:
+    """The sensor model applied to an ideal ``frame`` (a RenderedFrame of ``scene``), rendering the
+    projector's view for its shadow when ``config.projector_shadow``."""
+    projector_depth, projector = None, None
+    if config.enabled and config.projector_shadow:
+        from .scene import render_labels  # scene imports nothing from here; a local import keeps it so
+
+        projector = projector_camera(camera, config)
+        _, projector_depth = render_labels(scene, projector, T_world_camera @ T_camera_projector(config),
+                                           near_m=near_m)
+    return apply_depth_model(frame.depth_m, frame.normals_camera, camera, config=config, rng=rng,
+                             depth_unit_m=depth_unit_m, projector_depth_m=projector_depth, projector=projector)
