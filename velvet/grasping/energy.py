@@ -26,7 +26,8 @@ __all__ = ["DEFAULT_DISTANCE_SCALE_M", "contact_energy_terms", "contact_energy"]
 DEFAULT_DISTANCE_SCALE_M = 0.003
 
 #: Below this distance (m) a contact touches: its direction term is 0 (o_c has no direction).
-TOUCH_EPSILON_M = 1e-9
+#: open3d answers in float32 (~1e-8 m resolution on 0.1 m coordinates): 1 micrometre is "touching".
+TOUCH_EPSILON_M = 1e-6
 
 
 def contact_energy_terms(contacts: np.ndarray, normals: np.ndarray, closest: np.ndarray, *,

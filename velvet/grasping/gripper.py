@@ -503,8 +503,8 @@ def _link_xml(name: str, mass: float, boxes: list[Box], rgba: str) -> str:
 
 def _joint_xml(name: str, kind: str, parent: str, child: str, xyz, rpy, *, lower: float, upper: float,
                effort: float, velocity: float) -> str:
-    xyz_s = " ".join(f"{v:.9g}" for v in xyz)
-    rpy_s = " ".join(f"{v:.9g}" for v in rpy)
+    xyz_s = " ".join(f"{v:.17g}" for v in xyz)
+    rpy_s = " ".join(f"{v:.17g}" for v in rpy)
     axis = "1 0 0" if kind == "prismatic" else "0 0 1"
     return (f'  <joint name={quoteattr(name)} type="{kind}">\n'
             f'    <parent link={quoteattr(parent)}/><child link={quoteattr(child)}/>\n'
