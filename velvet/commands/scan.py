@@ -1,2 +1,138 @@
-def register(subparsers, parents):
-    pass
+"""``velvet scan DATASET --name NAME --db DB``: register, fuse, track, mesh and store an object model."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from ..datasets import open_dataset
+from ..errors import AcquisitionError, ConfigError, DatabaseError
+from ..fileio import atomic_write_bytes, atomic_write_json, write_config
+from ..tsdf import TSDFConfig
+from ..tsdf.config import MeshConfig, TrackerConfig
+from ..tsdf.scan import scan_object
+from ..viz import Recorder
+
+log = logging.getLogger(__name__)
+
+
+def register(subparsers, parents) -> None:
+    parser = subparsers.add_parser(
+        "scan", parents=parents, help="scan an object among markers into the model database",
+        description=(
+            "The scan-an-object pipeline: detect the ArUco markers, build the marker map from this recording (or "
+            "register against --map), find the object above the marker plane near the markers' centre (or use "
+            "--box), fuse the views into a TSDF while the SDF tracker refines each marker pose, mesh it with "
+            "marching tetrahedra, clean it up, close the unseen bottom on the table, and store the mesh (object "
+            "frame: base centre on the table, z up) with provenance and metrics in the database. Writes a JSON "
+            "report (with T_world_object) and the resolved config."
+        ),
+        epilog="example: velvet scan out/scan --name keg --db out/velvet.db --map out/map.json --mesh-out keg.ply",
+    )
+    parser.add_argument("dataset", type=Path, help="dataset folder (camera.json, markers.json, color/, depth/)")
+    parser.add_argument("--name", required=True, help="object name in the database")
+    parser.add_argument("--db", type=Path, required=True, help="model database (created if missing)")
+    parser.add_argument("--map", type=Path, default=None,
+                        help="fixed marker map (map.json from `velvet markers`); default: build one from this recording")
+    parser.add_argument("--mesh-out", type=Path, default=None, help="also write the mesh (object frame) as PLY")
+    parser.add_argument("--report", type=Path, default=None,
+                        help="JSON report (default: <db folder>/<name>.scan.json)")
+    parser.add_argument("--replace", action="store_true", help="replace an object of that name in the database")
+    parser.add_argument("--box", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
+                        default=None, help="volume bounds in the map's world frame (metres; z = 0 is the table)")
+    parser.add_argument("--voxel-size", type=float, default=TSDFConfig.voxel_size_m, help="voxel edge, metres")
+    parser.add_argument("--no-track", action="store_true", help="fuse the marker poses as they are")
+    parser.add_argument("--no-close-bottom", action="store_true", help="leave the unseen bottom open")
+    parser.add_argument("--target-faces", type=int, default=MeshConfig.target_faces,
+                        help="decimate to about this many faces (0 = keep all)")
+    parser.add_argument("--max-memory-gb", type=float, default=TSDFConfig.max_memory_bytes / 1024**3,
+                        help="refuse volumes needing more memory than this")
+    parser.set_defaults(func=run)
+
+
+def _config(args) -> TSDFConfig:
+    if not args.voxel_size > 0:
+        raise ConfigError(f"--voxel-size must be positive, got {args.voxel_size}")
+    scale = args.voxel_size / TSDFConfig.voxel_size_m
+    return TSDFConfig(voxel_size_m=args.voxel_size, truncation_m=TSDFConfig.truncation_m * scale,
+                      truncation_neg_m=TSDFConfig.truncation_neg_m * scale,
+                      max_memory_bytes=int(args.max_memory_gb * 1024**3),
+                      tracker=TrackerConfig(enabled=not args.no_track),
+                      mesh=MeshConfig(target_faces=args.target_faces, close_bottom=not args.no_close_bottom))
+
+
+def _versions() -> dict:
+    import numba
+    import open3d
+
+    return {"velvet": __version__, "numpy": np.__version__, "numba": numba.__version__, "open3d": open3d.__version__,
+            "python": platform.python_version()}
+
+
+def run(args: argparse.Namespace, recorder: Recorder) -> int:
+    from ..acquisition import AcquisitionConfig, MarkerMap, build_marker_map, register_views
+    from ..db import ModelDatabase, validate_name
+
+    t_start = time.perf_counter()
+    name = validate_name(args.name)
+    config = _config(args)
+    dataset = open_dataset(args.dataset)
+    # refuse a duplicate name before any work (and again, atomically, when storing)
+    if args.db.exists() and not args.replace:
+        with ModelDatabase.open(args.db, create=False, readonly=True) as db:
+            if db.has_object(name):
+                raise DatabaseError(f"{args.db}: an object named {name!r} is already stored; pass --replace to "
+                                    "replace it (its scans, features and grasps go with it) or choose another --name")
+    acquisition_config = AcquisitionConfig()
+    t0 = time.perf_counter()
+    if args.map is not None:
+        registration = register_views(dataset, MarkerMap.load(args.map), config=acquisition_config, recorder=recorder)
+    else:
+        registration = build_marker_map(dataset, config=acquisition_config, recorder=recorder)
+    t_registration = time.perf_counter() - t0
+    if not registration.views:
+        reasons = "; ".join(f"frame {k}: {v}" for k, v in list(sorted(registration.unregistered.items()))[:3])
+        raise AcquisitionError(f"{dataset.root}: no view could be registered ({reasons}); check markers.json and that "
+                               "the markers are visible" + (f" and belong to {args.map}" if args.map else ""))
+    views = [(v.index, v.T_world_camera) for v in registration.views]
+    box = None if args.box is None else (np.array(args.box[:3]), np.array(args.box[3:]))
+    result = scan_object(dataset, views, T_world_marker=registration.marker_map.T_world_marker, config=config,
+                         box_world=box, recorder=recorder)
+    metrics = result.metrics()
+    metrics["views_registered"] = len(registration.views)
+    metrics["views_unregistered"] = {str(k): v for k, v in sorted(registration.unregistered.items())}
+    metrics["timings_s"] = dict(metrics["timings_s"], registration=t_registration)
+    provenance = {"source": "velvet scan", "dataset": str(dataset.root.resolve()),
+                  "map": None if args.map is None else str(args.map.resolve()),
+                  "T_world_object": result.T_world_object, "versions": _versions()}
+    config_dict = {"tsdf": dataclasses.asdict(config), "acquisition": dataclasses.asdict(acquisition_config)}
+    t_db = time.perf_counter()
+    with ModelDatabase.open(args.db, create=True) as db:
+        scan_id = db.store_scan(name, result.mesh, dataset=str(dataset.root.resolve()), config=config_dict,
+                                metrics=metrics, provenance=provenance, replace=args.replace)
+    metrics["timings_s"]["database"] = time.perf_counter() - t_db
+    metrics["timings_s"]["total"] = time.perf_counter() - t_start
+    if args.mesh_out is not None:
+        atomic_write_bytes(args.mesh_out, result.mesh.to_ply_bytes())
+    report_path = args.report or args.db.resolve().parent / f"{name}.scan.json"
+    report = {"name": name, "db": str(args.db), "scan_id": scan_id, "T_world_object": result.T_world_object,
+              "reference_marker_id": registration.marker_map.reference_id,
+              "T_world_support": result.T_world_support, "box_min_support_m": result.box_min_support,
+              "box_max_support_m": result.box_max_support, "metrics": metrics,
+              "registration": registration.report, "provenance": provenance,
+              "mesh_out": None if args.mesh_out is None else str(args.mesh_out)}
+    atomic_write_json(report_path, report)
+    write_config(report_path, config_dict)
+    summary = {"name": name, "scan_id": scan_id, "faces": len(result.mesh.faces),
+               "watertight": metrics["mesh"]["watertight"], "views_fused": metrics["views_fused"],
+               "seconds": round(metrics["timings_s"]["total"], 2), "report": str(report_path)}
+    print(json.dumps(summary))
+    return 0

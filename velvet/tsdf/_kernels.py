@@ -370,3 +370,64 @@ def raycast(sdf, weight, origin, voxel_size, R_vc, t_vc, fx, fy, cx, cy, width, 
                     step = min_step
                 z += step
     return depth, normals
+
+
+@njit(cache=CACHE, fastmath=True)
+def gauss_newton_terms(sdf, weight, points, R, t, origin, voxel_size, min_weight, band_pos, band_neg, huber,
+                       pivot):
+    """Normal equations of the point-to-SDF residuals of (N, 3) camera-frame ``points`` mapped by (R, t) into
+    the volume frame: returns (H (6, 6), b (6,), Huber cost sum, points used, centroid (3,) of used points).
+
+    J_i = [(x_i - pivot) x g_i, g_i] with g_i the trilinear SDF gradient; IRLS Huber weights with ``huber``.
+    Points whose cell is not fully observed or whose SDF is outside (-band_neg, band_pos) are not used.
+    """
+    H = np.zeros((6, 6))
+    b = np.zeros(6)
+    centroid = np.zeros(3)
+    cost = 0.0
+    n = 0
+    inv = 1.0 / voxel_size
+    J = np.empty(6)
+    for p in range(points.shape[0]):
+        px, py, pz = points[p, 0], points[p, 1], points[p, 2]
+        x = R[0, 0] * px + R[0, 1] * py + R[0, 2] * pz + t[0]
+        y = R[1, 0] * px + R[1, 1] * py + R[1, 2] * pz + t[1]
+        z = R[2, 0] * px + R[2, 1] * py + R[2, 2] * pz + t[2]
+        ok, r, ga, gb, gc = trilinear(sdf, weight, (x - origin[0]) * inv, (y - origin[1]) * inv,
+                                      (z - origin[2]) * inv, min_weight)
+        if not ok or r >= band_pos or r <= -band_neg:
+            continue
+        ga *= inv
+        gb *= inv
+        gc *= inv
+        dx = x - pivot[0]
+        dy = y - pivot[1]
+        dz = z - pivot[2]
+        J[0] = dy * gc - dz * gb
+        J[1] = dz * ga - dx * gc
+        J[2] = dx * gb - dy * ga
+        J[3] = ga
+        J[4] = gb
+        J[5] = gc
+        a = abs(r)
+        if a <= huber:
+            w = 1.0
+            cost += 0.5 * r * r
+        else:
+            w = huber / a
+            cost += huber * (a - 0.5 * huber)
+        for i in range(6):
+            wi = w * J[i]
+            b[i] += wi * r
+            for j in range(i, 6):
+                H[i, j] += wi * J[j]
+        centroid[0] += x
+        centroid[1] += y
+        centroid[2] += z
+        n += 1
+    for i in range(6):
+        for j in range(i):
+            H[i, j] = H[j, i]
+    if n:
+        centroid /= n
+    return H, b, cost, n, centroid

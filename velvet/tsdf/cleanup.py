@@ -262,3 +262,28 @@ def _point_in_polygon(point: np.ndarray, polygon: np.ndarray) -> bool:
     xs2, ys2 = np.roll(xs, -1), np.roll(ys, -1)
     crosses = ((ys > y) != (ys2 > y)) & (x < (xs2 - xs) * (y - ys) / np.where(ys2 != ys, ys2 - ys, 1.0) + xs)
     return bool(np.count_nonzero(crosses) % 2)
+
+
+def fill_small_holes(mesh: Mesh, *, max_vertices: int) -> tuple[Mesh, int]:
+    """Close boundary loops of at most ``max_vertices`` vertices (small unobserved patches) with a fan
+    around their centroid; returns (mesh, holes filled)."""
+    if max_vertices < 3:
+        return mesh, 0
+    loops = [loop for loop in boundary_loops(mesh) if len(loop) <= max_vertices]
+    if not loops:
+        return mesh, 0
+    vertices = [mesh.vertices]
+    colors = None if mesh.vertex_colors is None else [mesh.vertex_colors]
+    faces = [mesh.faces]
+    n = len(mesh.vertices)
+    for loop in loops:
+        vertices.append(mesh.vertices[loop].mean(axis=0)[None])
+        if colors is not None:
+            colors.append(np.round(mesh.vertex_colors[loop].mean(axis=0))[None].astype(np.uint8))
+        # boundary edge a -> b (as in its face) gets the triangle (b, a, centre)
+        a = loop
+        b = np.roll(loop, -1)
+        faces.append(np.stack([b, a, np.full(len(loop), n)], axis=1))
+        n += 1
+    out = Mesh(np.concatenate(vertices), np.concatenate(faces), None if colors is None else np.concatenate(colors))
+    return out, len(loops)

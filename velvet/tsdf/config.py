@@ -30,6 +30,9 @@ class TrackerConfig:
         damping: damping lambda of the normal equations (the paper's 0.01), applied Marquardt-style as
             H + lambda diag(H), so rotation and translation are damped alike.
         min_step: stop when the twist update's norm falls below this (the paper's 1e-4).
+        prior_translation_m, prior_rotation_rad: standard deviations of the prior at the initial (marker)
+            pose: how far the marker registration may plausibly be off. The data term dominates wherever the
+            surface constrains the pose; the prior holds the free directions of symmetric objects.
         min_points: fewer valid points than this at a stride and the view is not refined.
         min_weight: model voxels with less accumulated weight do not count (half-seen voxels are noisy).
         flag_translation_m, flag_rotation_rad: a correction larger than either is flagged in the report.
@@ -44,6 +47,8 @@ class TrackerConfig:
     huber_delta_m: float = 0.02 * 0.10
     damping: float = 0.01
     min_step: float = 1e-4
+    prior_translation_m: float = 0.005
+    prior_rotation_rad: float = float(np.deg2rad(2.0))
     min_points: int = 200
     min_weight: float = 0.5
     flag_translation_m: float = 0.005
@@ -74,6 +79,8 @@ class MeshConfig:
             0.5 / -0.53 are Taubin's classic values).
         target_faces: decimate to about this many faces (open3d quadric decimation); 0 = no decimation.
         close_bottom: close the unseen bottom of the object on the support plane (watertight model).
+        max_hole_vertices: other boundary loops (patches no view saw) of at most this many vertices are
+            closed by a fan; 120 vertices at ~1.5 mm spacing is a hole of up to ~5 cm across. 0 = none.
     """
 
     min_weight: float = 0.0
@@ -83,6 +90,7 @@ class MeshConfig:
     taubin_mu: float = -0.53
     target_faces: int = 0
     close_bottom: bool = True
+    max_hole_vertices: int = 120
 
     def __post_init__(self) -> None:
         if not (self.taubin_lambda > 0 > self.taubin_mu and -self.taubin_mu >= self.taubin_lambda):

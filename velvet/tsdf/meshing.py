@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from ..errors import ReconstructionError
 from ..mesh import Mesh
 from . import _kernels
-from .cleanup import BottomClosure, close_bottom, decimate, remove_small_components, taubin_smooth
+from .cleanup import BottomClosure, close_bottom, decimate, fill_small_holes, remove_small_components, taubin_smooth
 from .config import MeshConfig
 from .marching import marching_tetrahedra
 from .volume import TSDFVolume
@@ -31,12 +31,14 @@ class MeshResult:
         raw_faces: faces straight out of marching tetrahedra.
         bottom: what closing the bottom did (None when not asked).
         watertight: every edge shared by exactly two faces with opposite directions.
+        holes_filled: small boundary loops (unobserved patches) closed by a fan.
     """
 
     mesh: Mesh
     raw_faces: int
     bottom: BottomClosure | None
     watertight: bool
+    holes_filled: int = 0
 
 
 def is_watertight(mesh: Mesh) -> bool:
@@ -79,4 +81,6 @@ def extract_mesh(volume: TSDFVolume, *, config: MeshConfig = MeshConfig(), suppo
     if config.close_bottom and support_z is not None:
         mesh, bottom = close_bottom(mesh, bottom_z=float(volume.origin_volume[2]), support_z=float(support_z),
                                     tolerance=_BOTTOM_TOLERANCE_VOXELS * volume.voxel_size_m)
-    return MeshResult(mesh=mesh, raw_faces=len(raw.faces), bottom=bottom, watertight=is_watertight(mesh))
+    mesh, holes = fill_small_holes(mesh, max_vertices=config.max_hole_vertices)
+    return MeshResult(mesh=mesh, raw_faces=len(raw.faces), bottom=bottom, watertight=is_watertight(mesh),
+                      holes_filled=holes)

@@ -86,6 +86,7 @@ class FusionResult:
             "views_flagged": sorted(int(i) for i, t in self.tracking.items() if t.flagged),
             "median_correction_mm": float(np.median([1000 * t.translation_m for t in corrections])) if corrections else 0.0,
             "median_correction_deg": float(np.median([np.rad2deg(t.rotation_rad) for t in corrections])) if corrections else 0.0,
+            "median_camera_shift_mm": float(np.median([1000 * t.camera_shift_m for t in corrections])) if corrections else 0.0,
             "per_view": {str(i): t.to_dict() for i, t in sorted(self.tracking.items())},
         }
 

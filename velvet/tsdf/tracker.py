@@ -8,7 +8,9 @@ which decouples rotation from translation):
     T <- T_pivot exp(xi) T_pivot^-1 T,     J_i = [ (x_i - c) x g_i , g_i ],   g_i = grad SDF(x_i)
 
 Only points whose trilinear cell is observed and whose SDF lies inside the non-truncated band count.
-A refinement is kept only when it lowers the robust cost at full resolution (and keeps most points);
+A Gaussian prior at the initial (marker) pose, with the marker registration's uncertainty, keeps the
+directions that the geometry leaves unconstrained (rotation of a keg about its axis) where the markers put
+them. A refinement is kept only when it lowers the robust cost at full resolution (and keeps most points);
 a correction above the flag thresholds is flagged, one above the reject thresholds is not applied.
 """
 
@@ -22,7 +24,8 @@ import numpy as np
 from .. import geometry
 from ..camera import PinholeCamera
 from .config import TrackerConfig
-from .volume import TSDFVolume, sample_sdf
+from . import _kernels
+from .volume import TSDFVolume
 
 log = logging.getLogger(__name__)
 
@@ -43,7 +46,9 @@ class TrackingResult:
     Attributes:
         T_world_camera: (4, 4) the pose to use (refined when accepted, else the initial one).
         T_world_camera_initial: (4, 4) the pose given.
-        translation_m: camera-centre shift of the refinement (even when not accepted).
+        translation_m: how far the refinement moves the model points the view sees (the displacement of their
+            centroid, the pivot), metres, even when not accepted; the camera centre moves more when the
+            correction turns about the object (``camera_shift_m``).
         rotation_rad: rotation angle of the refinement.
         cost_before, cost_after: mean Huber cost (m^2) at full resolution before / after.
         points_before, points_after: valid points at full resolution.
@@ -57,6 +62,7 @@ class TrackingResult:
     T_world_camera_initial: np.ndarray
     translation_m: float
     rotation_rad: float
+    camera_shift_m: float
     cost_before: float
     cost_after: float
     points_before: int
@@ -68,34 +74,64 @@ class TrackingResult:
 
     def to_dict(self) -> dict:
         return {"translation_mm": 1000 * self.translation_m, "rotation_deg": float(np.rad2deg(self.rotation_rad)),
+                "camera_shift_mm": 1000 * self.camera_shift_m,
                 "cost_before": self.cost_before, "cost_after": self.cost_after,
                 "points_before": self.points_before, "points_after": self.points_after,
                 "iterations": self.iterations, "accepted": self.accepted, "flagged": self.flagged,
                 "reason": self.reason}
 
 
-def _huber(r: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray]:
-    """(cost, IRLS weight) per residual."""
-    a = np.abs(r)
-    small = a <= delta
-    cost = np.where(small, 0.5 * r * r, delta * (a - 0.5 * delta))
-    weight = np.where(small, 1.0, delta / np.maximum(a, 1e-30))
-    return cost, weight
+#: Points are pre-selected by the initial pose: only those within this margin (m) of the volume's box can
+#: reach it during refinement (corrections beyond the reject threshold are refused anyway).
+_BOX_MARGIN_M = 0.03
 
 
-def _residuals(volume: TSDFVolume, points_camera: np.ndarray, T_world_camera: np.ndarray, config: TrackerConfig):
-    points_world = geometry.transform_points(T_world_camera, points_camera)
-    values, grads, valid = sample_sdf(volume, points_world, min_weight=config.min_weight)
-    band = (values < _BAND_FRACTION * volume.truncation_m) & (values > -_BAND_FRACTION * volume.truncation_neg_m)
-    valid &= band
-    return points_world[valid], values[valid], grads[valid]
+def _select_points(volume: TSDFVolume, depth: np.ndarray, camera: PinholeCamera, T_volume_camera: np.ndarray,
+                   stride: int) -> np.ndarray:
+    """(N, 3) camera-frame points of the pixels (every ``stride``-th) that can reach the volume's box.
+
+    The box, widened by _BOX_MARGIN_M, is projected into the image: only the pixels of its bounding
+    rectangle with depths within its depth range are lifted (cheap: no transform of the whole image).
+    """
+    lo, hi = volume.bounds_volume
+    lo, hi = lo - _BOX_MARGIN_M, hi + _BOX_MARGIN_M
+    corners = np.array([[hi[0] if c & 1 else lo[0], hi[1] if c & 2 else lo[1], hi[2] if c & 4 else lo[2]]
+                        for c in range(8)])
+    corners_camera = geometry.transform_points(geometry.invert(T_volume_camera), corners)
+    z = corners_camera[:, 2]
+    if np.all(z <= 0):
+        return np.zeros((0, 3))
+    if np.any(z <= 0):
+        u0, v0, u1, v1 = 0, 0, camera.width - 1, camera.height - 1
+    else:
+        uv, _ = camera.project(corners_camera)
+        u0, v0 = np.maximum(np.floor(uv.min(axis=0)).astype(int), 0)
+        u1 = min(int(np.ceil(uv[:, 0].max())), camera.width - 1)
+        v1 = min(int(np.ceil(uv[:, 1].max())), camera.height - 1)
+    if u0 > u1 or v0 > v1:
+        return np.zeros((0, 3))
+    # align the crop to the stride grid of the whole image
+    u0 -= u0 % stride
+    v0 -= v0 % stride
+    crop = depth[v0:v1 + 1:stride, u0:u1 + 1:stride]
+    vs, us = np.nonzero((crop >= max(z.min(), 1e-6)) & (crop <= z.max()))
+    d = crop[vs, us].astype(np.float64)
+    u = u0 + us * stride
+    v = v0 + vs * stride
+    return np.ascontiguousarray(np.stack([(u - camera.cx) / camera.fx * d, (v - camera.cy) / camera.fy * d, d], axis=1))
 
 
-def _cost(volume, points_camera, T, config) -> tuple[float, int]:
-    _, r, _ = _residuals(volume, points_camera, T, config)
-    if len(r) == 0:
-        return float("inf"), 0
-    return float(_huber(r, config.huber_delta_m)[0].mean()), len(r)
+def _terms(volume, points, T_volume_camera, config, pivot):
+    return _kernels.gauss_newton_terms(
+        volume.sdf, volume.weight, points, np.ascontiguousarray(T_volume_camera[:3, :3]),
+        np.ascontiguousarray(T_volume_camera[:3, 3]), volume.origin_volume, volume.voxel_size_m, config.min_weight,
+        _BAND_FRACTION * volume.truncation_m, _BAND_FRACTION * volume.truncation_neg_m, config.huber_delta_m,
+        np.asarray(pivot, dtype=np.float64))
+
+
+def _cost(volume, points, T_volume_camera, config) -> tuple[float, int]:
+    _, _, cost, n, _ = _terms(volume, points, T_volume_camera, config, np.zeros(3))
+    return (cost / n if n else float("inf")), int(n)
 
 
 def refine_pose(volume: TSDFVolume, depth_m: np.ndarray, camera: PinholeCamera, T_world_camera: np.ndarray, *,
@@ -103,55 +139,70 @@ def refine_pose(volume: TSDFVolume, depth_m: np.ndarray, camera: PinholeCamera, 
                 ) -> TrackingResult:
     """Refine ``T_world_camera`` (4, 4) of a depth image (H, W) metres against ``volume`` (frame-to-model)."""
     T0 = np.asarray(T_world_camera, dtype=np.float64)
+    T_world_volume = volume.T_world_volume
+    T_volume_world = geometry.invert(T_world_volume)
     depth = np.asarray(depth_m, dtype=np.float32)
     depth = np.where((depth >= depth_range_m[0]) & (depth <= depth_range_m[1]), depth, 0.0)
-    full_points = camera.backproject_depth(depth)[0]
-    cost0, n0 = _cost(volume, full_points, T0, config)
+    Tv0 = T_volume_world @ T0
+    full_points = _select_points(volume, depth, camera, Tv0, 1)
+    cost0, n0 = _cost(volume, full_points, Tv0, config)
 
-    def result(T, accepted, reason, cost1=float("nan"), n1=0, iterations=0):
+    def moved(Tv):
+        """(displacement of the pivot, rotation angle) of the refinement Tv relative to Tv0."""
+        delta = Tv @ geometry.invert(Tv0)
+        return float(np.linalg.norm(geometry.transform_points(delta, pivot[None])[0] - pivot)), \
+            geometry.rotation_distance(Tv, Tv0)
+
+    def result(Tv, accepted, reason, cost1=float("nan"), n1=0, iterations=0):
+        T = T_world_volume @ Tv
+        translation, rotation = moved(Tv)
         return TrackingResult(
             T_world_camera=T if accepted else T0, T_world_camera_initial=T0,
-            translation_m=geometry.translation_distance(T, T0), rotation_rad=geometry.rotation_distance(T, T0),
+            translation_m=translation, rotation_rad=rotation,
+            camera_shift_m=geometry.translation_distance(T, T0),
             cost_before=cost0, cost_after=cost1, points_before=n0, points_after=n1, iterations=iterations,
             accepted=accepted,
-            flagged=bool(geometry.translation_distance(T, T0) > config.flag_translation_m
-                         or geometry.rotation_distance(T, T0) > config.flag_rotation_rad),
+            flagged=bool(translation > config.flag_translation_m or rotation > config.flag_rotation_rad),
             reason=reason)
 
+    pivot = np.zeros(3)
+
     if n0 < config.min_points:
-        return result(T0, False, f"only {n0} points of the view meet the model (need {config.min_points})",
+        return result(Tv0, False, f"only {n0} points of the view meet the model (need {config.min_points})",
                       cost0, n0)
-    T = T0.copy()
+    Tv = Tv0.copy()
     iterations = 0
+    _, _, _, _, pivot = _terms(volume, full_points, Tv0, config, pivot)
+    T_pivot = geometry.make_transform(translation=pivot)
+    T_pivot_inv = geometry.invert(T_pivot)
+    Tv0_inv = geometry.invert(Tv0)
+    prior = np.diag([config.prior_rotation_rad**-2] * 3 + [config.prior_translation_m**-2] * 3)
     for stride, max_iter in zip(config.pixel_steps, config.max_iterations):
-        points = camera.backproject_depth(depth, stride=stride)[0]
+        points = _select_points(volume, depth, camera, Tv0, stride)
         for _ in range(max_iter):
-            x, r, g = _residuals(volume, points, T, config)
-            if len(r) < config.min_points:
+            H, b, _, n, _ = _terms(volume, points, Tv, config, pivot)
+            if n < config.min_points:
                 break
             iterations += 1
-            pivot = x.mean(axis=0)
-            J = np.concatenate([np.cross(x - pivot, g), g], axis=1)
-            _, w = _huber(r, config.huber_delta_m)
-            Jw = J * w[:, None]
-            H = Jw.T @ J / len(r)
-            b = Jw.T @ r / len(r)
-            H[np.diag_indices(6)] *= 1.0 + config.damping  # Marquardt: scale-free in rotation vs translation
+            # MAP step: data term (residual sigma = the Huber threshold) + prior at the initial (marker) pose,
+            # which holds the directions the geometry leaves free (a keg turning about its axis)
+            xi_acc = geometry.log_se3(T_pivot_inv @ Tv @ Tv0_inv @ T_pivot)
+            A = H / config.huber_delta_m**2 + prior
+            g = b / config.huber_delta_m**2 + prior @ xi_acc
+            A[np.diag_indices(6)] *= 1.0 + config.damping  # Marquardt: scale-free in rotation vs translation
             try:
-                xi = -np.linalg.solve(H, b)
+                xi = -np.linalg.solve(A, g)
             except np.linalg.LinAlgError:
                 break
-            T_pivot = geometry.make_transform(translation=pivot)
-            T = T_pivot @ geometry.exp_se3(xi) @ geometry.invert(T_pivot) @ T
+            Tv = T_pivot @ geometry.exp_se3(xi) @ T_pivot_inv @ Tv
             if np.linalg.norm(xi) < config.min_step:
                 break
-    cost1, n1 = _cost(volume, full_points, T, config)
-    translation = geometry.translation_distance(T, T0)
-    rotation = geometry.rotation_distance(T, T0)
+    cost1, n1 = _cost(volume, full_points, Tv, config)
+    translation, rotation = moved(Tv)
     if not (cost1 < cost0 and n1 >= _MIN_KEPT_POINTS * n0):
-        return result(T, False, f"refinement did not lower the residual (cost {cost0:.3g} -> {cost1:.3g}, "
-                                f"points {n0} -> {n1})", cost1, n1, iterations)
+        return result(Tv, False, f"refinement did not lower the residual (cost {cost0:.3g} -> {cost1:.3g}, "
+                                 f"points {n0} -> {n1})", cost1, n1, iterations)
     if translation > config.reject_translation_m or rotation > config.reject_rotation_rad:
-        return result(T, False, f"correction of {1000 * translation:.1f} mm / {np.rad2deg(rotation):.2f} deg exceeds "
-                                "the reject thresholds", cost1, n1, iterations)
-    return result(T, True, "", cost1, n1, iterations)
+        return result(Tv, False, f"correction of {1000 * translation:.1f} mm / {np.rad2deg(rotation):.2f} deg exceeds "
+                                 "the reject thresholds", cost1, n1, iterations)
+    return result(Tv, True, "", cost1, n1, iterations)

@@ -1,0 +1,116 @@
+"""Scan an object: registered views -> object box -> fusion with tracking -> clean mesh in the object frame.
+
+The object frame is the base centre on the support (table) plane, z up; ``T_world_object`` places it in
+the marker map's world frame. Pure apart from reading frames from the dataset.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .. import geometry
+from ..errors import ReconstructionError
+from ..mesh import Mesh
+from ..viz import NullRecorder, Recorder
+from .config import TSDFConfig
+from .meshing import MeshResult, extract_mesh
+from .pipeline import BoxEstimate, FusionResult, find_object_box, fuse_views, object_frame, support_frame
+from .volume import allocate_volume, volume_memory_bytes
+
+log = logging.getLogger(__name__)
+
+__all__ = ["ScanResult", "scan_object"]
+
+
+@dataclass(frozen=True)
+class ScanResult:
+    """A scanned object model.
+
+    Attributes:
+        mesh: (object frame) the cleaned, optionally watertight mesh, metres.
+        T_world_object: (4, 4) the object frame in the map's world frame.
+        T_world_support: (4, 4) the support frame (volume frame) in the world.
+        box_min_support, box_max_support: (3,) the fused box in the support frame, metres.
+        fusion: per-view poses, tracking and skipped views.
+        meshing: marching-tetrahedra / clean-up outcome.
+        timings_s: seconds per stage.
+    """
+
+    mesh: Mesh
+    T_world_object: np.ndarray
+    T_world_support: np.ndarray
+    box_min_support: np.ndarray
+    box_max_support: np.ndarray
+    fusion: FusionResult
+    meshing: MeshResult
+    timings_s: dict = field(default_factory=dict)
+
+    def metrics(self) -> dict:
+        """JSON-able figures of the scan."""
+        m = self.mesh
+        extent = (m.bounds()[1] - m.bounds()[0]).tolist() if not m.is_empty else [0.0, 0.0, 0.0]
+        return {
+            "views_fused": len(self.fusion.T_world_camera),
+            "views_skipped": {str(k): v for k, v in sorted(self.fusion.skipped.items())},
+            "volume_voxels": list(self.fusion.volume.dims),
+            "volume_memory_mb": volume_memory_bytes(self.fusion.volume.dims,
+                                                    color=self.fusion.volume.color is not None) / 1e6,
+            "observed_fraction": self.fusion.volume.observed_fraction(),
+            "mesh": {"vertices": len(m.vertices), "faces": len(m.faces), "raw_faces": self.meshing.raw_faces,
+                     "watertight": self.meshing.watertight, "area_m2": m.area(),
+                     "volume_m3": m.volume() if self.meshing.watertight else None, "extent_m": extent,
+                     "bottom_closed": None if self.meshing.bottom is None else self.meshing.bottom.loops_closed,
+                     "holes_filled": self.meshing.holes_filled},
+            "tracking": self.fusion.tracking_report(),
+            "timings_s": self.timings_s,
+        }
+
+
+def scan_object(dataset, views: list[tuple[int, np.ndarray]], *, T_world_marker: dict[int, np.ndarray] | None,
+                config: TSDFConfig = TSDFConfig(), box_world: tuple[np.ndarray, np.ndarray] | None = None,
+                recorder: Recorder = NullRecorder()) -> ScanResult:
+    """Fuse the registered ``views`` [(frame index, T_world_camera)] of ``dataset`` into an object model.
+
+    The volume is bounded by ``box_world`` (min, max corners in the world frame, whose z = 0 plane is then
+    the support) or found automatically above the plane of the markers ``T_world_marker``.
+    Raises ReconstructionError when there is nothing to fuse or no surface, ConfigError when the volume
+    would not fit in memory.
+    """
+    if not views:
+        raise ReconstructionError(f"{dataset.root}: no registered view to fuse; the markers were not found in any "
+                                  "frame (see the registration report for the reason per frame)")
+    t0 = time.perf_counter()
+    if box_world is not None:
+        T_world_support = np.eye(4)
+        box = BoxEstimate(np.asarray(box_world[0], float), np.asarray(box_world[1], float), 0, 0)
+    else:
+        if not T_world_marker:
+            raise ReconstructionError("no marker poses to find the support plane from; give a box (--box)")
+        T_world_support = support_frame(T_world_marker)
+        T_support_world = geometry.invert(T_world_support)
+        centres = np.array([geometry.translation_of(T_support_world @ T) for T in T_world_marker.values()])
+        box = find_object_box(dataset, views, T_world_support, marker_centres_support=centres, config=config)
+    t1 = time.perf_counter()
+    volume = allocate_volume(box.box_min, box.box_max, config=config, T_world_volume=T_world_support)
+    log.info("object box %s .. %s m (support frame): %s voxels", np.round(box.box_min, 3).tolist(),
+             np.round(box.box_max, 3).tolist(), volume.dims)
+    recorder.boxes("world/tsdf/box", centers=[geometry.transform_points(T_world_support, ((box.box_min + box.box_max) / 2)[None])[0]],
+                   half_sizes=[(box.box_max - box.box_min) / 2], static=True)
+    fusion = fuse_views(dataset, views, volume, config=config, recorder=recorder)
+    t2 = time.perf_counter()
+    # the support plane is z = 0 of the volume frame (auto box: the marker plane; user box: world z = 0)
+    meshing = extract_mesh(volume, config=config.mesh, support_z=0.0, threads=config.threads)
+    T_support_object = object_frame(meshing.mesh)
+    mesh_object = meshing.mesh.transformed(geometry.invert(T_support_object))
+    t3 = time.perf_counter()
+    T_world_object = T_world_support @ T_support_object
+    recorder.mesh("world/tsdf/mesh", *(lambda m: (m.vertices, m.faces))(mesh_object.transformed(T_world_object)),
+                  vertex_colors=mesh_object.vertex_colors, static=True)
+    timings = {"box": t1 - t0, "fusion": t2 - t1, "meshing": t3 - t2, **{f"fusion_{k}": v for k, v in fusion.timings_s.items()}}
+    return ScanResult(mesh=mesh_object, T_world_object=T_world_object, T_world_support=T_world_support,
+                      box_min_support=box.box_min, box_max_support=box.box_max, fusion=fusion, meshing=meshing,
+                      timings_s=timings)
