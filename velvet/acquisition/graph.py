@@ -32,6 +32,7 @@ from typing import Sequence
 
 import gtsam
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from .. import geometry
 from ..camera import PinholeCamera
@@ -42,7 +43,7 @@ from .observation import MarkerObservation, marker_corners_marker
 
 log = logging.getLogger(__name__)
 
-__all__ = ["solve_marker_graph", "register_with_map", "observation_residual", "medoid_pose"]
+__all__ = ["solve_marker_graph", "register_with_map", "batch_residuals", "medoid_pose"]
 
 #: Metres per radian when ranking candidate poses by a single distance (a 0.1 m marker-to-camera
 #: lever arm turns 1 rad into 0.1 m): used only to pick the medoid of initial guesses.
@@ -93,27 +94,72 @@ def medoid_pose(poses: Sequence[np.ndarray]) -> np.ndarray:
     return P[int(np.argmin((dt + MEDOID_METRES_PER_RADIAN * dr).sum(axis=1)))]
 
 
-def observation_residual(obs: MarkerObservation, T_world_camera: np.ndarray, T_world_marker: np.ndarray,
-                         extra_covariance: np.ndarray | None = None) -> dict:
-    """How far an observation is from the solved poses: chi-square, translation (m), rotation (rad).
+def _batch_log_se3(T: np.ndarray) -> np.ndarray:
+    """(K, 6) twists (omega, v) of a (K, 4, 4) stack; the batched form of geometry.log_se3."""
+    omega = Rotation.from_matrix(T[:, :3, :3]).as_rotvec()
+    theta = np.linalg.norm(omega, axis=1)
+    W = np.zeros((len(T), 3, 3))
+    W[:, 0, 1], W[:, 0, 2] = -omega[:, 2], omega[:, 1]
+    W[:, 1, 0], W[:, 1, 2] = omega[:, 2], -omega[:, 0]
+    W[:, 2, 0], W[:, 2, 1] = -omega[:, 1], omega[:, 0]
+    half = theta / 2.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        coef = np.where(theta < 1e-10, 1.0 / 12.0, (1.0 - half / np.tan(half)) / theta**2)
+    V_inv = np.eye(3)[None] - 0.5 * W + coef[:, None, None] * (W @ W)
+    return np.concatenate([omega, np.einsum("kij,kj->ki", V_inv, T[:, :3, 3])], axis=1)
 
-    The 6-D error is Log(T_measured^-1 T_predicted) with T_predicted = T_camera_world T_world_marker,
-    whitened by the observation covariance (+ ``extra_covariance``, e.g. the map marker's).
+
+def batch_residuals(observations: Sequence[MarkerObservation], T_world_camera: np.ndarray, T_world_marker: np.ndarray,
+                    *, extra_covariance: np.ndarray | None = None, camera: PinholeCamera | None = None) -> dict:
+    """How far each observation is from solved poses, for K observations at once.
+
+    Args:
+        T_world_camera, T_world_marker: (K, 4, 4) the solved poses of each observation's view and marker.
+        extra_covariance: (K, 6, 6) added to each observation covariance (e.g. the map marker's), or None.
+        camera: with it, also the corner reprojection errors.
+    Returns:
+        {"chi2": (K,) whitened squared 6-D error Log(T_measured^-1 T_predicted),
+         "translation_m": (K,), "rotation_rad": (K,), "reprojection_sq_px2": (K, 4) (with camera)}
     """
-    T_pred = geometry.invert(T_world_camera) @ T_world_marker
-    error = geometry.log_se3(geometry.invert(obs.T_camera_marker) @ T_pred)
-    cov = obs.covariance if extra_covariance is None else obs.covariance + extra_covariance
-    chi2 = float(error @ np.linalg.solve(cov, error))
-    return {"chi2": chi2,
-            "translation_m": geometry.translation_distance(T_pred, obs.T_camera_marker),
-            "rotation_rad": geometry.rotation_distance(T_pred, obs.T_camera_marker)}
+    K = len(observations)
+    if K == 0:
+        return {"chi2": np.zeros(0), "translation_m": np.zeros(0), "rotation_rad": np.zeros(0),
+                "reprojection_sq_px2": np.zeros((0, 4))}
+    measured = np.stack([o.T_camera_marker for o in observations])
+    predicted = geometry.invert(T_world_camera) @ T_world_marker
+    error = _batch_log_se3(geometry.invert(measured) @ predicted)
+    cov = np.stack([o.covariance for o in observations])
+    if extra_covariance is not None:
+        cov = cov + extra_covariance
+    chi2 = np.einsum("ki,ki->k", error, np.linalg.solve(cov, error[:, :, None])[:, :, 0])
+    out = {"chi2": chi2, "translation_m": np.linalg.norm(predicted[:, :3, 3] - measured[:, :3, 3], axis=1),
+           "rotation_rad": np.linalg.norm(error[:, :3], axis=1)}
+    if camera is not None:
+        corners = np.stack([marker_corners_marker(o.length_m) for o in observations])  # (K, 4, 3)
+        pc = np.einsum("kij,knj->kni", predicted[:, :3, :3], corners) + predicted[:, None, :3, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = np.stack([camera.fx * pc[..., 0] / pc[..., 2] + camera.cx,
+                           camera.fy * pc[..., 1] / pc[..., 2] + camera.cy], axis=-1)
+        sq = np.sum((uv - np.stack([o.corners_px for o in observations])) ** 2, axis=-1)
+        sq[np.any(pc[..., 2] <= 0, axis=1)] = np.inf
+        out["reprojection_sq_px2"] = sq
+    return out
 
 
-def _reprojection_sq(obs: MarkerObservation, T_camera_marker: np.ndarray, camera: PinholeCamera) -> np.ndarray:
-    uv, z = camera.project(geometry.transform_points(T_camera_marker, marker_corners_marker(obs.length_m)))
-    if np.any(z <= 0):
-        return np.full(4, np.inf)
-    return np.sum((uv - obs.corners_px) ** 2, axis=1)
+def _outliers(residuals: dict, config: AcquisitionConfig) -> np.ndarray:
+    return np.flatnonzero((residuals["chi2"] > config.outlier_chi2)
+                          & ((residuals["translation_m"] > config.outlier_min_translation_m)
+                             | (np.degrees(residuals["rotation_rad"]) > config.outlier_min_rotation_deg)))
+
+
+def _reason(residuals: dict, i: int, config: AcquisitionConfig, suffix: str) -> str:
+    return (f"inconsistent with the map: chi2 {residuals['chi2'][i]:.1f} > {config.outlier_chi2}, "
+            f"{residuals['translation_m'][i] * 1000:.1f} mm, {np.degrees(residuals['rotation_rad'][i]):.2f} deg{suffix}")
+
+
+def _row(residuals: dict, i: int) -> dict:
+    return {"translation_mm": float(residuals["translation_m"][i] * 1000),
+            "rotation_deg": float(np.degrees(residuals["rotation_rad"][i])), "chi2": float(residuals["chi2"][i])}
 
 
 def _components(observations: Sequence[MarkerObservation]) -> list[tuple[set[int], set[int]]]:
@@ -263,25 +309,20 @@ def solve_marker_graph(observations: Sequence[MarkerObservation], *, frames: Seq
     rounds = 0
     while True:
         solution = _solve(active, reference_id, config)
-        residuals = [observation_residual(o, solution.views[o.view], solution.markers[o.marker_id]) for o in active]
-        outliers = [i for i, r in enumerate(residuals)
-                    if r["chi2"] > config.outlier_chi2
-                    and (r["translation_m"] > config.outlier_min_translation_m
-                         or np.degrees(r["rotation_rad"]) > config.outlier_min_rotation_deg)]
-        if not outliers or rounds >= config.max_outlier_rounds:
+        residuals = _solution_residuals(active, solution)
+        outliers = _outliers(residuals, config)
+        if not len(outliers) or rounds >= config.max_outlier_rounds:
             break
         rounds += 1
-        bad = set(outliers)
+        bad = set(outliers.tolist())
         for i in outliers:
-            r = residuals[i]
-            dropped.append((active[i], r, (f"inconsistent with the map: chi2 {r['chi2']:.1f} > {config.outlier_chi2}, "
-                                           f"{r['translation_m'] * 1000:.1f} mm, {np.degrees(r['rotation_rad']):.2f} deg "
-                                           "(moved marker, misread id or bad detection)")))
+            dropped.append((active[i], _row(residuals, i),
+                            _reason(residuals, i, config, " (moved marker, misread id or bad detection)")))
         active = [o for i, o in enumerate(active) if i not in bad]
         # dropping can disconnect parts of the graph: keep the reference's component
         comps = _components(active)
-        keep = next(c for c in comps if reference_id in c[1])
-        active = [o for o in active if o.marker_id in keep[1]]
+        keep = next((c for c in comps if reference_id in c[1]), None)
+        active = [o for o in active if keep is not None and o.marker_id in keep[1]]
         if not active:
             raise AcquisitionError("every observation of the reference component was inconsistent; the marker "
                                    "graph has no consistent solution")
@@ -293,17 +334,16 @@ def solve_marker_graph(observations: Sequence[MarkerObservation], *, frames: Seq
         lengths.setdefault(o.marker_id, o.length_m)
     marker_map = MarkerMap(reference_id, solution.markers, marker_cov, lengths, dictionary)
 
+    residuals = _solution_residuals(active, solution, camera)
     by_view = defaultdict(list)
-    for o in active:
-        by_view[o.view].append(o)
+    for i, o in enumerate(active):
+        by_view[o.view].append(i)
     views = []
     for v in sorted(by_view):
-        T_wc = solution.views[v]
-        sq = np.concatenate([_reprojection_sq(o, geometry.invert(T_wc) @ solution.markers[o.marker_id], camera)
-                             for o in by_view[v]])
+        rows = by_view[v]
         cov = _gtsam_call(f"covariance of view {v}", marginals.marginalCovariance, _X(v))
-        views.append(RegisteredView(v, T_wc, tuple(sorted(o.marker_id for o in by_view[v])),
-                                    float(np.sqrt(np.mean(sq))), cov))
+        views.append(RegisteredView(v, solution.views[v], tuple(sorted(active[i].marker_id for i in rows)),
+                                    float(np.sqrt(np.mean(residuals["reprojection_sq_px2"][rows]))), cov))
     registered = {v.index for v in views}
     all_obs_views = defaultdict(set)
     for o in observations:
@@ -322,7 +362,7 @@ def solve_marker_graph(observations: Sequence[MarkerObservation], *, frames: Seq
         else:
             unregistered[f] = (f"marker(s) {ids} are not connected to the reference marker {reference_id} "
                                "through shared views (a separate component)")
-    report = _graph_report(observations, active, dropped, solution, marker_map, views, camera, config,
+    report = _graph_report(observations, active, residuals, dropped, solution, marker_map, views, config,
                            single_view=single_view, other_components=other_components, rounds=rounds)
     return Registration(marker_map, views, dict(sorted(unregistered.items())), report)
 
@@ -349,18 +389,24 @@ def _moved_markers(dropped, views: dict[int, np.ndarray], config: AcquisitionCon
     return out
 
 
-def _graph_report(observations, active, dropped, solution, marker_map, views, camera, config, *, single_view,
+def _solution_residuals(active, solution, camera=None) -> dict:
+    T_wc = np.stack([solution.views[o.view] for o in active])
+    T_wm = np.stack([solution.markers[o.marker_id] for o in active])
+    return batch_residuals(active, T_wc, T_wm, camera=camera)
+
+
+def _residual_rows(active, residuals) -> list[dict]:
+    rms = np.sqrt(np.mean(residuals["reprojection_sq_px2"], axis=1))
+    return [{"view": o.view, "marker_id": o.marker_id, "reprojection_rms_px": float(rms[i]), **_row(residuals, i),
+             "depth_used": o.depth_used, "flip_ambiguous": o.flip_ambiguous} for i, o in enumerate(active)]
+
+
+def _graph_report(observations, active, residuals, dropped, solution, marker_map, views, config, *, single_view,
                   other_components, rounds) -> dict:
-    residuals = []
+    rows = _residual_rows(active, residuals)
     per_marker = defaultdict(list)
-    for o in active:
-        T_wc, T_wm = solution.views[o.view], solution.markers[o.marker_id]
-        r = observation_residual(o, T_wc, T_wm)
-        rms = float(np.sqrt(np.mean(_reprojection_sq(o, geometry.invert(T_wc) @ T_wm, camera))))
-        residuals.append({"view": o.view, "marker_id": o.marker_id, "reprojection_rms_px": rms,
-                          "translation_mm": r["translation_m"] * 1000, "rotation_deg": float(np.degrees(r["rotation_rad"])),
-                          "chi2": r["chi2"], "depth_used": o.depth_used, "flip_ambiguous": o.flip_ambiguous})
-        per_marker[o.marker_id].append(rms)
+    for row in rows:
+        per_marker[row["marker_id"]].append(row["reprojection_rms_px"])
     return {
         "reference_id": marker_map.reference_id,
         "markers": {str(m): {"views": len(per_marker[m]), "reprojection_rms_px": float(np.sqrt(np.mean(np.square(v)))),
@@ -371,16 +417,22 @@ def _graph_report(observations, active, dropped, solution, marker_map, views, ca
         "observations_used": len(active),
         "outlier_rounds": rounds,
         "lm_iterations": solution.iterations,
-        "residuals": residuals,
-        "dropped_observations": [{"view": o.view, "marker_id": o.marker_id, "reason": reason,
-                                  "translation_mm": r["translation_m"] * 1000,
-                                  "rotation_deg": float(np.degrees(r["rotation_rad"]))} for o, r, reason in dropped],
+        "residuals": rows,
+        "dropped_observations": [{"view": o.view, "marker_id": o.marker_id, "reason": reason, **r}
+                                 for o, r, reason in dropped],
         "inconsistent_markers": _moved_markers(dropped, solution.views, config),
         "single_view_markers": single_view,
         "other_components": [{"views": sorted(v), "markers": sorted(m)} for v, m in other_components],
         "flip_ambiguous_observations": [{"view": o.view, "marker_id": o.marker_id} for o in active if o.flip_ambiguous],
         "views_registered": len(views),
     }
+
+
+def _map_residuals(active, views, marker_map, camera=None) -> dict:
+    T_wc = np.stack([views[o.view] for o in active])
+    T_wm = np.stack([marker_map.T_world_marker[o.marker_id] for o in active])
+    extra = np.stack([marker_map.covariance[o.marker_id] for o in active])
+    return batch_residuals(active, T_wc, T_wm, extra_covariance=extra, camera=camera)
 
 
 def register_with_map(observations: Sequence[MarkerObservation], marker_map: MarkerMap, *, frames: Sequence[int],
@@ -418,41 +470,27 @@ def register_with_map(observations: Sequence[MarkerObservation], marker_map: Mar
             initial.insert(_X(v), gtsam.Pose3(medoid_pose(guesses)))
         values, _ = _lm(graph, initial, config, "view registration")
         views = {v: values.atPose3(_X(v)).matrix() for v in by_view}
-        residuals = [observation_residual(o, views[o.view], marker_map.T_world_marker[o.marker_id],
-                                          marker_map.covariance[o.marker_id]) for o in active]
-        outliers = {i for i, r in enumerate(residuals)
-                    if r["chi2"] > config.outlier_chi2
-                    and (r["translation_m"] > config.outlier_min_translation_m
-                         or np.degrees(r["rotation_rad"]) > config.outlier_min_rotation_deg)}
-        if not outliers or rounds >= config.max_outlier_rounds:
+        residuals = _map_residuals(active, views, marker_map)
+        outliers = _outliers(residuals, config)
+        if not len(outliers) or rounds >= config.max_outlier_rounds:
             break
         rounds += 1
-        for i in sorted(outliers):
-            r = residuals[i]
-            dropped.append((active[i], r, f"inconsistent with the map: chi2 {r['chi2']:.1f}, "
-                                          f"{r['translation_m'] * 1000:.1f} mm, {np.degrees(r['rotation_rad']):.2f} deg"))
-        active = [o for i, o in enumerate(active) if i not in outliers]
+        for i in outliers:
+            dropped.append((active[i], _row(residuals, i), _reason(residuals, i, config, "")))
+        bad = set(outliers.tolist())
+        active = [o for i, o in enumerate(active) if i not in bad]
+    residuals = _map_residuals(active, views, marker_map, camera) if active else None
     by_view = defaultdict(list)
-    for o in active:
-        by_view[o.view].append(o)
+    for i, o in enumerate(active):
+        by_view[o.view].append(i)
     marginals = _gtsam_call("view covariances", gtsam.Marginals, graph, values) if by_view else None
     registered = []
-    residual_rows = []
     for v in sorted(by_view):
-        T_wc = views[v]
-        sq = []
-        for o in by_view[v]:
-            s = _reprojection_sq(o, geometry.invert(T_wc) @ marker_map.T_world_marker[o.marker_id], camera)
-            sq.append(s)
-            r = observation_residual(o, T_wc, marker_map.T_world_marker[o.marker_id], marker_map.covariance[o.marker_id])
-            residual_rows.append({"view": v, "marker_id": o.marker_id,
-                                  "reprojection_rms_px": float(np.sqrt(np.mean(s))),
-                                  "translation_mm": r["translation_m"] * 1000,
-                                  "rotation_deg": float(np.degrees(r["rotation_rad"])), "chi2": r["chi2"],
-                                  "depth_used": o.depth_used, "flip_ambiguous": o.flip_ambiguous})
+        rows = by_view[v]
         cov = _gtsam_call(f"covariance of view {v}", marginals.marginalCovariance, _X(v))
-        registered.append(RegisteredView(v, T_wc, tuple(sorted(o.marker_id for o in by_view[v])),
-                                         float(np.sqrt(np.mean(np.concatenate(sq)))), cov))
+        registered.append(RegisteredView(v, views[v], tuple(sorted(active[i].marker_id for i in rows)),
+                                         float(np.sqrt(np.mean(residuals["reprojection_sq_px2"][rows]))), cov))
+    residual_rows = _residual_rows(active, residuals) if active else []
     seen_any = defaultdict(set)
     for o in observations:
         seen_any[o.view].add(o.marker_id)
@@ -472,7 +510,8 @@ def register_with_map(observations: Sequence[MarkerObservation], marker_map: Mar
         "observations_used": len(active),
         "outlier_rounds": rounds,
         "residuals": residual_rows,
-        "dropped_observations": [{"view": o.view, "marker_id": o.marker_id, "reason": reason} for o, _, reason in dropped]
+        "dropped_observations": [{"view": o.view, "marker_id": o.marker_id, "reason": reason, **r}
+                                 for o, r, reason in dropped]
         + [{"view": o.view, "marker_id": o.marker_id, "reason": "marker not in the map"} for o in not_in_map],
         "views_registered": len(registered),
     }

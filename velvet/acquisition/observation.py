@@ -121,11 +121,17 @@ class MarkerObservation:
 
 @dataclass(frozen=True)
 class RejectedObservation:
-    """A detection that gave no usable observation, and why."""
+    """A detection that gave no usable observation, and why.
+
+    Attributes:
+        corner_scale: for a size mismatch, the fitted relative size error (the marker looks
+            1 + corner_scale times its markers.json length at the depth-measured range), else None.
+    """
 
     view: int
     marker_id: int
     reason: str
+    corner_scale: float | None = None
 
 
 def marker_corners_marker(length_m: float) -> np.ndarray:
@@ -370,7 +376,8 @@ def observe_marker(detection: MarkerDetection, *, view: int, length_m: float, ca
                 view, detection.marker_id,
                 f"corners and depth disagree: at the depth-measured range the marker looks {100 * scale:+.1f} % "
                 f"larger than its {length_m * 1000:.1f} mm in markers.json (limit "
-                f"{100 * config.max_corner_scale_error:.0f} %); wrong marker length, or a bad detection")
+                f"{100 * config.max_corner_scale_error:.0f} %); wrong marker length, or a bad detection",
+                corner_scale=float(scale))
         if rms > config.max_corner_rms_px:
             return RejectedObservation(
                 view, detection.marker_id,

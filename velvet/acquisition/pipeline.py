@@ -172,7 +172,36 @@ def log_registration(recorder: Recorder, registration: Registration, camera: Pin
         recorder.text("log/unregistered", f"frame {frame}: {reason}")
 
 
+#: A marker id whose depth-checked observations mostly (this fraction, at least this many) say its
+#: size is wrong has a wrong length in markers.json: that is an error, not a per-view rejection.
+WRONG_SIZE_FRACTION = 0.5
+WRONG_SIZE_MIN_VIEWS = 3
+
+
+def _check_sizes(obs_set: ObservationSet, dataset, spec) -> None:
+    scale_rejects: dict[int, list[float]] = {}
+    for r in obs_set.rejected:
+        if r.corner_scale is not None:
+            scale_rejects.setdefault(r.marker_id, []).append(r.corner_scale)
+    depth_checked: dict[int, int] = {}
+    for o in obs_set.observations:
+        if o.depth_used:
+            depth_checked[o.marker_id] = depth_checked.get(o.marker_id, 0) + 1
+    wrong = []
+    for marker_id, scales in sorted(scale_rejects.items()):
+        total = len(scales) + depth_checked.get(marker_id, 0)
+        if len(scales) >= WRONG_SIZE_MIN_VIEWS and len(scales) >= WRONG_SIZE_FRACTION * total:
+            length = spec.length_of(marker_id)
+            wrong.append(f"id {marker_id}: {length * 1000:.1f} mm in markers.json, but the depth-measured range "
+                         f"makes it {length * (1 + float(np.median(scales))) * 1000:.1f} mm in {len(scales)} of "
+                         f"{total} views")
+    if wrong:
+        raise AcquisitionError(f"{dataset.root / 'markers.json'}: wrong marker length - " + "; ".join(wrong)
+                               + ". Measure the printed black squares and fix marker_length_m / marker_lengths_m")
+
+
 def _check_any(obs_set: ObservationSet, dataset, spec) -> None:
+    _check_sizes(obs_set, dataset, spec)
     if obs_set.observations:
         return
     n_det = sum(len(fd.detections) for fd in obs_set.detections)

@@ -1,0 +1,157 @@
+"""`velvet markers` end to end on small synthetic recordings (sensor model on), made here with the
+synth API: map + trajectory + report against ground truth, registration of a scan against the map,
+and the bad inputs of issue 4 as clear errors or reported cases."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from velvet import cli, geometry
+from velvet.acquisition import MarkerMap
+from velvet.datasets import open_dataset, read_tum_trajectory
+from velvet.datasets.synth.generate import SynthConfig, synth_markers, synth_scan
+from velvet.datasets.synth.scene import MarkerConfig
+
+#: Goals 0.5 mm / 0.2 deg (map) and 1 mm / 0.2 deg (views); a 16-view recording sees each marker in
+#: fewer views than the eval's 60, so the tolerances are looser (measured here: see the report).
+MAP_POSITION_TOL_M = 1.0e-3
+MAP_ROTATION_TOL_DEG = 0.3
+VIEW_POSITION_TOL_M = 2.0e-3
+VIEW_ROTATION_TOL_DEG = 0.3
+VIEW_MAX_POSITION_M = 0.01
+VIEW_MAX_ROTATION_DEG = 2.0
+SYNTH = replace(SynthConfig(n_views=16, markers=MarkerConfig(count=8)),
+                render=replace(SynthConfig().render, supersampling=1))
+
+
+@pytest.fixture(scope="module")
+def recordings(tmp_path_factory):
+    root = tmp_path_factory.mktemp("markers_cli")
+    train = synth_markers(root / "train", config=SYNTH, seed=11)
+    scan = synth_scan(root / "scan", object_name="box_tall", config=replace(SYNTH, n_views=6), seed=12,
+                      markers_from=train)
+    return train, scan
+
+
+def _truth(root):
+    gt = json.loads((root / "groundtruth" / "markers.json").read_text())["markers"]
+    return {int(k): np.array(v["T_world_marker"]) for k, v in gt.items()}, open_dataset(root).groundtruth_trajectory()
+
+
+def _view_errors(trajectory_path, T_truth_world, truth_cameras):
+    times, poses = read_tum_trajectory(trajectory_path)
+    pos = [geometry.translation_distance(T_truth_world @ T, truth_cameras[int(round(t))]) for t, T in zip(times, poses)]
+    rot = [np.degrees(geometry.rotation_distance(T_truth_world @ T, truth_cameras[int(round(t))]))
+           for t, T in zip(times, poses)]
+    return np.array(pos), np.array(rot)
+
+
+def test_build_map_and_register_a_scan(recordings, tmp_path):
+    train, scan = recordings
+    out = tmp_path / "map.json"
+    assert cli.main(["markers", str(train), "--out", str(out), "-q"]) == 0
+    marker_map = MarkerMap.load(out)
+    markers_true, cameras_true = _truth(train)
+    assert sorted(marker_map.ids) == sorted(markers_true)
+    data = json.loads(out.read_text())
+    assert all(np.array(m["covariance"]).shape == (6, 6) for m in data["markers"].values())
+    T_truth_world = markers_true[marker_map.reference_id]
+    pos = [geometry.translation_distance(T_truth_world @ T, markers_true[k]) for k, T in marker_map.T_world_marker.items()]
+    rot = [np.degrees(geometry.rotation_distance(T_truth_world @ T, markers_true[k]))
+           for k, T in marker_map.T_world_marker.items()]
+    assert np.median(pos) <= MAP_POSITION_TOL_M and np.median(rot) <= MAP_ROTATION_TOL_DEG
+    # single-sequence views
+    pos, rot = _view_errors(tmp_path / "map.trajectory.txt", T_truth_world, cameras_true)
+    report = json.loads((tmp_path / "map.report.json").read_text())
+    assert len(pos) == report["graph"]["views_registered"] == len(report["views"])
+    assert len(pos) + len(report["unregistered"]) == SYNTH.n_views
+    assert np.median(pos) <= VIEW_POSITION_TOL_M and np.median(rot) <= VIEW_ROTATION_TOL_DEG
+    assert pos.max() <= VIEW_MAX_POSITION_M and rot.max() <= VIEW_MAX_ROTATION_DEG
+    # close-ups nearer than the sensor's 0.5 m have no depth; the rest use it
+    assert report["graph"]["residuals"] and np.mean([r["depth_used"] for r in report["graph"]["residuals"]]) > 0.7
+    assert (tmp_path / "map.report.json.config.json").exists()
+    # the scan, registered against the fixed map
+    traj, rep = tmp_path / "scan.txt", tmp_path / "scan.json"
+    assert cli.main(["markers", str(scan), "--map", str(out), "--trajectory", str(traj), "--report", str(rep),
+                     "-q"]) == 0
+    _, scan_cameras = _truth(scan)
+    pos, rot = _view_errors(traj, T_truth_world, scan_cameras)
+    assert len(pos) >= 5
+    assert np.median(pos) <= VIEW_POSITION_TOL_M and np.median(rot) <= VIEW_ROTATION_TOL_DEG
+    assert pos.max() <= VIEW_MAX_POSITION_M and rot.max() <= VIEW_MAX_ROTATION_DEG
+    assert json.loads(rep.read_text())["mode"] == "register"
+
+
+def _copy(root, tmp_path, name):
+    target = tmp_path / name
+    shutil.copytree(root, target)
+    return target
+
+
+def test_missing_markers_json_is_a_clear_error(recordings, tmp_path, capsys):
+    data = _copy(recordings[0], tmp_path, "nomarkers")
+    (data / "markers.json").unlink()
+    out = tmp_path / "map.json"
+    assert cli.main(["markers", str(data), "--out", str(out)]) == 2
+    assert "markers.json: missing" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_wrong_dictionary_means_no_markers(recordings, tmp_path, capsys):
+    data = _copy(recordings[0], tmp_path, "wrongdict")
+    spec = json.loads((data / "markers.json").read_text())
+    (data / "markers.json").write_text(json.dumps(spec | {"dictionary": "DICT_APRILTAG_36h11"}))
+    out = tmp_path / "map.json"
+    assert cli.main(["markers", str(data), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "no DICT_APRILTAG_36h11 marker detected" in err and "dictionary" in err
+    assert not out.exists()
+
+
+def test_ids_without_a_size_are_reported_and_left_out(recordings, tmp_path):
+    data = _copy(recordings[0], tmp_path, "sizes")
+    spec = json.loads((data / "markers.json").read_text())
+    length = spec["marker_length_m"]
+    (data / "markers.json").write_text(json.dumps({"dictionary": spec["dictionary"],
+                                                   "marker_lengths_m": {str(i): length for i in range(5)}}))
+    out = tmp_path / "map.json"
+    assert cli.main(["markers", str(data), "--out", str(out), "-q"]) == 0
+    report = json.loads((tmp_path / "map.report.json").read_text())
+    assert report["detection"]["unknown_size_ids"] == [5, 6, 7]
+    assert set(MarkerMap.load(out).ids) <= set(range(5))
+
+
+def test_wrong_marker_length_is_rejected_per_observation(recordings, tmp_path, capsys):
+    data = _copy(recordings[0], tmp_path, "length")
+    spec = json.loads((data / "markers.json").read_text())
+    (data / "markers.json").write_text(json.dumps(spec | {"marker_length_m": spec["marker_length_m"] * 0.8}))
+    assert cli.main(["markers", str(data), "--out", str(tmp_path / "map.json")]) == 2
+    err = capsys.readouterr().err
+    assert "wrong marker length" in err
+    # and it says what the depth measured: the printed 60 mm
+    assert re.search(r"makes it (59|60|61)\.\d mm", err)
+
+
+def test_register_against_missing_or_foreign_map(recordings, tmp_path, capsys):
+    train, scan = recordings
+    assert cli.main(["markers", str(scan), "--map", str(tmp_path / "none.json")]) == 2
+    assert "marker map not found" in capsys.readouterr().err
+    foreign = {"dictionary": "DICT_5X5_50", "reference_id": 0,
+               "markers": {"0": {"T_world_marker": np.eye(4).tolist(), "length_m": 0.06}}}
+    (tmp_path / "foreign.json").write_text(json.dumps(foreign))
+    assert cli.main(["markers", str(scan), "--map", str(tmp_path / "foreign.json"),
+                     "--report", str(tmp_path / "r.json")]) == 2
+    assert "differs from the map's" in capsys.readouterr().err
+
+
+def test_rerun_recording_is_written(recordings, tmp_path):
+    rrd = tmp_path / "markers.rrd"
+    assert cli.main(["markers", str(recordings[1]), "--out", str(tmp_path / "m.json"), "--rerun", str(rrd),
+                     "--min-views", "1", "-q"]) == 0
+    assert rrd.stat().st_size > 10_000
