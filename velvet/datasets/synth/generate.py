@@ -26,6 +26,7 @@ from ... import geometry
 from ...camera import PinholeCamera
 from ...errors import ConfigError, DatasetError
 from ...fileio import to_jsonable
+from ...mesh import Mesh
 from ...progress import track
 from ..recorded import DatasetWriter, MarkerSpec, write_tum_trajectory
 from .objects import Texture, make_object, object_dimensions, object_names
@@ -86,7 +87,7 @@ class SynthObject:
     """An object to place: its name, metric mesh (object frame: base centre, z up) and texture."""
 
     name: str
-    mesh: object  # velvet.mesh.Mesh
+    mesh: Mesh
     texture: Texture
 
     @classmethod

@@ -9,7 +9,7 @@ top-right, bottom-right, bottom-left) is at (-L/2, L/2), (L/2, L/2), (L/2, -L/2)
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
