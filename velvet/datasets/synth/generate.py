@@ -42,8 +42,8 @@ __all__ = ["SynthConfig", "SynthObject", "xtion_camera", "synth_markers", "synth
 
 #: A marker counts as fully visible when all its corners are this far (px) inside the image...
 _VISIBLE_MARGIN_PX = 2.0
-#: ...and its surface, sampled near the corners and at the centre, is the rendered surface within this
-#: depth (m): anything nearer in the way is an occluder.
+#: ...and its plane, probed near the corners and at the centre, is the rendered surface there within
+#: this depth (m): anything nearer in the way is an occluder (an object stands >= 1 cm proud).
 _OCCLUSION_TOLERANCE_M = 0.003
 #: Inset of the occlusion probes from the corners, as a fraction of the marker side.
 _PROBE_INSET = 0.08
@@ -127,11 +127,16 @@ def visible_marker_corners(layout: MarkerLayout, camera: PinholeCamera, T_world_
                 or np.any(uv[:, 1] > camera.height - 1 - _VISIBLE_MARGIN_PX)):
             continue
         probes = np.concatenate([corners * (1 - 2 * _PROBE_INSET), [[0.0, 0.0, 0.0]]])
-        p_uv, p_z = camera.project(geometry.transform_points(T_camera_marker, probes))
+        p_uv, _ = camera.project(geometry.transform_points(T_camera_marker, probes))
         cols = np.clip(np.rint(p_uv[:, 0]).astype(int), 0, camera.width - 1)
         rows = np.clip(np.rint(p_uv[:, 1]).astype(int), 0, camera.height - 1)
+        # depth of the marker plane exactly at those pixel centres (ray-plane intersection)
+        normal, origin = T_camera_marker[:3, 2], T_camera_marker[:3, 3]
+        rays = np.stack([(cols - camera.cx) / camera.fx, (rows - camera.cy) / camera.fy, np.ones(len(cols))], 1)
+        with np.errstate(divide="ignore"):
+            plane_z = (normal @ origin) / (rays @ normal)
         rendered = depth_m[rows, cols]
-        if np.all(label[rows, cols] == 0) and np.all(np.abs(rendered - p_z) < _OCCLUSION_TOLERANCE_M):
+        if np.all(label[rows, cols] == 0) and np.all(np.abs(rendered - plane_z) < _OCCLUSION_TOLERANCE_M):
             out[int(marker_id)] = uv
     return out
 
