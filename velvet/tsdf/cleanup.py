@@ -54,12 +54,23 @@ def remove_small_components(mesh: Mesh, *, min_fraction: float) -> Mesh:
     return _subset(mesh, keep_label[face_label])
 
 
+def _directed_edges(faces: np.ndarray) -> np.ndarray:
+    return np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+
+
 def _boundary_edges(faces: np.ndarray) -> np.ndarray:
-    """(B, 2) directed edges (as they run in their face) that belong to exactly one face."""
-    directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    key = np.sort(directed, axis=1)
-    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    return directed[counts[inverse.ravel()] == 1]
+    """(B, 2) directed edges (as they run in their face) whose reverse no face has (the mesh's border).
+
+    For the consistently wound meshes made here an edge with a reverse is interior; int64 keys, one sort.
+    """
+    directed = _directed_edges(faces)
+    if len(directed) == 0:
+        return directed
+    n = int(faces.max()) + 1
+    keys = np.sort(directed[:, 0] * n + directed[:, 1])
+    reverse = directed[:, 1] * n + directed[:, 0]
+    pos = np.minimum(np.searchsorted(keys, reverse), len(keys) - 1)
+    return directed[keys[pos] != reverse]
 
 
 def taubin_smooth(mesh: Mesh, *, iterations: int, lam: float, mu: float, fix_boundary: bool = True) -> Mesh:

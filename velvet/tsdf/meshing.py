@@ -50,12 +50,12 @@ def is_watertight(mesh: Mesh) -> bool:
     f = mesh.faces
     directed = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
     n = len(mesh.vertices)
-    keys = directed[:, 0] * n + directed[:, 1]
-    reverse = directed[:, 1] * n + directed[:, 0]
-    unique, counts = np.unique(keys, return_counts=True)
-    if np.any(counts != 1):
+    keys = np.sort(directed[:, 0] * n + directed[:, 1])
+    if np.any(keys[1:] == keys[:-1]):
         return False
-    return bool(np.all(np.isin(reverse, unique)))
+    reverse = directed[:, 1] * n + directed[:, 0]
+    pos = np.minimum(np.searchsorted(keys, reverse), len(keys) - 1)
+    return bool(np.all(keys[pos] == reverse))
 
 
 def extract_mesh(volume: TSDFVolume, *, config: MeshConfig = MeshConfig(), support_z: float | None = None,
