@@ -97,7 +97,7 @@ def repair_mesh(mesh: Mesh, *, config: ObjectGeometryConfig = ObjectGeometryConf
         tm.update_faces(unique)
     tm.remove_unreferenced_vertices()
     if not tm.is_watertight:
-        parts = tm.split(only_watertight=False)
+        parts = tm.split(only_watertight=False, repair=False)
         closed = [p for p in parts if p.is_watertight]
         dropped = sum(p.area for p in parts if not p.is_watertight)
         if closed and dropped <= config.max_dropped_area_fraction * tm.area:
@@ -106,8 +106,9 @@ def repair_mesh(mesh: Mesh, *, config: ObjectGeometryConfig = ObjectGeometryConf
                                f"({100 * dropped / tm.area:.2g} % of the area)")
             tm = trimesh.util.concatenate(closed) if len(closed) > 1 else closed[0]
         else:
+            n_faces = len(tm.faces)
             trimesh.repair.fill_holes(tm)
-            repairs.append("filled holes")
+            repairs.append(f"filled holes with {len(tm.faces) - n_faces} faces")
     trimesh.repair.fix_normals(tm)
     if not tm.is_watertight or tm.volume <= 0:
         raise PlanningError(f"object {name!r}: the mesh {' and '.join(problems)} and could not be repaired "

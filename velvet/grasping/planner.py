@@ -61,7 +61,9 @@ class PlannerConfig:
             (+-pi/10, +-pi/10, +-0.4 m) around the initial state.
         energy_max: E_max, largest energy kept (paper: 20), with ``distance_scale_m`` (s of Eq. 1).
         distance_scale_m: s of Eq. 1 (3 mm, see velvet.grasping.energy).
-        initial_alpha_rad: opening alpha_0 of the initial state (half-open).
+        initial_alpha_rad: opening alpha_0 of the initial state per flavour, (pinch, envelope):
+            half-open for pinch (the fingertips reach past the sampled point), fully open for
+            envelope (the belts face the object, the palm contact a finger thickness behind them).
         initial_standoff_m: the initial gripper's nearest point is this far in front of p.
         max_jump: (d m, roll rad, pitch rad, alpha rad) largest neighbour move per variable.
         collision_tolerance_m: penetration tolerated by the legality tests (the belts are soft and
@@ -86,7 +88,7 @@ class PlannerConfig:
     distance_half_range_m: float = 0.4
     energy_max: float = 20.0
     distance_scale_m: float = DEFAULT_DISTANCE_SCALE_M
-    initial_alpha_rad: float = math.pi / 4
+    initial_alpha_rad: tuple[float, float] = (math.pi / 4, 0.0)
     initial_standoff_m: float = 0.01
     max_jump: tuple[float, float, float, float] = (0.05, math.pi / 10, math.pi / 10, math.pi / 4)
     collision_tolerance_m: float = 0.002
@@ -112,8 +114,10 @@ class PlannerConfig:
         if len(self.max_jump) != len(STATE_NAMES):
             raise ConfigError(f"PlannerConfig.max_jump needs {len(STATE_NAMES)} values {STATE_NAMES}")
         g = self.gripper
-        if not g.alpha_min_rad <= self.initial_alpha_rad <= g.alpha_max_rad:
-            raise ConfigError("PlannerConfig.initial_alpha_rad must lie in the gripper's joint range")
+        if len(self.initial_alpha_rad) != len(FLAVOURS) or not all(
+                g.alpha_min_rad <= a <= g.alpha_max_rad for a in self.initial_alpha_rad):
+            raise ConfigError("PlannerConfig.initial_alpha_rad needs (pinch, envelope) openings in the gripper's "
+                              "joint range")
 
 
 @dataclass(frozen=True, eq=False)
@@ -375,7 +379,7 @@ def plan_flavour(geometry: ObjectGeometry, flavour: str, count: int, *, config: 
     problem = GraspProblem(geometry, flavour, config)
     model = config.gripper
     n_j = config.rolls
-    alpha0 = config.initial_alpha_rad
+    alpha0 = config.initial_alpha_rad[FLAVOURS.index(flavour)]
     d0 = gripper_reach_m(model, alpha0) + config.initial_standoff_m
     annealing = replace(config.annealing, record_trace=True)
     order = rng.permutation(len(geometry.mesh.vertices))
