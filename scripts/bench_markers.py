@@ -41,13 +41,15 @@ from velvet.fileio import atomic_write_json
 GOAL_FACTOR, GOAL_OFFSET_S = 1.5, 1.0
 
 
-def _best(function, repeat: int) -> float:
-    times = []
+def _best(function, repeat: int) -> tuple[float, float]:
+    """(best wall seconds, CPU seconds of that pass: all threads of this process)."""
+    best = (np.inf, np.inf)
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         function()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        best = min(best, (wall, cpu))
+    return best
 
 
 def main(argv=None) -> int:
@@ -80,6 +82,7 @@ def main(argv=None) -> int:
             if record:
                 counts.append(0 if ids is None else len(ids))
 
+    load_before = os.getloadavg()
     raw_loop(raw_detector, record=True)  # warm the OS file cache and OpenCV
     t_raw = _best(lambda: raw_loop(raw_detector), args.repeat)
     t_raw_subpix = _best(lambda: raw_loop(our_detector), args.repeat)
@@ -99,6 +102,9 @@ def main(argv=None) -> int:
                        stdout=subprocess.DEVNULL)
         t_process = time.perf_counter() - t0
 
+    load_after = os.getloadavg()
+    (t_raw, c_raw), (t_raw_subpix, c_raw_subpix), (t_detect_only, c_detect_only) = t_raw, t_raw_subpix, t_detect_only
+    (t_ours, c_ours) = t_ours
     budget = GOAL_FACTOR * t_raw + GOAL_OFFSET_S
     result = {
         "description": "velvet markers vs raw cv2.aruco detection on the same images (best of repeats, warm cache)",
@@ -106,14 +112,20 @@ def main(argv=None) -> int:
                       "resolution": [dataset.camera.width, dataset.camera.height],
                       "detections_per_view_median": float(np.median(counts)), "detections_total": int(sum(counts))},
         "cpu_count": os.cpu_count(), "opencv_threads": cv2.getNumThreads(),
+        "load_average_1_5_15_min": {"before": load_before, "after": load_after,
+                                    "note": "the machine is shared: a load above the core count slows every figure"},
         "raw_cv2_aruco_s": {"imread_and_detect_default_params": t_raw, "imread_and_detect_subpix": t_raw_subpix,
                             "detect_only_in_memory": t_detect_only},
+        "raw_cv2_aruco_cpu_s": {"imread_and_detect_default_params": c_raw, "imread_and_detect_subpix": c_raw_subpix,
+                                "detect_only_in_memory": c_detect_only},
         "velvet_markers_s": {"in_process": t_ours, "fresh_process": t_process,
                              "stages_s": report["detection"]["timings_s"]},
+        "velvet_markers_cpu_s": {"in_process": c_ours},
         "goal": {"budget_s": budget, "rule": f"<= {GOAL_FACTOR} x raw (imread + detect, default params) + {GOAL_OFFSET_S} s",
                  "met_in_process": t_ours <= budget, "met_fresh_process": t_process <= budget,
-                 "ratio_in_process_to_raw": t_ours / t_raw},
-        "map": {"markers": report["graph"]["markers"].__len__(), "views_registered": report["graph"]["views_registered"],
+                 "ratio_in_process_to_raw": t_ours / t_raw, "cpu_ratio_in_process_to_raw": c_ours / c_raw,
+                 "met_in_cpu_time": c_ours <= GOAL_FACTOR * c_raw + GOAL_OFFSET_S},
+        "map": {"markers": len(report["graph"]["markers"]), "views_registered": report["graph"]["views_registered"],
                 "observations": report["graph"]["observations"]},
     }
     atomic_write_json(args.out, result)

@@ -16,6 +16,7 @@ Goals (issue 4): map median position <= 0.5 mm and rotation <= 0.2 deg; register
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import sys
@@ -92,6 +93,14 @@ def evaluate_seed(seed: int, work: Path, *, views: int, synth: SynthConfig, conf
                                 unregistered=scan_obs.unregistered_reasons())
 
     naive_markers, naive_train_views = naive_marker_map(train_obs.observations, ref)
+    # ablations on the map: what each step buys
+    refined_only = [dataclasses.replace(o, candidates=np.stack([o.T_camera_marker] * 2)) for o in train_obs.observations]
+    flip_only = [dataclasses.replace(o, candidates=np.stack([o.candidates[o.chosen]] * 2))
+                 for o in train_obs.observations]
+    ablation = {"depth_flip_choice_only_then_averaging": _errors(naive_marker_map(flip_only, ref)[0], markers_true,
+                                                                 T_truth_world),
+                "depth_refined_poses_then_averaging": _errors(naive_marker_map(refined_only, ref)[0], markers_true,
+                                                              T_truth_world)}
     naive_scan_views = naive_register(scan_obs.observations, naive_markers)
     naive_single_markers, naive_single_views = naive_marker_map(scan_obs.observations, ref)
 
@@ -122,7 +131,7 @@ def evaluate_seed(seed: int, work: Path, *, views: int, synth: SynthConfig, conf
                          "dropped_training": len(built.report["dropped_observations"]),
                          "dropped_scan": len(registered.report["dropped_observations"])},
     }
-    return {"info": info, "ours": ours, "naive": naive}
+    return {"info": info, "ours": ours, "naive": naive, "ablation": ablation}
 
 
 def main(argv=None) -> int:
@@ -147,6 +156,11 @@ def main(argv=None) -> int:
     for method in ("ours", "naive"):
         result[method] = {key: _summary([r[method][key] for r in per_seed], views=key != "map")
                           for key in ("map", "training_views", "scan_views_against_map", "scan_views_single_sequence")}
+    result["map_ablation"] = {key: _summary([r["ablation"][key] for r in per_seed], views=False)
+                              for key in ("depth_flip_choice_only_then_averaging", "depth_refined_poses_then_averaging")}
+    result["map_ablation"]["note"] = ("naive = first IPPE solution + averaging; flip choice only = the depth-chosen "
+                                      "IPPE solution, unrefined, + averaging; refined = our per-observation poses + "
+                                      "averaging; ours = refined poses in the gtsam graph")
     ratios = {}
     for key in result["ours"]:
         o, n = result["ours"][key], result["naive"][key]
@@ -164,7 +178,7 @@ def main(argv=None) -> int:
         "no_view_beyond_1cm_2deg": v["beyond_1cm_or_2deg"] == 0 and t["beyond_1cm_or_2deg"] == 0,
     }
     atomic_write_json(args.out, result)
-    print(json.dumps({k: result[k] for k in ("ours", "naive", "naive_over_ours", "goals_met")}, indent=1))
+    print(json.dumps({k: result[k] for k in ("ours", "naive", "map_ablation", "naive_over_ours", "goals_met")}, indent=1))
     return 0
 
 

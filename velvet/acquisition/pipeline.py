@@ -8,8 +8,12 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from functools import partial
 
+import cv2
 import numpy as np
 
 from .. import geometry
@@ -32,6 +36,8 @@ _GOOD_RGB = (40, 220, 40)
 _BAD_RGB = (230, 40, 40)
 #: Log the colour image with its detections for every n-th frame only (images dominate .rrd size).
 RERUN_IMAGE_EVERY = 5
+#: Frames the reader thread works ahead of the observation model (bounded memory: ~2 MB a frame).
+READ_AHEAD = 3
 
 
 @dataclass(frozen=True)
@@ -96,11 +102,43 @@ def _marker_spec(dataset):
     return spec
 
 
+@dataclass(frozen=True)
+class _FrameInput:
+    index: int
+    image: np.ndarray            # RGB with a recorder (for logging), else grey
+    found: list
+    depth: np.ndarray | None
+    seconds_read: float
+    seconds_detect: float
+
+
+def _read_and_detect(dataset, index: int, detector, spec, *, want_depth: bool, want_color: bool) -> _FrameInput:
+    """Image I/O and detection of one frame: OpenCV work that releases the GIL (run on the reader thread)."""
+    t0 = time.perf_counter()
+    if want_color:
+        image = dataset.read_color(index)
+    else:
+        image = cv2.imread(str(dataset.color_path(index)), cv2.IMREAD_GRAYSCALE)
+        if image is None:
+            raise AcquisitionError(f"{dataset.color_path(index)}: cannot be read as an image")
+    t1 = time.perf_counter()
+    found = detect_markers(image, detector)
+    t2 = time.perf_counter()
+    depth = None
+    if want_depth and any(spec.length_of(d.marker_id) is not None for d in found):
+        depth = np.ascontiguousarray(dataset.read_depth(index), dtype=np.float32)
+    t3 = time.perf_counter()
+    return _FrameInput(index, image, found, depth, (t1 - t0) + (t3 - t2), t2 - t1)
+
+
 def collect_observations(dataset, *, config: AcquisitionConfig = AcquisitionConfig(),
                          recorder: Recorder = NullRecorder(), frames=None) -> ObservationSet:
     """Detect markers in every frame and turn each detection into a flip-checked observation.
 
-    Depth is read only for frames with detections (and only when ``config.use_depth``).
+    Depth is read only for frames with detections (and only when ``config.use_depth``). Reading and
+    detection (OpenCV, which releases the GIL) run on one reader thread ``READ_AHEAD`` frames ahead
+    of the observation model (Python and numba), so the two overlap on a multi-core machine; the
+    result does not depend on it.
     """
     spec = _marker_spec(dataset)
     detector = make_detector(load_dictionary(spec.dictionary), config=config)
@@ -109,31 +147,33 @@ def collect_observations(dataset, *, config: AcquisitionConfig = AcquisitionConf
     frames = tuple(range(len(dataset))) if frames is None else tuple(frames)
     observations, rejected, detections = [], [], []
     t_read = t_detect = t_observe = 0.0
-    for index in track(frames, description="detecting markers", total=len(frames), unit="frame"):
-        t0 = time.perf_counter()
-        color = dataset.read_color(index)
-        t1 = time.perf_counter()
-        found = detect_markers(color, detector)
-        t2 = time.perf_counter()
-        frame_det = split_detections(index, found, spec.length_of)
-        detections.append(frame_det)
-        depth = None
-        if frame_det.detections and config.use_depth:
-            depth = dataset.read_depth(index)
-        t3 = time.perf_counter()
-        frame_obs = []
-        for det in frame_det.detections:
-            result = observe_marker(det, view=index, length_m=spec.length_of(det.marker_id), camera=camera,
-                                    depth_m=depth, depth_quantum_m=quantum, config=config)
-            (frame_obs if isinstance(result, MarkerObservation) else rejected).append(result)
-        observations.extend(frame_obs)
-        t4 = time.perf_counter()
-        t_read += (t1 - t0) + (t3 - t2)
-        t_detect += t2 - t1
-        t_observe += t4 - t3
-        if recorder.enabled:
-            _log_detections(recorder, index, camera, color, found, frame_obs)
-    timings = {"read_images": t_read, "detection": t_detect, "observation_model": t_observe}
+    t_start = time.perf_counter()
+    read = partial(_read_and_detect, dataset, detector=detector, spec=spec, want_depth=config.use_depth,
+                   want_color=recorder.enabled)
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="velvet-markers-read") as pool:
+        pending = deque(pool.submit(read, i) for i in frames[:READ_AHEAD])
+        upcoming = iter(frames[READ_AHEAD:])
+        for _ in track(range(len(frames)), description="detecting markers", total=len(frames), unit="frame"):
+            frame = pending.popleft().result()
+            following = next(upcoming, None)
+            if following is not None:
+                pending.append(pool.submit(read, following))
+            t0 = time.perf_counter()
+            frame_det = split_detections(frame.index, frame.found, spec.length_of)
+            detections.append(frame_det)
+            frame_obs = []
+            for det in frame_det.detections:
+                result = observe_marker(det, view=frame.index, length_m=spec.length_of(det.marker_id), camera=camera,
+                                        depth_m=frame.depth, depth_quantum_m=quantum, config=config)
+                (frame_obs if isinstance(result, MarkerObservation) else rejected).append(result)
+            observations.extend(frame_obs)
+            t_observe += time.perf_counter() - t0
+            t_read += frame.seconds_read
+            t_detect += frame.seconds_detect
+            if recorder.enabled:
+                _log_detections(recorder, frame.index, camera, frame.image, frame.found, frame_obs)
+    timings = {"read_images": t_read, "detection": t_detect, "observation_model": t_observe,
+               "wall": time.perf_counter() - t_start}
     return ObservationSet(frames, tuple(observations), tuple(rejected), tuple(detections), timings)
 
 
