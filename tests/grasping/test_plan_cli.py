@@ -1,0 +1,75 @@
+"""`velvet plan`: grasps into the database, JSON report, process pool, bad input."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import trimesh
+
+from velvet.cli import main
+from velvet.db import ModelDatabase
+from velvet.mesh import Mesh
+
+
+def _object(extents) -> Mesh:
+    tm = trimesh.creation.box(extents=extents).subdivide_to_size(0.01)
+    v = np.asarray(tm.vertices) + [0, 0, extents[2] / 2]
+    return Mesh(v, tm.faces)
+
+
+def _database(path):
+    with ModelDatabase.open(path) as db:
+        db.add_object("small_box", _object((0.05, 0.07, 0.10)), provenance={"source": "test"})
+        db.add_object("tall_box", _object((0.06, 0.06, 0.14)), provenance={"source": "test"})
+        db.add_object("crate", _object((0.40, 0.40, 0.40)), provenance={"source": "test"})
+
+
+FAST = ["--steps", "100", "--max-vertices", "120"]
+
+
+def test_plan_stores_grasps_and_writes_a_report(tmp_path, capsys):
+    db_path = tmp_path / "models.db"
+    _database(db_path)
+    report = tmp_path / "plan.json"
+    code = main(["plan", "--db", str(db_path), "--object", "small_box", "--object", "crate", "--flavor", "mixed",
+                 "--count", "6", "--seed", "3", "--report", str(report), *FAST])
+    assert code == 0
+    data = json.loads(report.read_text())
+    small = data["objects"]["small_box"]
+    assert small["requested"] == {"pinch": 3, "envelope": 3}
+    with ModelDatabase.open(db_path, readonly=True) as db:
+        stored = db.grasps("small_box")
+        assert len(stored) == small["stored"] == sum(small["found"].values()) >= 1
+        assert {g.flavour for g in stored} <= {"pinch", "envelope"}
+        assert db.grasps("crate") == []
+    assert data["objects"]["crate"]["found"] == {"pinch": 0, "envelope": 0}
+    assert "opens at most" in data["objects"]["crate"]["reasons"][0]
+    assert (tmp_path / "plan.json.config.json").exists()
+    out = capsys.readouterr().out
+    assert "crate: 0 pinch, 0 envelope" in out
+
+
+def test_plan_all_objects_in_a_process_pool_matches_serial(tmp_path):
+    db_path = tmp_path / "models.db"
+    _database(db_path)
+    args = ["plan", "--db", str(db_path), "--object", "small_box", "--object", "tall_box", "--flavor", "pinch",
+            "--count", "4", *FAST]
+    assert main([*args, "--workers", "2", "--report", str(tmp_path / "pool.json")]) == 0
+    with ModelDatabase.open(db_path, readonly=True) as db:
+        pooled = {name: [g.T_object_gripper for g in db.grasps(name)] for name in ("small_box", "tall_box")}
+    assert main([*args, "--workers", "1", "--report", str(tmp_path / "serial.json")]) == 0
+    with ModelDatabase.open(db_path, readonly=True) as db:
+        serial = {name: [g.T_object_gripper for g in db.grasps(name)] for name in ("small_box", "tall_box")}
+    for name in pooled:
+        assert len(pooled[name]) == len(serial[name]) > 0
+        assert all(np.array_equal(a, b) for a, b in zip(pooled[name], serial[name]))
+
+
+def test_unknown_object_is_refused_with_the_names_there(tmp_path, capsys):
+    db_path = tmp_path / "models.db"
+    _database(db_path)
+    code = main(["plan", "--db", str(db_path), "--object", "mug", *FAST])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "mug" in err and "small_box" in err
