@@ -143,7 +143,7 @@ def make_figures(folder: Path) -> None:
                 for u, v in gt["corners_px"]:
                     cv2.circle(color, (int(round(u)), int(round(v))), 4, (0, 255, 0), 1, cv2.LINE_AA)
             depth = ds.read_depth(k)
-            note = "" if np.count_nonzero(depth) else " (none: closer than 0.5 m)"
+            note = " (almost none: < 0.5 m)" if np.mean(depth > 0) < 0.05 else ""
             tiles += [_label(color, f"frame {k}: detections (red), GT corners (green)"),
                       _label(_depth_colormap(depth), f"frame {k}: sensor depth 0.4-1.6 m{note}")]
         cv2.imwrite(str(folder / "synth_markers.png"), cv2.cvtColor(_grid(tiles, 2), cv2.COLOR_RGB2BGR))
