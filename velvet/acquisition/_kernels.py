@@ -1,10 +1,12 @@
 """numba kernels of the per-observation model (velvet.acquisition.observation): depth sampling over
 a marker, the inverse-depth plane fit, and the Gauss-Newton pose refinement.
 
-They do exactly what the documented numpy formulation in observation.py describes, without the
-per-call overhead of hundreds of small numpy operations (a 200-view x 20-marker recording has
-4 000 observations). Conventions: right perturbation T Exp(xi), xi = (omega, v); corner order
-TL, TR, BR, BL; rays (x_n, y_n, 1); plane 1/z = p . ray.
+They do exactly what the documented formulation in observation.py describes, without the per-call
+overhead of hundreds of small numpy operations (a 200-view x 20-marker recording has 4 000
+observations). Written with explicit loops and a hand-rolled Cholesky solve (no np.linalg, no
+``@`` on views) so that they compile in seconds and once (``cache=True``). Conventions: right
+perturbation T Exp(xi), xi = (omega, v); corner order TL, TR, BR, BL; rays (x_n, y_n, 1); plane
+1/z = p . ray. Every array argument is C-contiguous float64 (depth: float32).
 """
 
 from __future__ import annotations
@@ -12,8 +14,10 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+_NJIT = dict(cache=True, nogil=True, fastmath=False)
 
-@numba.njit(cache=True)
+
+@numba.njit(**_NJIT)
 def depth_samples(H, half, n, depth, min_valid_m):
     """Grid of n x n points over [-half, half]^2 of the marker plane mapped by homography H (3, 3)
     to integer pixels; returns (u (M,), v (M,), z (M,)) of the samples with depth > min_valid_m."""
@@ -30,11 +34,11 @@ def depth_samples(H, half, n, depth, min_valid_m):
             w = H[2, 0] * x + H[2, 1] * y + H[2, 2]
             if w == 0.0:
                 continue
-            u = int(np.rint((H[0, 0] * x + H[0, 1] * y + H[0, 2]) / w))
-            v = int(np.rint((H[1, 0] * x + H[1, 1] * y + H[1, 2]) / w))
+            u = int(np.floor((H[0, 0] * x + H[0, 1] * y + H[0, 2]) / w + 0.5))
+            v = int(np.floor((H[1, 0] * x + H[1, 1] * y + H[1, 2]) / w + 0.5))
             if u < 0 or u >= width or v < 0 or v >= height:
                 continue
-            z = depth[v, u]
+            z = np.float64(depth[v, u])
             if not (z > min_valid_m):  # also rejects NaN
                 continue
             us[m] = u
@@ -44,43 +48,77 @@ def depth_samples(H, half, n, depth, min_valid_m):
     return us[:m], vs[:m], zs[:m]
 
 
-@numba.njit(cache=True)
+@numba.njit(**_NJIT)
+def cholesky_solve(A, b, n):
+    """Solve A x = b for the leading n x n block of a symmetric positive definite A; (x, ok)."""
+    L = np.zeros((n, n))
+    for i in range(n):
+        for j in range(i + 1):
+            acc = A[i, j]
+            for k in range(j):
+                acc -= L[i, k] * L[j, k]
+            if i == j:
+                if acc <= 0.0:
+                    return np.zeros(n), False
+                L[i, i] = np.sqrt(acc)
+            else:
+                L[i, j] = acc / L[j, j]
+    y = np.zeros(n)
+    for i in range(n):
+        acc = b[i]
+        for k in range(i):
+            acc -= L[i, k] * y[k]
+        y[i] = acc / L[i, i]
+    x = np.zeros(n)
+    for i in range(n - 1, -1, -1):
+        acc = y[i]
+        for k in range(i + 1, n):
+            acc -= L[k, i] * x[k]
+        x[i] = acc / L[i, i]
+    return x, True
+
+
+@numba.njit(**_NJIT)
+def _accumulate_plane(rays, z, weights, inliers, info, rhs):
+    for a in range(3):
+        rhs[a] = 0.0
+        for b in range(3):
+            info[a, b] = 0.0
+    count = 0
+    for i in range(len(z)):
+        if not inliers[i]:
+            continue
+        w = weights[i]
+        iz = 1.0 / z[i]
+        for a in range(3):
+            rhs[a] += w * rays[i, a] * iz
+            for b in range(3):
+                info[a, b] += w * rays[i, a] * rays[i, b]
+        count += 1
+    return count
+
+
+@numba.njit(**_NJIT)
 def fit_plane(rays, z, sigma_z, factor, k_sigma, min_range, max_range, min_points, rounds):
     """Weighted LS of 1/z = p . ray (sigma(1/z) = sigma_z / z^2, variance x factor), with rejection
-    of samples beyond k_sigma sigma_z and within that margin of the range limits; up to ``rounds``
-    refits. Returns (p (3,), information (3, 3), inlier mask (N,), ok)."""
+    of samples beyond k_sigma sigma_z and within that margin of the range limits, refitted until the
+    inliers settle (at most ``rounds`` + 1 fits). Returns (p (3,), information (3, 3), inliers, ok)."""
     n = len(z)
-    inl = np.ones(n, np.bool_)
-    p = np.zeros(3)
+    inliers = np.ones(n, np.bool_)
+    weights = np.empty(n)
+    for i in range(n):
+        weights[i] = (z[i] * z[i] / sigma_z[i]) ** 2 / factor
     info = np.zeros((3, 3))
-    for _ in range(rounds):
-        info[:] = 0.0
-        rhs = np.zeros(3)
-        count = 0
-        for i in range(n):
-            if not inl[i]:
-                continue
-            w = (z[i] * z[i] / sigma_z[i]) ** 2 / factor
-            g0, g1, g2 = rays[i, 0], rays[i, 1], rays[i, 2]
-            info[0, 0] += w * g0 * g0
-            info[0, 1] += w * g0 * g1
-            info[0, 2] += w * g0 * g2
-            info[1, 1] += w * g1 * g1
-            info[1, 2] += w * g1 * g2
-            info[2, 2] += w * g2 * g2
-            iz = 1.0 / z[i]
-            rhs[0] += w * g0 * iz
-            rhs[1] += w * g1 * iz
-            rhs[2] += w * g2 * iz
-            count += 1
-        if count < min_points:
-            return p, info, inl, False
-        info[1, 0] = info[0, 1]
-        info[2, 0] = info[0, 2]
-        info[2, 1] = info[1, 2]
-        if abs(np.linalg.det(info)) < 1e-300:
-            return p, info, inl, False
-        p = np.linalg.solve(info, rhs)
+    rhs = np.zeros(3)
+    p = np.zeros(3)
+    for round_ in range(rounds + 1):
+        if _accumulate_plane(rays, z, weights, inliers, info, rhs) < min_points:
+            return p, info, inliers, False
+        p, ok = cholesky_solve(info, rhs, 3)
+        if not ok:
+            return p, info, inliers, False
+        if round_ == rounds:
+            break
         changed = False
         for i in range(n):
             denom = rays[i, 0] * p[0] + rays[i, 1] * p[1] + rays[i, 2] * p[2]
@@ -90,145 +128,169 @@ def fit_plane(rays, z, sigma_z, factor, k_sigma, min_range, max_range, min_point
                 margin = k_sigma * sigma_z[i]
                 keep = (abs(z[i] - predicted) <= margin and predicted >= min_range + margin
                         and predicted <= max_range - margin)
-            if keep != inl[i]:
+            if keep != inliers[i]:
                 changed = True
-                inl[i] = keep
+                inliers[i] = keep
         if not changed:
-            return p, info, inl, True
-    # the last round changed the mask: refit on it
-    info[:] = 0.0
-    rhs = np.zeros(3)
-    count = 0
-    for i in range(n):
-        if not inl[i]:
-            continue
-        w = (z[i] * z[i] / sigma_z[i]) ** 2 / factor
-        for a in range(3):
-            rhs[a] += w * rays[i, a] / z[i]
-            for b in range(3):
-                info[a, b] += w * rays[i, a] * rays[i, b]
-        count += 1
-    if count < min_points or abs(np.linalg.det(info)) < 1e-300:
-        return p, info, inl, False
-    p = np.linalg.solve(info, rhs)
-    return p, info, inl, True
+            break
+    return p, info, inliers, True
 
 
-@numba.njit(cache=True)
-def _skew(a):
-    out = np.zeros((3, 3))
-    out[0, 1], out[0, 2] = -a[2], a[1]
-    out[1, 0], out[1, 2] = a[2], -a[0]
-    out[2, 0], out[2, 1] = -a[1], a[0]
-    return out
-
-
-@numba.njit(cache=True)
-def exp_se3(xi):
-    """(4, 4) Exp of a twist (omega, v), as velvet.geometry.exp_se3."""
-    omega = xi[:3]
-    v = xi[3:6]
+@numba.njit(**_NJIT)
+def _rotation_exp(omega, R):
+    """Fill R (3, 3) with Exp(omega) and return (a, b, c) of the SE(3) V matrix."""
     theta = np.sqrt(omega[0] ** 2 + omega[1] ** 2 + omega[2] ** 2)
-    W = _skew(omega)
-    W2 = W @ W
+    W = np.zeros((3, 3))
+    W[0, 1], W[0, 2] = -omega[2], omega[1]
+    W[1, 0], W[1, 2] = omega[2], -omega[0]
+    W[2, 0], W[2, 1] = -omega[1], omega[0]
     if theta < 1e-10:
-        R = np.eye(3) + W
-        V = np.eye(3) + 0.5 * W
+        a, b, c = 1.0, 0.5, 1.0 / 6.0
     else:
         a = np.sin(theta) / theta
         b = (1.0 - np.cos(theta)) / theta**2
         c = (theta - np.sin(theta)) / theta**3
-        R = np.eye(3) + a * W + b * W2
-        V = np.eye(3) + b * W + c * W2
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = V @ v
-    return T
+    for i in range(3):
+        for j in range(3):
+            W2 = 0.0
+            for k in range(3):
+                W2 += W[i, k] * W[k, j]
+            R[i, j] = (1.0 if i == j else 0.0) + a * W[i, j] + b * W2
+    return W, b, c
 
 
-@numba.njit(cache=True)
-def _residuals_jacobian(T, scale, corners_marker, corners_px, fx, fy, cx, cy, sigma_px, has_plane, plane_p,
-                        sqrt_info, n_params, r, J):
-    """Fill r (11,) and J (11, 7) (rows 8..10 only with a plane); returns the number of rows."""
-    R = T[:3, :3]
-    t = T[:3, 3]
-    for k in range(11):
-        r[k] = 0.0
-        for c in range(7):
-            J[k, c] = 0.0
+@numba.njit(**_NJIT)
+def retract(T, xi):
+    """T Exp(xi) for a (4, 4) T and a twist (omega, v): returns a new (4, 4) array."""
+    dR = np.zeros((3, 3))
+    W, b, c = _rotation_exp(xi[:3], dR)
+    dt = np.zeros(3)
+    for i in range(3):
+        acc = xi[3 + i]
+        for j in range(3):
+            W2 = 0.0
+            for k in range(3):
+                W2 += W[i, k] * W[k, j]
+            acc += (b * W[i, j] + c * W2) * xi[3 + j]
+        dt[i] = acc
+    out = np.eye(4)
+    for i in range(3):
+        for j in range(3):
+            acc = 0.0
+            for k in range(3):
+                acc += T[i, k] * dR[k, j]
+            out[i, j] = acc
+        acc = T[i, 3]
+        for k in range(3):
+            acc += T[i, k] * dt[k]
+        out[i, 3] = acc
+    return out
+
+
+@numba.njit(**_NJIT)
+def _normal_equations(T, scale, corners_marker, corners_px, fx, fy, cx, cy, sigma_px, has_plane, plane_p,
+                      sqrt_info, n_params, H, g):
+    """Accumulate H = J^T J and g = J^T r of the whitened residuals at (T, scale); returns r^T r."""
+    for a in range(7):
+        g[a] = 0.0
+        for b in range(7):
+            H[a, b] = 0.0
+    cost = 0.0
+    row = np.zeros(7)
     for i in range(4):
-        p = (1.0 + scale) * corners_marker[i]
-        pc = R @ p + t
-        x, y, z = pc[0], pc[1], pc[2]
-        r[2 * i] = (fx * x / z + cx - corners_px[i, 0]) / sigma_px
-        r[2 * i + 1] = (fy * y / z + cy - corners_px[i, 1]) / sigma_px
-        dproj = np.zeros((2, 3))
-        dproj[0, 0] = fx / z
-        dproj[0, 2] = -fx * x / z**2
-        dproj[1, 1] = fy / z
-        dproj[1, 2] = -fy * y / z**2
-        dpoint = np.zeros((3, 7))
-        dpoint[:, :3] = -(R @ _skew(p))
-        dpoint[:, 3:6] = R
-        dpoint[:, 6] = R @ corners_marker[i]
-        block = dproj @ dpoint
-        for c in range(n_params):
-            J[2 * i, c] = block[0, c] / sigma_px
-            J[2 * i + 1, c] = block[1, c] / sigma_px
-    if not has_plane:
-        return 8
-    n = R[:, 2].copy()
-    d = n[0] * t[0] + n[1] * t[1] + n[2] * t[2]
-    # omega x e3 = (omega_y, -omega_x, 0)
-    cross = np.zeros((3, 3))
-    cross[0, 1] = 1.0
-    cross[1, 0] = -1.0
-    dn = R @ cross
-    s = R.T @ t
-    dd = cross.T @ s
-    Jp = np.zeros((3, 7))
-    for a in range(3):
-        for c in range(3):
-            Jp[a, c] = dn[a, c] / d - n[a] * dd[c] / d**2
-        Jp[a, 5] = -n[a] / d**2
-    diff = n / d - plane_p
-    rp = sqrt_info @ diff
-    Jw = sqrt_info @ Jp
-    for a in range(3):
-        r[8 + a] = rp[a]
-        for c in range(n_params):
-            J[8 + a, c] = Jw[a, c]
-    return 11
+        p0 = corners_marker[i, 0] * (1.0 + scale)
+        p1 = corners_marker[i, 1] * (1.0 + scale)
+        p2 = corners_marker[i, 2] * (1.0 + scale)
+        x = T[0, 0] * p0 + T[0, 1] * p1 + T[0, 2] * p2 + T[0, 3]
+        y = T[1, 0] * p0 + T[1, 1] * p1 + T[1, 2] * p2 + T[1, 3]
+        z = T[2, 0] * p0 + T[2, 1] * p1 + T[2, 2] * p2 + T[2, 3]
+        for axis in range(2):
+            if axis == 0:
+                residual = (fx * x / z + cx - corners_px[i, 0]) / sigma_px
+                d = (fx / z, 0.0, -fx * x / z**2)
+            else:
+                residual = (fy * y / z + cy - corners_px[i, 1]) / sigma_px
+                d = (0.0, fy / z, -fy * y / z**2)
+            # d(point)/d omega = -R [p]x, d(point)/dv = R, d(point)/d scale = R p0_unscaled
+            for c in range(3):
+                # column c of R [p]x: R @ (e_c x p) ... written out: [p]x e_c = p x e_c reversed sign
+                ex = (1.0 if c == 0 else 0.0, 1.0 if c == 1 else 0.0, 1.0 if c == 2 else 0.0)
+                # -R [p]x e_c = -R (p x e_c) = R (e_c x p)
+                q0 = ex[1] * p2 - ex[2] * p1
+                q1 = ex[2] * p0 - ex[0] * p2
+                q2 = ex[0] * p1 - ex[1] * p0
+                acc = 0.0
+                for k in range(3):
+                    acc += d[k] * (T[k, 0] * q0 + T[k, 1] * q1 + T[k, 2] * q2)
+                row[c] = acc / sigma_px
+                acc = 0.0
+                for k in range(3):
+                    acc += d[k] * T[k, c]
+                row[3 + c] = acc / sigma_px
+            acc = 0.0
+            for k in range(3):
+                acc += d[k] * (T[k, 0] * corners_marker[i, 0] + T[k, 1] * corners_marker[i, 1]
+                               + T[k, 2] * corners_marker[i, 2])
+            row[6] = acc / sigma_px
+            cost += residual * residual
+            for a in range(n_params):
+                g[a] += row[a] * residual
+                for b in range(n_params):
+                    H[a, b] += row[a] * row[b]
+    if has_plane:
+        # p = n / d, n = R e3, d = n . t; n' = n + R (omega x e3), d' = d + (omega x e3) . R^T t + v_z,
+        # omega x e3 = (omega_y, -omega_x, 0)
+        n0, n1, n2 = T[0, 2], T[1, 2], T[2, 2]
+        dist = n0 * T[0, 3] + n1 * T[1, 3] + n2 * T[2, 3]
+        s0 = T[0, 0] * T[0, 3] + T[1, 0] * T[1, 3] + T[2, 0] * T[2, 3]  # (R^T t)_x
+        s1 = T[0, 1] * T[0, 3] + T[1, 1] * T[1, 3] + T[2, 1] * T[2, 3]  # (R^T t)_y
+        # d n / d omega: columns (-R e2... ) from R (omega x e3): omega_x -> -R e2, omega_y -> R e1
+        dd0, dd1 = -s1, s0  # d d / d omega_x, d omega_y
+        Jp = np.zeros((3, 7))
+        n = (n0, n1, n2)
+        for a in range(3):
+            dn_x = -T[a, 1]
+            dn_y = T[a, 0]
+            Jp[a, 0] = dn_x / dist - n[a] * dd0 / dist**2
+            Jp[a, 1] = dn_y / dist - n[a] * dd1 / dist**2
+            Jp[a, 5] = -n[a] / dist**2
+        diff = (n0 / dist - plane_p[0], n1 / dist - plane_p[1], n2 / dist - plane_p[2])
+        for a in range(3):
+            residual = sqrt_info[a, 0] * diff[0] + sqrt_info[a, 1] * diff[1] + sqrt_info[a, 2] * diff[2]
+            for c in range(7):
+                row[c] = sqrt_info[a, 0] * Jp[0, c] + sqrt_info[a, 1] * Jp[1, c] + sqrt_info[a, 2] * Jp[2, c]
+            cost += residual * residual
+            for c in range(n_params):
+                g[c] += row[c] * residual
+                for b in range(n_params):
+                    H[c, b] += row[c] * row[b]
+    return cost
 
 
-@numba.njit(cache=True)
+@numba.njit(**_NJIT)
 def refine(T0, corners_marker, corners_px, fx, fy, cx, cy, sigma_px, has_plane, plane_p, sqrt_info, fit_scale,
            max_iterations, step_tol):
-    """Gauss-Newton on T Exp(xi) (and the corner scale). Returns (T, scale, H (n, n) at the optimum,
-    ok); n = 7 with the scale, else 6."""
+    """Gauss-Newton on T Exp(xi) (and the corner scale). Returns (T, scale, H (7, 7) at the optimum
+    (leading n x n block used, n = 7 with the scale, else 6), ok)."""
     n_params = 7 if fit_scale else 6
     T = T0.copy()
     scale = 0.0
-    r = np.zeros(11)
-    J = np.zeros((11, 7))
-    H = np.zeros((n_params, n_params))
+    H = np.zeros((7, 7))
+    g = np.zeros(7)
     for _ in range(max_iterations):
-        rows = _residuals_jacobian(T, scale, corners_marker, corners_px, fx, fy, cx, cy, sigma_px, has_plane,
-                                   plane_p, sqrt_info, n_params, r, J)
-        Jr = J[:rows, :n_params]
-        H = Jr.T @ Jr
-        g = Jr.T @ r[:rows]
-        if abs(np.linalg.det(H)) < 1e-300:
+        _normal_equations(T, scale, corners_marker, corners_px, fx, fy, cx, cy, sigma_px, has_plane, plane_p,
+                          sqrt_info, n_params, H, g)
+        step, ok = cholesky_solve(H, -g, n_params)
+        if not ok:
             return T0, 0.0, H, False
-        step = -np.linalg.solve(H, g)
-        xi = np.zeros(6)
-        xi[:] = step[:6]
-        T = T @ exp_se3(xi)
+        T = retract(T, step[:6])
         if fit_scale:
             scale += step[6]
-        if np.sqrt(np.sum(step**2)) < step_tol:
-            return T, scale, H, True
-    rows = _residuals_jacobian(T, scale, corners_marker, corners_px, fx, fy, cx, cy, sigma_px, has_plane,
-                               plane_p, sqrt_info, n_params, r, J)
-    Jr = J[:rows, :n_params]
-    return T, scale, Jr.T @ Jr, True
+        norm = 0.0
+        for a in range(n_params):
+            norm += step[a] ** 2
+        if np.sqrt(norm) < step_tol:
+            return T, scale, H, True  # the step is negligible: H at the previous point is H at the optimum
+    _normal_equations(T, scale, corners_marker, corners_px, fx, fy, cx, cy, sigma_px, has_plane, plane_p,
+                      sqrt_info, n_params, H, g)
+    return T, scale, H, True

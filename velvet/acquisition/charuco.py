@@ -71,8 +71,9 @@ def estimate_charuco_pose(image: np.ndarray, spec: CharucoBoardSpec, camera: Pin
     corners, ids, _marker_corners, _marker_ids = detector.detectBoard(grey)
     if ids is None or len(ids) < MIN_CHARUCO_CORNERS:
         found = 0 if ids is None else len(ids)
-        raise AcquisitionError(f"ChArUco board {spec.squares_x}x{spec.squares_y} ({spec.dictionary}): {found} chessboard "
-                               f"corners found, need {MIN_CHARUCO_CORNERS}; is the board in view and the dictionary right?")
+        raise AcquisitionError(f"ChArUco board {spec.squares_x}x{spec.squares_y} ({spec.dictionary}): {found} "
+                               f"chessboard corners found, need {MIN_CHARUCO_CORNERS}; is the board in view and "
+                               "the dictionary right?")
     ids = np.asarray(ids).reshape(-1)
     corners = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
     object_points = np.asarray(board.getChessboardCorners(), dtype=np.float64)[ids]

@@ -153,7 +153,8 @@ class AcquisitionConfig:
 
     def depth_sigma_m(self, z_m):
         """Axial depth noise sigma_z(z) in metres for depth(s) z in metres (scalar or array)."""
-        return self.depth_sigma_constant_m + self.depth_sigma_quadratic_m_per_m2 * (z_m - self.depth_sigma_reference_m) ** 2
+        offset = z_m - self.depth_sigma_reference_m
+        return self.depth_sigma_constant_m + self.depth_sigma_quadratic_m_per_m2 * offset**2
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -2,15 +2,16 @@
 
 Factor choice: Pose3 between-factors, one per observation, X_view -> L_marker with the measured
 T_camera_marker and that observation's 6x6 covariance (velvet.acquisition.observation) as a
-Gaussian noise model, wrapped in a robust kernel. Why not projection factors on the corners plus
-depth factors: the depth plane enters each observation through its own fit (hundreds of depth
-samples per marker), which a per-corner projection factor cannot carry without a custom factor per
-depth sample; the observation model already is the joint corner + depth maximum-likelihood fit, and
-its Laplace covariance is exactly the information those factors would contribute about the relative
-pose (the four corners of one marker constrain nothing else). Between-factors are 4x fewer (and
-1 000x fewer than per-depth-sample factors), keep LM at ~50 ms for 200 views x 20 markers, and let
-one whitened 6-D residual per observation be tested for consistency (chi-square) to find moved
-markers and misread ids.
+Gaussian noise model, wrapped in a robust kernel. The alternative, projection factors on the four
+corners plus depth factors, carries no more information: the four corners and the depth plane of
+one marker constrain nothing but that one relative pose, and the observation model already is their
+joint maximum-likelihood fit (with the corner-size nuisance marginalised and the depth summarised
+exactly by its plane's information), whose Laplace covariance is what those factors would
+contribute to first order. Between-factors are 4x fewer than corner factors (gtsam 4.3 on 2 cores:
+LM ~50 ms vs ~220 ms for 200 views x 20 markers), need no custom depth factor in Python, and give
+one whitened 6-D residual per observation that a chi-square test can judge - how moved markers and
+misread ids are found. What is lost is relinearising the corners at the final pose; with IPPE +
+Gauss-Newton per observation the per-observation optimum is already the linearisation point.
 
 Variables: ``x<i>`` = T_world_camera of frame i, ``l<id>`` = T_world_marker. The reference
 marker is held at the identity by a tight prior, which fixes the gauge (world = reference marker
@@ -78,7 +79,8 @@ def _gtsam_call(what: str, function, *args):
                 f"{what}: the marker graph is underdetermined near {_describe_key(message)} (gtsam "
                 "IndeterminantLinearSystemException); that pose is not constrained by the observations - "
                 "record more views of it or drop it") from None
-        raise AcquisitionError(f"{what}: gtsam failed ({message.splitlines()[0] if message else 'no message'})") from None
+        first_line = message.splitlines()[0] if message else "no message"
+        raise AcquisitionError(f"{what}: gtsam failed ({first_line})") from None
 
 
 def medoid_pose(poses: Sequence[np.ndarray]) -> np.ndarray:
@@ -154,7 +156,8 @@ def _outliers(residuals: dict, config: AcquisitionConfig) -> np.ndarray:
 
 def _reason(residuals: dict, i: int, config: AcquisitionConfig, suffix: str) -> str:
     return (f"inconsistent with the map: chi2 {residuals['chi2'][i]:.1f} > {config.outlier_chi2}, "
-            f"{residuals['translation_m'][i] * 1000:.1f} mm, {np.degrees(residuals['rotation_rad'][i]):.2f} deg{suffix}")
+            f"{residuals['translation_m'][i] * 1000:.1f} mm, "
+            f"{np.degrees(residuals['rotation_rad'][i]):.2f} deg{suffix}")
 
 
 def _row(residuals: dict, i: int) -> dict:
@@ -261,7 +264,8 @@ def _choose_reference(observations: Sequence[MarkerObservation], config: Acquisi
     seen = sorted({o.marker_id for o in observations})
     if config.reference_id is not None:
         if config.reference_id not in seen:
-            raise AcquisitionError(f"reference_id {config.reference_id} is not seen in any view (markers seen: {seen}); "
+            raise AcquisitionError(f"reference_id {config.reference_id} is not seen in any view "
+                                   f"(markers seen: {seen}); "
                                    "pick one of those or omit it to use the most-observed marker")
         return int(config.reference_id)
     views_of = defaultdict(set)
@@ -411,7 +415,8 @@ def _graph_report(observations, active, residuals, dropped, solution, marker_map
         "reference_id": marker_map.reference_id,
         "markers": {str(m): {"views": len(per_marker[m]), "reprojection_rms_px": float(np.sqrt(np.mean(np.square(v)))),
                              "position_sigma_mm": float(1000 * np.sqrt(np.trace(marker_map.covariance[m][3:, 3:]))),
-                             "rotation_sigma_deg": float(np.degrees(np.sqrt(np.trace(marker_map.covariance[m][:3, :3]))))}
+                             "rotation_sigma_deg": float(np.degrees(np.sqrt(np.trace(
+                                 marker_map.covariance[m][:3, :3]))))}
                     for m, v in sorted(per_marker.items())},
         "observations": len(observations),
         "observations_used": len(active),

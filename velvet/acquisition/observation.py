@@ -30,9 +30,12 @@ Pose pipeline per observation
    would otherwise fight the depth-measured range and tilt the pose. Range comes from depth.
 5. The fit is checked: where the refined pose's plane is significantly off the depth plane
    (chi-square beyond ``depth_plane_chi2``) its normal must still agree within
-   ``flip_max_normal_angle_deg`` and its centre within ``depth_max_offset_m``; it must reproject its corners
-   within ``max_corner_rms_px``, and its corner scale must stay within ``max_corner_scale_error``
-   (a wrong marker length in markers.json makes corners and depth disagree); otherwise the observation is rejected with the reason.
+   ``flip_max_normal_angle_deg`` and its centre within ``depth_max_offset_m``; it must reproject
+   its corners within ``max_corner_rms_px``, and its corner scale must stay within
+   ``max_corner_scale_error`` (a wrong marker length in markers.json makes corners and depth
+   disagree); otherwise the observation is rejected with the reason.
+   Without usable depth (nearer than the sensor's range, holes) the corners alone decide: the
+   better IPPE solution, refined, flagged ``flip_ambiguous`` when the two reproject alike.
 
 Uncertainty model
 -----------------
@@ -43,6 +46,12 @@ xi = (omega_x, omega_y, omega_z, v_x, v_y, v_z) in the marker frame (rad, m). Co
 in-plane rotation and translation; the depth plane pins the tilt and the range, which corners of a
 small marker determine poorly (and ambiguously). The model grows with range through both terms:
 corner noise in pixels scales to metric error linearly with z, depth noise quadratically.
+Checked against truth: on synthetic Xtion recordings (scripts/eval_markers.py) the errors divided by
+the model's sigmas have standard deviations of ~1.2 (tilt), ~1.3 (in-plane rotation, where corner
+errors are partly systematic) and ~0.5-1 (translation); with noise that matches the model exactly
+the mean chi-square is 6 (tests/acquisition/test_marker_observation.py).
+
+The numeric work runs in numba kernels (velvet.acquisition._kernels).
 """
 
 from __future__ import annotations
@@ -55,8 +64,8 @@ import numpy as np
 
 from .. import geometry
 from ..camera import PinholeCamera
-from .config import AcquisitionConfig
 from . import _kernels
+from .config import AcquisitionConfig
 from .detection import MarkerDetection
 
 log = logging.getLogger(__name__)
@@ -276,15 +285,17 @@ def _depth_plane(corners_px, length_m, depth_m, camera, depth_quantum_m, config)
     side_px = float(np.min(np.linalg.norm(np.roll(corners_px, -1, axis=0) - corners_px, axis=1)))
     # about one sample per pixel of the shorter side: more samples than pixels would repeat pixels
     n = int(np.clip(np.floor(side_px * config.depth_sample_fraction), DEPTH_GRID_MIN, config.depth_grid_max))
-    u, v, z = _kernels.depth_samples(H.astype(np.float64), 0.5 * length_m * config.depth_sample_fraction, n,
-                                     depth_m, 0.0)
+    u, v, z = _kernels.depth_samples(np.ascontiguousarray(H, dtype=np.float64),
+                                     0.5 * length_m * config.depth_sample_fraction, n,
+                                     np.ascontiguousarray(depth_m, dtype=np.float32), 0.0)
     if len(z) < config.depth_min_points:
         return None
     sigma_z = np.sqrt(config.depth_sigma_m(z) ** 2 + depth_quantum_m**2 / 12.0)
     rays = np.column_stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones(len(u))])
     p, information, inliers, ok = _kernels.fit_plane(
-        rays, z, sigma_z, config.depth_correlation_factor, config.depth_inlier_sigmas, config.depth_min_range_m,
-        config.depth_max_range_m, config.depth_min_points, PLANE_FIT_ROUNDS)
+        np.ascontiguousarray(rays), z, sigma_z, float(config.depth_correlation_factor),
+        float(config.depth_inlier_sigmas), float(config.depth_min_range_m), float(config.depth_max_range_m),
+        int(config.depth_min_points), PLANE_FIT_ROUNDS)
     if not ok or not np.all(np.isfinite(p)):
         return None
     return _DepthPlane(p, information, rays[inliers], z[inliers])
@@ -299,16 +310,19 @@ def _refine(T0, corners_marker, corners_px, plane, sigma_px, camera, *, fit_scal
     """
     if plane is not None:
         try:
-            sqrt_info = np.linalg.cholesky(plane.information).T  # U with U^T U = information
+            sqrt_info = np.ascontiguousarray(np.linalg.cholesky(plane.information).T)  # U^T U = information
         except np.linalg.LinAlgError:
             return T0, 0.0, None
-        plane_p = plane.p
+        plane_p = np.ascontiguousarray(plane.p, dtype=np.float64)
     else:
         sqrt_info, plane_p = np.zeros((3, 3)), np.zeros(3)
+    n_params = 7 if fit_scale else 6
     T, scale, H, ok = _kernels.refine(np.ascontiguousarray(T0, dtype=np.float64), corners_marker,
-                                      np.ascontiguousarray(corners_px, dtype=np.float64), camera.fx, camera.fy,
-                                      camera.cx, camera.cy, float(sigma_px), plane is not None, plane_p, sqrt_info,
-                                      bool(fit_scale), REFINE_MAX_ITERATIONS, REFINE_STEP_TOL)
+                                      np.ascontiguousarray(corners_px, dtype=np.float64), float(camera.fx),
+                                      float(camera.fy), float(camera.cx), float(camera.cy), float(sigma_px),
+                                      plane is not None, plane_p, sqrt_info, bool(fit_scale),
+                                      REFINE_MAX_ITERATIONS, REFINE_STEP_TOL)
+    H = H[:n_params, :n_params]
     if not ok or not np.all(np.isfinite(H)):
         return T0, 0.0, None
     try:

@@ -16,7 +16,6 @@ from functools import partial
 import cv2
 import numpy as np
 
-from .. import geometry
 from ..camera import PinholeCamera
 from ..errors import AcquisitionError
 from ..progress import track
@@ -77,7 +76,8 @@ class ObservationSet:
         return out
 
     def report(self) -> dict:
-        duplicates = [{"view": fd.index, "marker_ids": list(fd.duplicate_ids)} for fd in self.detections if fd.duplicate_ids]
+        duplicates = [{"view": fd.index, "marker_ids": list(fd.duplicate_ids)}
+                      for fd in self.detections if fd.duplicate_ids]
         unknown = sorted({i for fd in self.detections for i in fd.unknown_size_ids})
         return {
             "frames": len(self.frames),
