@@ -147,3 +147,45 @@ def test_unknown_dictionary_is_a_clear_error(tmp_path):
     (tmp_path / "bad.yml").write_text("%YAML:1.0\nfoo: 1\n")
     with pytest.raises(AcquisitionError, match="bad.yml"):
         load_dictionary(tmp_path / "bad.yml")
+
+
+#: Marker poses on the real ChArUco photos (no depth) against the board pose: the direction to each
+#: marker centre agrees within this (px at fx; measured max 1.0) ...
+REAL_RAY_TOL_PX = 1.5
+#: ... the range is off by one common factor (the print's true marker size vs the nominal 0.02 m;
+#: measured 1.02-1.03) with this spread (measured 0.010-0.017) ...
+REAL_RANGE_RATIO_STD = 0.03
+#: ... and one of the two planar-ambiguity candidates has the board's normal within this (measured
+#: max 8.9 deg on 22 px markers): the flip is there to be settled, which is what depth is for.
+REAL_CANDIDATE_NORMAL_DEG = 12.0
+
+
+@pytest.mark.parametrize("index", range(4))
+def test_marker_observations_agree_with_the_charuco_board(realdata, index):
+    from velvet import geometry
+    from velvet.acquisition import observe_marker
+
+    folder = realdata / "opencv-aruco-photos"
+    storage = cv2.FileStorage(str(folder / "tutorial_camera_charuco.yml"), cv2.FILE_STORAGE_READ)
+    camera = PinholeCamera.from_K(storage.getNode("camera_matrix").mat(), 640, 480,
+                                  storage.getNode("distortion_coefficients").mat().ravel())
+    spec = CharucoBoardSpec(5, 7, 0.04, 0.02, "DICT_6X6_250")
+    board = spec.board()
+    image = _rgb(folder / f"img_{index:02d}.jpg")
+    T_camera_board = estimate_charuco_pose(image, spec, camera).T_camera_board
+    board_ids = list(board.getIds().ravel())
+    rays, ratios = [], []
+    found = detect_markers(image, make_detector(load_dictionary("DICT_6X6_250")))
+    assert len(found) >= 12
+    for detection in found:
+        centre_board = np.asarray(board.getObjPoints()[board_ids.index(detection.marker_id)]).reshape(4, 3).mean(0)
+        expected = geometry.transform_points(T_camera_board, centre_board[None])[0]
+        obs = observe_marker(detection, view=index, length_m=0.02, camera=camera, depth_m=None)
+        t = obs.T_camera_marker[:3, 3]
+        cos = t @ expected / np.linalg.norm(t) / np.linalg.norm(expected)
+        rays.append(np.arccos(np.clip(cos, -1.0, 1.0)) * camera.fx)
+        ratios.append(np.linalg.norm(t) / np.linalg.norm(expected))
+        normal_errors = [np.degrees(np.arccos(min(1.0, abs(c[:3, 2] @ T_camera_board[:3, 2])))) for c in obs.candidates]
+        assert min(normal_errors) <= REAL_CANDIDATE_NORMAL_DEG
+    assert max(rays) <= REAL_RAY_TOL_PX
+    assert np.std(ratios) <= REAL_RANGE_RATIO_STD
