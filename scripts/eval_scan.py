@@ -56,6 +56,22 @@ EXCLUDE_BELOW_M = 0.004
 #: F-score threshold (the issue's 2 mm).
 FSCORE_M = 0.002
 SEED = 11
+#: The tracker's gain is also measured on deliberately degraded registrations: every view's marker pose
+#: moved by this much about the object's centre (random directions): a 2 mm / 0.5 degree misregistration
+#: of the object in that view, as a poorer marker set or a blurred sequence would give.
+PERTURB_TRANSLATION_M = 0.002
+PERTURB_ROTATION_RAD = float(np.deg2rad(0.5))
+
+
+def _perturbed(views, centre_world, rng):
+    T_c = geometry.make_transform(translation=centre_world)
+    out = []
+    for index, T in views:
+        axis, direction = rng.normal(size=(2, 3))
+        delta = geometry.from_rotvec(PERTURB_ROTATION_RAD * axis / np.linalg.norm(axis),
+                                     PERTURB_TRANSLATION_M * direction / np.linalg.norm(direction))
+        out.append((index, T_c @ delta @ geometry.invert(T_c) @ T))
+    return out
 
 
 def _sample(mesh: Mesh, count: int, rng: np.random.Generator) -> np.ndarray:
@@ -177,6 +193,19 @@ def evaluate(name: str, work: Path, rng: np.random.Generator) -> dict:
     mesh_o3d, ms = _open3d_mesh(dataset, views, box, T_world_support, base)
     out["open3d"] = _metrics(mesh_gt, gt_samples, mesh_o3d.transformed(T_gt_map), rng) | {"integrate_ms_per_view": ms}
     out["tracker_gain_chamfer_mm"] = out["velvet_no_track"]["chamfer_mean_mm"] - out["velvet"]["chamfer_mean_mm"]
+    centre = geometry.transform_points(T_world_support, ((box[0] + box[1]) / 2)[None])[0]
+    degraded = _perturbed(views, centre, rng)
+    out["perturbed_registration"] = {"translation_mm": 1000 * PERTURB_TRANSLATION_M,
+                                     "rotation_deg": float(np.rad2deg(PERTURB_ROTATION_RAD))}
+    for label, config in (("velvet", base), ("velvet_no_track", replace(base, tracker=TrackerConfig(enabled=False)))):
+        result = scan_object(dataset, degraded, T_world_marker=registration.marker_map.T_world_marker, config=config)
+        mesh_world = result.mesh.transformed(T_gt_map @ result.T_world_object)
+        out["perturbed_registration"][label] = _metrics(mesh_gt, gt_samples, mesh_world, rng)
+        if label == "velvet":
+            out["perturbed_registration"][label]["tracking"] = {
+                k: v for k, v in result.fusion.tracking_report().items() if k != "per_view"}
+    p = out["perturbed_registration"]
+    p["tracker_gain_chamfer_mm"] = p["velvet_no_track"]["chamfer_mean_mm"] - p["velvet"]["chamfer_mean_mm"]
     return out
 
 
@@ -196,7 +225,8 @@ def main() -> int:
             r = results["objects"][name]
             print(name, json.dumps({k: {m: round(v, 3) for m, v in r[k].items() if m in ("chamfer_mean_mm", "fscore_2mm",
                                                                                       "accuracy_mean_mm")}
-                                    for k in ("velvet", "velvet_no_track", "open3d")}), flush=True)
+                                    for k in ("velvet", "velvet_no_track", "open3d")}),
+                  "perturbed: gain", round(r["perturbed_registration"]["tracker_gain_chamfer_mm"], 3), "mm", flush=True)
             shutil.rmtree(work / name, ignore_errors=True)
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -205,6 +235,12 @@ def main() -> int:
         method: {"chamfer_mean_mm": float(np.mean([o[method]["chamfer_mean_mm"] for o in objs])),
                  "fscore_2mm": float(np.mean([o[method]["fscore_2mm"] for o in objs]))}
         for method in ("velvet", "velvet_no_track", "open3d")} if results["objects"] else {}
+    if results["objects"]:
+        results["summary"]["perturbed_registration"] = {
+            method: {"chamfer_mean_mm": float(np.mean([o["perturbed_registration"][method]["chamfer_mean_mm"]
+                                                       for o in objs])),
+                     "fscore_2mm": float(np.mean([o["perturbed_registration"][method]["fscore_2mm"] for o in objs]))}
+            for method in ("velvet", "velvet_no_track")}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2) + "\n")
     print(json.dumps(results["summary"], indent=2))

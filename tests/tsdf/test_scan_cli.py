@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from velvet import geometry
 from velvet.cli import main
 from velvet.datasets.synth import SynthConfig, synth_scan
 from velvet.db import ModelDatabase

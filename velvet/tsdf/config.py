@@ -23,7 +23,12 @@ class TrackerConfig:
     """SDF-tracker pose refinement (point-to-SDF Gauss-Newton, Huber weights, coarse to fine).
 
     Attributes:
-        enabled: refine each view's pose against the model fused so far.
+        enabled: refine each view's pose against the model.
+        mode: "two_pass" (default): fuse every view at its marker pose, refine each view against that
+            model of all views, then fuse again at the refined poses; "sequential": the paper's
+            frame-to-model order (refine each view against the views fused before it). With independent
+            marker errors the sequential order inherits the first views' errors (their model is what later
+            views align to) while the two-pass model averages them first: measured in scripts/eval_scan.py.
         pixel_steps: coarse-to-fine pixel strides (the paper's {4, 2, 1}).
         max_iterations: Gauss-Newton iterations per stride (the paper's {12, 8, 2}).
         huber_delta_m: Huber threshold on the SDF residual; the paper's c = 0.02 * Dmax with Dmax = 0.10 m.
@@ -33,6 +38,10 @@ class TrackerConfig:
         prior_translation_m, prior_rotation_rad: standard deviations of the prior at the initial (marker)
             pose: how far the marker registration may plausibly be off. The data term dominates wherever the
             surface constrains the pose; the prior holds the free directions of symmetric objects.
+        min_improvement: a refinement is kept only when it lowers the robust cost by at least this fraction.
+            Any refinement lowers the cost a little by fitting the depth noise (measured 8-15% on views whose
+            marker pose was already within 0.5 mm); a real misalignment of the order of the noise lowers it by
+            a third or more, a 5 mm error by ~99%.
         min_points: fewer valid points than this at a stride and the view is not refined.
         min_weight: model voxels with less accumulated weight do not count (half-seen voxels are noisy).
         flag_translation_m, flag_rotation_rad: a correction larger than either is flagged in the report.
@@ -42,6 +51,7 @@ class TrackerConfig:
     """
 
     enabled: bool = True
+    mode: str = "two_pass"
     pixel_steps: tuple[int, ...] = (4, 2, 1)
     max_iterations: tuple[int, ...] = (12, 8, 2)
     huber_delta_m: float = 0.02 * 0.10
@@ -49,6 +59,7 @@ class TrackerConfig:
     min_step: float = 1e-4
     prior_translation_m: float = 0.005
     prior_rotation_rad: float = float(np.deg2rad(2.0))
+    min_improvement: float = 0.3
     min_points: int = 200
     min_weight: float = 0.5
     flag_translation_m: float = 0.005
@@ -62,6 +73,8 @@ class TrackerConfig:
                               f"{self.max_iterations} must be non-empty and of equal length")
         if any(s < 1 for s in self.pixel_steps) or any(i < 0 for i in self.max_iterations):
             raise ConfigError("TrackerConfig: pixel steps must be >= 1 and iteration counts >= 0")
+        if self.mode not in ("two_pass", "sequential"):
+            raise ConfigError(f"TrackerConfig: mode must be 'two_pass' or 'sequential', got {self.mode!r}")
         if not self.huber_delta_m > 0:
             raise ConfigError(f"TrackerConfig: huber_delta_m must be positive, got {self.huber_delta_m}")
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import Iterable, Sequence
+from typing import Sequence
 
 import numpy as np
 from scipy import ndimage
@@ -23,9 +23,9 @@ from ..mesh import Mesh
 from ..progress import track
 from ..viz import NullRecorder, Recorder
 from .config import TSDFConfig
-from .meshing import MeshResult, extract_mesh
+from .marching import marching_tetrahedra
 from .tracker import TrackingResult, refine_pose
-from .volume import TSDFVolume, allocate_volume, integrate
+from .volume import TSDFVolume, integrate
 
 log = logging.getLogger(__name__)
 
@@ -100,6 +100,8 @@ def fuse_views(dataset, views: Sequence[tuple[int, np.ndarray]], volume: TSDFVol
     the first is first refined against the model fused so far. Views without valid depth are skipped.
     """
     track_on = config.tracker.enabled if track_poses is None else track_poses
+    if track_on and config.tracker.mode == "two_pass":
+        return _fuse_two_pass(dataset, views, volume, config=config, recorder=recorder)
     camera = dataset.camera
     poses: dict[int, np.ndarray] = {}
     tracking: dict[int, TrackingResult] = {}
@@ -140,12 +142,11 @@ def fuse_views(dataset, views: Sequence[tuple[int, np.ndarray]], volume: TSDFVol
             recorder.transform(f"world/cameras/{index}", T)
             if int(index) in tracking:
                 recorder.scalar("tsdf/tracker/correction_mm", 1000 * tracking[int(index)].translation_m)
-            if fused % _RERUN_SURFACE_EVERY == 0:
-                try:
-                    partial = extract_mesh(volume, config=config.mesh)
-                    recorder.mesh("world/tsdf/surface", *_world_mesh(partial.mesh, volume))
-                except ReconstructionError:
-                    pass
+            if fused % _RERUN_SURFACE_EVERY == 0:  # the raw surface (no clean-up: cheap)
+                partial = marching_tetrahedra(volume.sdf, weight=volume.weight, voxel_size=volume.voxel_size_m,
+                                              origin=volume.origin_volume)
+                if not partial.is_empty:
+                    recorder.mesh("world/tsdf/surface", *_world_mesh(partial, volume))
     if not poses:
         raise ReconstructionError(
             f"{dataset.root}: none of the {len(views)} registered view(s) could be fused "
@@ -154,6 +155,41 @@ def fuse_views(dataset, views: Sequence[tuple[int, np.ndarray]], volume: TSDFVol
     return FusionResult(volume, poses, tracking, skipped,
                         {"read": t_read, "track": t_track, "integrate": t_integrate,
                          "integrate_ms_per_view": 1000 * t_integrate / max(fused, 1)})
+
+
+def _fuse_two_pass(dataset, views, volume: TSDFVolume, *, config: TSDFConfig, recorder: Recorder) -> FusionResult:
+    """Fuse at the given poses, refine every view against that model of all views, fuse again."""
+    first = fuse_views(dataset, views, volume, config=config, track_poses=False)
+    t0 = time.perf_counter()
+    tracking: dict[int, TrackingResult] = {}
+    refined = []
+    for index, T in track(list(first.T_world_camera.items()), description="refining views",
+                          total=len(first.T_world_camera), unit="view"):
+        result = refine_pose(volume, dataset.read_depth(index), dataset.camera, T, config=config.tracker,
+                             depth_range_m=(config.depth_min_m, config.depth_max_m))
+        tracking[index] = result
+        refined.append((index, result.T_world_camera))
+        if result.flagged:
+            log.warning("view %d: large tracker correction %.1f mm / %.2f deg (%s)", index,
+                        1000 * result.translation_m, np.rad2deg(result.rotation_rad),
+                        "applied" if result.accepted else "not applied: " + result.reason)
+        if recorder.enabled:
+            recorder.set_frame(int(index))
+            recorder.scalar("tsdf/tracker/correction_mm", 1000 * result.translation_m)
+    t_track = time.perf_counter() - t0
+    if not any(r.accepted for r in tracking.values()):
+        second = first  # nothing changed: the first model is the answer
+    else:
+        volume.sdf.fill(np.float32(volume.truncation_m))
+        volume.weight.fill(0.0)
+        if volume.color is not None:
+            volume.color.fill(0)
+        second = fuse_views(dataset, refined, volume, config=config, track_poses=False, recorder=recorder)
+    timings = {"read": first.timings_s["read"] + (second.timings_s["read"] if second is not first else 0.0),
+               "track": t_track,
+               "integrate": first.timings_s["integrate"] + (second.timings_s["integrate"] if second is not first else 0.0),
+               "integrate_ms_per_view": first.timings_s["integrate_ms_per_view"]}
+    return FusionResult(volume, second.T_world_camera, tracking, first.skipped, timings)
 
 
 def _world_mesh(mesh: Mesh, volume: TSDFVolume):

@@ -10,7 +10,8 @@ which decouples rotation from translation):
 Only points whose trilinear cell is observed and whose SDF lies inside the non-truncated band count.
 A Gaussian prior at the initial (marker) pose, with the marker registration's uncertainty, keeps the
 directions that the geometry leaves unconstrained (rotation of a keg about its axis) where the markers put
-them. A refinement is kept only when it lowers the robust cost at full resolution (and keeps most points);
+them. A refinement is kept only when it lowers the robust cost at full resolution clearly (by
+TrackerConfig.min_improvement: a small drop is the noise being fitted) and keeps most points;
 a correction above the flag thresholds is flagged, one above the reject thresholds is not applied.
 """
 
@@ -199,9 +200,9 @@ def refine_pose(volume: TSDFVolume, depth_m: np.ndarray, camera: PinholeCamera, 
                 break
     cost1, n1 = _cost(volume, full_points, Tv, config)
     translation, rotation = moved(Tv)
-    if not (cost1 < cost0 and n1 >= _MIN_KEPT_POINTS * n0):
-        return result(Tv, False, f"refinement did not lower the residual (cost {cost0:.3g} -> {cost1:.3g}, "
-                                 f"points {n0} -> {n1})", cost1, n1, iterations)
+    if not (cost1 < (1.0 - config.min_improvement) * cost0 and n1 >= _MIN_KEPT_POINTS * n0):
+        return result(Tv, False, f"refinement did not lower the residual by {100 * config.min_improvement:.0f}% "
+                                 f"(cost {cost0:.3g} -> {cost1:.3g}, points {n0} -> {n1})", cost1, n1, iterations)
     if translation > config.reject_translation_m or rotation > config.reject_rotation_rad:
         return result(Tv, False, f"correction of {1000 * translation:.1f} mm / {np.rad2deg(rotation):.2f} deg exceeds "
                                  "the reject thresholds", cost1, n1, iterations)
