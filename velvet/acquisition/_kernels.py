@@ -294,3 +294,59 @@ def refine(T0, corners_marker, corners_px, fx, fy, cx, cy, sigma_px, has_plane, 
     _normal_equations(T, scale, corners_marker, corners_px, fx, fy, cx, cy, sigma_px, has_plane, plane_p,
                       sqrt_info, n_params, H, g)
     return T, scale, H, True
+
+
+@numba.njit(**_NJIT)
+def sample_and_fit(H, corners_px, length, fraction, grid_min, grid_max, depth, fx, fy, cx, cy, sigma_c, sigma_q,
+                   sigma_ref, quantum_var, factor, k_sigma, min_range, max_range, min_points, rounds):
+    """Depth samples over the marker (about one per pixel of its shorter image side) and their plane.
+
+    sigma_z(z)^2 = (sigma_c + sigma_q (z - sigma_ref)^2)^2 + quantum_var. Returns (p (3,),
+    information (3, 3), inlier rays (M, 3), inlier depths (M,), ok); ok False when fewer than
+    min_points samples are valid or the fit is degenerate.
+    """
+    side = np.inf
+    for i in range(4):
+        j = (i + 1) % 4
+        side = min(side, np.sqrt((corners_px[j, 0] - corners_px[i, 0]) ** 2 + (corners_px[j, 1] - corners_px[i, 1]) ** 2))
+    n = int(min(max(np.floor(side * fraction), grid_min), grid_max))
+    u, v, z = depth_samples(H, 0.5 * length * fraction, n, depth, 0.0)
+    m = len(z)
+    rays = np.empty((m, 3))
+    sigma = np.empty(m)
+    for i in range(m):
+        rays[i, 0] = (u[i] - cx) / fx
+        rays[i, 1] = (v[i] - cy) / fy
+        rays[i, 2] = 1.0
+        s = sigma_c + sigma_q * (z[i] - sigma_ref) ** 2
+        sigma[i] = np.sqrt(s * s + quantum_var)
+    if m < min_points:
+        return np.zeros(3), np.zeros((3, 3)), rays[:0], z[:0], False
+    p, info, inliers, ok = fit_plane(rays, z, sigma, factor, k_sigma, min_range, max_range, min_points, rounds)
+    count = 0
+    for i in range(m):
+        if inliers[i]:
+            count += 1
+    rays_in = np.empty((count, 3))
+    z_in = np.empty(count)
+    k = 0
+    for i in range(m):
+        if inliers[i]:
+            rays_in[k] = rays[i]
+            z_in[k] = z[i]
+            k += 1
+    return p, info, rays_in, z_in, ok
+
+
+@numba.njit(**_NJIT)
+def corner_rms(T, corners_marker, corners_px, fx, fy, cx, cy):
+    """RMS (px) of the corner reprojection of (4, 3) marker corners under T against (4, 2) pixels."""
+    acc = 0.0
+    for i in range(4):
+        x = T[0, 0] * corners_marker[i, 0] + T[0, 1] * corners_marker[i, 1] + T[0, 2] * corners_marker[i, 2] + T[0, 3]
+        y = T[1, 0] * corners_marker[i, 0] + T[1, 1] * corners_marker[i, 1] + T[1, 2] * corners_marker[i, 2] + T[1, 3]
+        z = T[2, 0] * corners_marker[i, 0] + T[2, 1] * corners_marker[i, 1] + T[2, 2] * corners_marker[i, 2] + T[2, 3]
+        if z <= 0.0:
+            return np.inf
+        acc += (fx * x / z + cx - corners_px[i, 0]) ** 2 + (fy * y / z + cy - corners_px[i, 1]) ** 2
+    return np.sqrt(acc / 4.0)

@@ -222,10 +222,10 @@ def ippe_solutions(corners_px: np.ndarray, length_m: float, K: np.ndarray) -> tu
 def corner_residual_rms_px(T_camera_marker: np.ndarray, corners_px: np.ndarray, length_m: float,
                            camera: PinholeCamera) -> float:
     """RMS (px) of the corner reprojection error of a pose against (4, 2) undistorted corners."""
-    uv, z = camera.project(geometry.transform_points(T_camera_marker, marker_corners_marker(length_m)))
-    if np.any(z <= 0):
-        return float("inf")
-    return float(np.sqrt(np.mean(np.sum((uv - corners_px) ** 2, axis=1))))
+    return float(_kernels.corner_rms(np.ascontiguousarray(T_camera_marker, dtype=np.float64),
+                                     marker_corners_marker(length_m),
+                                     np.ascontiguousarray(corners_px, dtype=np.float64),
+                                     float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy)))
 
 
 @dataclass(frozen=True)
@@ -282,23 +282,17 @@ def _depth_plane(corners_px, length_m, depth_m, camera, depth_quantum_m, config)
     """Sample the depth image over the marker and fit its plane (None: too few valid samples)."""
     obj = marker_corners_marker(length_m)[:, :2].astype(np.float32)
     H = cv2.getPerspectiveTransform(obj, np.asarray(corners_px, dtype=np.float32))
-    side_px = float(np.min(np.linalg.norm(np.roll(corners_px, -1, axis=0) - corners_px, axis=1)))
-    # about one sample per pixel of the shorter side: more samples than pixels would repeat pixels
-    n = int(np.clip(np.floor(side_px * config.depth_sample_fraction), DEPTH_GRID_MIN, config.depth_grid_max))
-    u, v, z = _kernels.depth_samples(np.ascontiguousarray(H, dtype=np.float64),
-                                     0.5 * length_m * config.depth_sample_fraction, n,
-                                     np.ascontiguousarray(depth_m, dtype=np.float32), 0.0)
-    if len(z) < config.depth_min_points:
-        return None
-    sigma_z = np.sqrt(config.depth_sigma_m(z) ** 2 + depth_quantum_m**2 / 12.0)
-    rays = np.column_stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones(len(u))])
-    p, information, inliers, ok = _kernels.fit_plane(
-        np.ascontiguousarray(rays), z, sigma_z, float(config.depth_correlation_factor),
-        float(config.depth_inlier_sigmas), float(config.depth_min_range_m), float(config.depth_max_range_m),
-        int(config.depth_min_points), PLANE_FIT_ROUNDS)
+    p, information, rays, z, ok = _kernels.sample_and_fit(
+        np.ascontiguousarray(H, dtype=np.float64), np.ascontiguousarray(corners_px, dtype=np.float64),
+        float(length_m), float(config.depth_sample_fraction), DEPTH_GRID_MIN, int(config.depth_grid_max),
+        np.ascontiguousarray(depth_m, dtype=np.float32), float(camera.fx), float(camera.fy), float(camera.cx),
+        float(camera.cy), float(config.depth_sigma_constant_m), float(config.depth_sigma_quadratic_m_per_m2),
+        float(config.depth_sigma_reference_m), float(depth_quantum_m) ** 2 / 12.0,
+        float(config.depth_correlation_factor), float(config.depth_inlier_sigmas), float(config.depth_min_range_m),
+        float(config.depth_max_range_m), int(config.depth_min_points), PLANE_FIT_ROUNDS)
     if not ok or not np.all(np.isfinite(p)):
         return None
-    return _DepthPlane(p, information, rays[inliers], z[inliers])
+    return _DepthPlane(p, information, rays, z)
 
 
 def _refine(T0, corners_marker, corners_px, plane, sigma_px, camera, *, fit_scale):
@@ -373,7 +367,7 @@ def observe_marker(detection: MarkerDetection, *, view: int, length_m: float, ca
     if depth_used:
         # consistency of corners and depth after the joint fit
         normal_angle = float(np.degrees(np.arccos(np.clip(T[:3, 2] @ plane.normal, -1.0, 1.0))))
-        offset = float(np.median(plane.z - _plane_depths(T, plane.rays)))
+        offset = float(np.mean(plane.z - _plane_depths(T, plane.rays)))  # inliers only: the mean is robust here
         plane_chi2 = _plane_chi2(_plane_of(T), plane)
         if plane_chi2 > config.depth_plane_chi2 and normal_angle > config.flip_max_normal_angle_deg:
             return RejectedObservation(

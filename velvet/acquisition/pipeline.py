@@ -35,8 +35,10 @@ _GOOD_RGB = (40, 220, 40)
 _BAD_RGB = (230, 40, 40)
 #: Log the colour image with its detections for every n-th frame only (images dominate .rrd size).
 RERUN_IMAGE_EVERY = 5
-#: Frames the reader thread works ahead of the observation model (bounded memory: ~2 MB a frame).
-READ_AHEAD = 3
+#: Reader threads (image decoding and detection release the GIL, so they run in parallel with each
+#: other and with the observation model) and how many frames they may work ahead (~2 MB a frame).
+READER_THREADS = 2
+READ_AHEAD = 4
 
 
 @dataclass(frozen=True)
@@ -136,9 +138,9 @@ def collect_observations(dataset, *, config: AcquisitionConfig = AcquisitionConf
     """Detect markers in every frame and turn each detection into a flip-checked observation.
 
     Depth is read only for frames with detections (and only when ``config.use_depth``). Reading and
-    detection (OpenCV, which releases the GIL) run on one reader thread ``READ_AHEAD`` frames ahead
-    of the observation model (Python and numba), so the two overlap on a multi-core machine; the
-    result does not depend on it.
+    detection (OpenCV, which releases the GIL) run on ``READER_THREADS`` reader threads up to
+    ``READ_AHEAD`` frames ahead of the observation model (Python and numba), so they overlap on a
+    multi-core machine; frames are consumed in order and the result does not depend on it.
     """
     spec = _marker_spec(dataset)
     detector = make_detector(load_dictionary(spec.dictionary), config=config)
@@ -150,7 +152,7 @@ def collect_observations(dataset, *, config: AcquisitionConfig = AcquisitionConf
     t_start = time.perf_counter()
     read = partial(_read_and_detect, dataset, detector=detector, spec=spec, want_depth=config.use_depth,
                    want_color=recorder.enabled)
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="velvet-markers-read") as pool:
+    with ThreadPoolExecutor(max_workers=READER_THREADS, thread_name_prefix="velvet-markers-read") as pool:
         pending = deque(pool.submit(read, i) for i in frames[:READ_AHEAD])
         upcoming = iter(frames[READ_AHEAD:])
         for _ in track(range(len(frames)), description="detecting markers", total=len(frames), unit="frame"):
