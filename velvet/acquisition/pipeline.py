@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
@@ -104,6 +105,14 @@ def _marker_spec(dataset):
     return spec
 
 
+class _Detectors(threading.local):
+    """One ArucoDetector per thread (made on first use), so that no detector is shared between threads."""
+
+    def __init__(self, make) -> None:
+        self.make = make
+        self.detector = None
+
+
 @dataclass(frozen=True)
 class _FrameInput:
     index: int
@@ -114,8 +123,14 @@ class _FrameInput:
     seconds_detect: float
 
 
-def _read_and_detect(dataset, index: int, detector, spec, *, want_depth: bool, want_color: bool) -> _FrameInput:
-    """Image I/O and detection of one frame: OpenCV work that releases the GIL (run on the reader thread)."""
+def _read_and_detect(dataset, index: int, detectors, spec, *, want_depth: bool, want_color: bool) -> _FrameInput:
+    """Image I/O and detection of one frame: OpenCV work that releases the GIL (run on a reader thread).
+
+    ``detectors`` (a _Detectors) gives each thread its own detector.
+    """
+    if detectors.detector is None:
+        detectors.detector = detectors.make()
+    detector = detectors.detector
     t0 = time.perf_counter()
     if want_color:
         image = dataset.read_color(index)
@@ -143,15 +158,15 @@ def collect_observations(dataset, *, config: AcquisitionConfig = AcquisitionConf
     multi-core machine; frames are consumed in order and the result does not depend on it.
     """
     spec = _marker_spec(dataset)
-    detector = make_detector(load_dictionary(spec.dictionary), config=config)
+    dictionary = load_dictionary(spec.dictionary)
     camera: PinholeCamera = dataset.camera
     quantum = 1.0 / dataset.depth_scale
     frames = tuple(range(len(dataset))) if frames is None else tuple(frames)
     observations, rejected, detections = [], [], []
     t_read = t_detect = t_observe = 0.0
     t_start = time.perf_counter()
-    read = partial(_read_and_detect, dataset, detector=detector, spec=spec, want_depth=config.use_depth,
-                   want_color=recorder.enabled)
+    read = partial(_read_and_detect, dataset, detectors=_Detectors(partial(make_detector, dictionary, config=config)), spec=spec,
+                   want_depth=config.use_depth, want_color=recorder.enabled)
     with ThreadPoolExecutor(max_workers=READER_THREADS, thread_name_prefix="velvet-markers-read") as pool:
         pending = deque(pool.submit(read, i) for i in frames[:READ_AHEAD])
         upcoming = iter(frames[READ_AHEAD:])
