@@ -52,9 +52,10 @@ def _errors(reg, markers, cameras):
 def test_simulate_then_recover_meets_the_goals():
     markers, cameras, obs = _scene(1, camera=FULL_CAMERA)
     reg = _solve(obs, cameras, FULL_CAMERA)
-    views_of = {m: sum(o.marker_id == m for o in obs) for m in markers}
+    information = {m: sum(np.trace(np.linalg.inv(o.covariance[:3, :3])) for o in obs if o.marker_id == m)
+                   for m in markers}
     ref = reg.marker_map.reference_id
-    assert views_of[ref] == max(views_of.values()) and ref == min(m for m, n in views_of.items() if n == views_of[ref])
+    assert information[ref] == max(information.values())
     assert np.allclose(reg.marker_map.T_world_marker[ref], np.eye(4), atol=1e-6)
     assert sorted(reg.marker_map.ids) == sorted(markers)
     assert not reg.unregistered and len(reg.views) == len(cameras)

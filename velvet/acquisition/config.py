@@ -74,9 +74,10 @@ class AcquisitionConfig:
             to every observation covariance for what the model leaves out (paper not flat,
             printing scale, calibration); keep them small against the goals (0.2 deg, 0.5 mm).
     Marker graph:
-        reference_id: the marker whose frame is the world frame; None = the marker seen in the
-            most views of the largest connected component (lowest id on ties): every other pose is
-            expressed in its frame, so its own orientation error should be the smallest.
+        reference_id: the marker whose frame is the world frame; None = the marker of the largest
+            connected component with the most rotation information (the sum over its observations
+            of their inverse rotation variances; lowest id on ties): every pose is expressed in its
+            frame and only its own observations fix its orientation, so that should be the best.
         min_views_per_marker: markers seen in fewer views are left out of the map and reported
             (a single view cannot be checked against anything).
         robust_kernel, robust_threshold: M-estimator on the whitened 6-D factor error.

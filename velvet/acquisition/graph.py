@@ -266,15 +266,16 @@ def _choose_reference(observations: Sequence[MarkerObservation], config: Acquisi
         if config.reference_id not in seen:
             raise AcquisitionError(f"reference_id {config.reference_id} is not seen in any view "
                                    f"(markers seen: {seen}); "
-                                   "pick one of those or omit it to use the most-observed marker")
+                                   "pick one of those or omit it to use the best-observed marker")
         return int(config.reference_id)
-    views_of = defaultdict(set)
-    for o in observations:
-        views_of[o.marker_id].add(o.view)
     _views, markers_seen = _components(observations)[0]
-    # the most-observed marker: its orientation (which every other pose is expressed in) is the best
-    # determined; ties go to the lowest id
-    return min(markers_seen, key=lambda m: (-len(views_of[m]), m))
+    # every pose is expressed in the reference marker's frame, and nothing but its own observations
+    # fixes its orientation: take the marker with the most rotation information (sum over its
+    # observations of the inverse rotation variances), ties to the lowest id
+    information = defaultdict(float)
+    for o in observations:
+        information[o.marker_id] += float(np.trace(np.linalg.inv(o.covariance[:3, :3])))
+    return min(markers_seen, key=lambda m: (-information[m], m))
 
 
 def solve_marker_graph(observations: Sequence[MarkerObservation], *, frames: Sequence[int], camera: PinholeCamera,

@@ -44,7 +44,7 @@ def register(subparsers, parents) -> None:
                         help="TUM trajectory of the registered views (default: beside the map / the report)")
     parser.add_argument("--report", type=Path, default=None, help="JSON report (default: beside the output)")
     parser.add_argument("--reference-id", type=int, default=None,
-                        help="marker that defines the world frame (build mode; default: the one seen in most views)")
+                        help="marker that defines the world frame (build mode; default: the best-observed one)")
     parser.add_argument("--min-views", type=int, default=None,
                         help="markers seen in fewer views stay out of the map (default 2)")
     parser.add_argument("--no-depth", action="store_true",
