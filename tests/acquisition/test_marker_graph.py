@@ -131,7 +131,7 @@ def test_moved_marker_is_found_and_not_averaged():
     (entry,) = reg.report["inconsistent_markers"]
     assert entry["marker_id"] == 4 and entry["diagnosis"].startswith("moved")
     T_other = np.array(entry["T_world_marker_other"])
-    assert geometry.translation_distance(markers[0] @ T_other, moved) < 3e-3
+    assert geometry.translation_distance(markers[reg.marker_map.reference_id] @ T_other, moved) < 3e-3
 
 
 def test_misread_id_is_dropped_as_an_isolated_observation():

@@ -18,15 +18,15 @@ from velvet.datasets import open_dataset, read_tum_trajectory
 from velvet.datasets.synth.generate import SynthConfig, synth_markers, synth_scan
 from velvet.datasets.synth.scene import MarkerConfig
 
-#: Goals 0.5 mm / 0.2 deg (map) and 1 mm / 0.2 deg (views); a 16-view recording sees each marker in
-#: fewer views than the eval's 60, so the tolerances are looser (measured here: see the report).
-MAP_POSITION_TOL_M = 1.0e-3
+#: Goals 0.5 mm / 0.2 deg (map) and 1 mm / 0.2 deg (views); a little looser for a 24-view recording
+#: (seed 11 measured: map 0.16 mm / 0.08 deg, training views 0.57 mm / 0.05 deg, scan 0.52 mm).
+MAP_POSITION_TOL_M = 0.75e-3
 MAP_ROTATION_TOL_DEG = 0.3
-VIEW_POSITION_TOL_M = 2.0e-3
+VIEW_POSITION_TOL_M = 1.5e-3
 VIEW_ROTATION_TOL_DEG = 0.3
 VIEW_MAX_POSITION_M = 0.01
 VIEW_MAX_ROTATION_DEG = 2.0
-SYNTH = replace(SynthConfig(n_views=16, markers=MarkerConfig(count=8)),
+SYNTH = replace(SynthConfig(n_views=24, markers=MarkerConfig(count=8)),
                 render=replace(SynthConfig().render, supersampling=1))
 
 
