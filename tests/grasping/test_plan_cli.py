@@ -33,8 +33,9 @@ def test_plan_stores_grasps_and_writes_a_report(tmp_path, capsys):
     _database(db_path)
     report = tmp_path / "plan.json"
     code = main(["plan", "--db", str(db_path), "--object", "small_box", "--object", "crate", "--flavor", "mixed",
-                 "--count", "6", "--seed", "3", "--report", str(report), *FAST])
+                 "--count", "6", "--seed", "3", "--report", str(report), "--rerun", str(tmp_path / "plan.rrd"), *FAST])
     assert code == 0
+    assert (tmp_path / "plan.rrd").stat().st_size > 0  # object, arrows, best grippers, energy traces
     data = json.loads(report.read_text())
     small = data["objects"]["small_box"]
     assert small["requested"] == {"pinch": 3, "envelope": 3}

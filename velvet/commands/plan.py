@@ -15,7 +15,7 @@ import numpy as np
 from ..errors import ConfigError, PlanningError
 from ..fileio import atomic_write_json, to_jsonable, write_config
 from ..grasping.annealing import AnnealingConfig
-from ..grasping.planner import FLAVOURS, MODES, PlannerConfig, PlanningResult, _split_counts, plan_grasps
+from ..grasping.planner import FLAVOURS, MODES, PlannerConfig, PlanningResult, split_counts, plan_grasps
 from ..mesh import Mesh
 from ..progress import track
 from ..viz import Recorder
@@ -85,7 +85,7 @@ def task_seed(seed: int, name: str, flavour: str) -> list[int]:
 
 def plan_task(name: str, mesh: Mesh, flavour: str, count: int, config: PlannerConfig, seed: list[int],
               nthreads: int) -> PlanningResult:
-    """One (object, flavour) planning job; runs in a worker process."""
+    """One (object, flavour) planning job; runs in a worker process (``nthreads`` threads)."""
     return plan_grasps(mesh, flavour, rng=np.random.default_rng(seed), config=config, count=count, name=name,
                        nthreads=nthreads)
 
@@ -122,7 +122,7 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
         if not names:
             raise PlanningError(f"{args.db}: the database holds no objects; add some with `velvet scan`")
         meshes = {name: db.get_object(name).mesh for name in names}  # unknown name -> DatabaseError
-    counts = _split_counts(args.flavour, args.count)
+    counts = split_counts(args.flavour, args.count)
     nthreads = 1 if args.workers > 1 else 0
     parts: dict[str, list[PlanningResult]] = {name: [] for name in names}
     failures: dict[str, str] = {}

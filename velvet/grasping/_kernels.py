@@ -72,6 +72,9 @@ def legal_states(T, alpha, signs, q, joints, box_signs, box_q, box_joints, box_s
         min_distance: a sample is in collision when its grid distance is below this (-tolerance).
         corner_*: the boxes' corners, tested against the table plane z >= support_z.
         out: (M,) bool result.
+
+    Serial on purpose: numba's parallel loop was 8x slower here (thread start-up per call on a
+    shared 2-core machine, with calls of a few hundred states).
     """
     for m in range(T.shape[0]):
         ok = True

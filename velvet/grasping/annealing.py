@@ -35,6 +35,9 @@ class AnnealingConfig:
 
     Attributes:
         steps: annealing steps per chain (the budget; GraspIt: 40 000-70 000 after the offset).
+            200 by default: on the YCB sugar box, 100 / 200 / 400 steps cost 1356 / 1598 / 2556
+            energy evaluations per envelope grasp (407 / 347 / 611 per pinch grasp) with median
+            energies 16.5 / 14.6 / 14.1 (pinch 15.4 / 14.1 / 10.5).
         k0: step offset K0 where the schedule starts (GraspIt: 30 000).
         k_end: schedule position of the last step (GraspIt's 70 000-step plan).
         t0: T0 of the cooling schedule (GraspIt: 1e6).
@@ -47,7 +50,7 @@ class AnnealingConfig:
         record_trace: keep every chain's current energy after every step.
     """
 
-    steps: int = 400
+    steps: int = 200
     k0: int = 30_000
     k_end: int = 70_000
     t0: float = 1e6
@@ -121,7 +124,7 @@ def ingber_steps(rng: np.random.Generator, t: float, shape) -> np.ndarray:
 def _propose(x: np.ndarray, lower: np.ndarray, upper: np.ndarray, max_jump: np.ndarray, circular: np.ndarray,
              t: float, rng: np.random.Generator, max_tries: int) -> np.ndarray:
     new = x + ingber_steps(rng, t, x.shape) * max_jump
-    period = upper - lower
+    period = np.where(circular, upper - lower, 1.0)  # non-circular entries may have an empty box
     wrapped = lower + np.mod(new - lower, period)
     new = np.where(circular, wrapped, new)
     bad = ~circular & ((new < lower) | (new > upper))

@@ -201,10 +201,9 @@ class ObjectGeometry:
                             float(self.sdf_far_m), out)
         return out.reshape(shape)
 
-    @property
-    def sdf_far_m(self) -> float:
-        """Distance reported outside the grid: the grid margin (a lower bound there)."""
-        return float(self.sdf_values.max())
+    def __post_init__(self) -> None:
+        # Distance reported outside the grid: its largest value (a lower bound out there).
+        self.sdf_far_m = float(self.sdf_values.max())
 
 
 def prepare_object(mesh: Mesh, *, name: str = "object",

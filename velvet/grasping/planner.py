@@ -36,7 +36,7 @@ from .gripper import (ContactSet, VelvetFingersModel, box_corners, collision_box
 from .objects import ObjectGeometry, ObjectGeometryConfig, prepare_object
 
 __all__ = ["FLAVOURS", "MODES", "STATE_NAMES", "PlannerConfig", "Grasp", "PlanningResult", "GraspProblem",
-           "plan_grasps", "plan_flavour", "grasp_collides", "gripper_transforms"]
+           "plan_grasps", "plan_flavour", "split_counts", "grasp_collides", "gripper_transforms"]
 
 log = logging.getLogger(__name__)
 
@@ -464,7 +464,8 @@ def plan_flavour(geometry: ObjectGeometry, flavour: str, count: int, *, config: 
     return grasps, stats, trace_array
 
 
-def _split_counts(mode: str, count: int) -> dict[str, int]:
+def split_counts(mode: str, count: int) -> dict[str, int]:
+    """Grasps per flavour for a planning mode (mixed: half each, the odd one to pinch)."""
     if mode == "mixed":
         return {"pinch": (count + 1) // 2, "envelope": count // 2}
     if mode in FLAVOURS:
@@ -496,7 +497,7 @@ def plan_grasps(mesh: Mesh | ObjectGeometry, mode: str, *, rng: np.random.Genera
         PlanningError: the mesh is empty or not watertight and cannot be repaired.
     """
     started = time.perf_counter()
-    requested = _split_counts(mode, config.grasps_per_flavour if count is None else int(count))
+    requested = split_counts(mode, config.grasps_per_flavour if count is None else int(count))
     geometry = mesh if isinstance(mesh, ObjectGeometry) else prepare_object(mesh, name=name, config=config.geometry,
                                                                             nthreads=nthreads)
     reasons: list[str] = []
