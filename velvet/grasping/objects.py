@@ -109,12 +109,14 @@ def repair_mesh(mesh: Mesh, *, config: ObjectGeometryConfig = ObjectGeometryConf
             n_faces = len(tm.faces)
             trimesh.repair.fill_holes(tm)
             repairs.append(f"filled holes with {len(tm.faces) - n_faces} faces")
+    faces_before = np.array(tm.faces, copy=True)
     trimesh.repair.fix_normals(tm)
+    if len(tm.faces) == len(faces_before) and not np.array_equal(tm.faces, faces_before):
+        repairs.append("fixed face winding / orientation")
     if not tm.is_watertight or tm.volume <= 0:
         raise PlanningError(f"object {name!r}: the mesh {' and '.join(problems)} and could not be repaired "
                             f"({', '.join(repairs) or 'no repair applied'}); re-mesh the scan (e.g. from "
                             "the TSDF with a closed volume) before planning")
-    repairs.append("fixed face winding / orientation")
     return Mesh(np.asarray(tm.vertices), np.asarray(tm.faces)), repairs
 
 
