@@ -30,12 +30,18 @@ class AcquisitionConfig:
     Detection:
         corner_refinement: "subpix" (default; cv2.cornerSubPix on the quad corners), "contour",
             "apriltag" or "none".
-        corner_refinement_win_size: half window of the sub-pixel search, pixels.
+        corner_refinement_win_size: largest half window of the sub-pixel search, pixels.
+        corner_refinement_relative_win_size: the half window as a fraction of the marker's module
+            (bit cell) size, capped by corner_refinement_win_size (OpenCV's
+            relativeCornerRefinmentWinSize, default 0.3 there). 0.5 halves the corner error left
+            after the pose model's shift and scale on the synthetic Xtion renders (0.12 vs 0.28 px;
+            0.4: 0.21, 0.6: 0.13, 0.7: 0.18).
         corner_refinement_min_accuracy: stop criterion of the sub-pixel search, pixels.
     Observation noise model (see velvet.acquisition.observation):
-        corner_sigma_px: standard deviation of one refined corner coordinate, pixels. Sub-pixel
-            corners of a sharp marker are good to ~0.1-0.3 px; 0.3 keeps the model honest for
-            blurred or small markers.
+        corner_sigma_px: standard deviation of one refined corner coordinate, pixels, beyond what
+            the pose model absorbs (a common shift is the pose; a common shrink of blurred corners
+            is the corner-scale nuisance). Measured on the synthetic Xtion renders with the 0.5
+            relative window: 0.12-0.22 px RMS; 0.2.
         depth_sigma_constant_m, depth_sigma_quadratic_m_per_m2, depth_sigma_reference_m: the axial
             depth noise sigma_z(z) = c + q (z - z0)^2 in metres (Kinect/Xtion class: 1.2 mm at 0.4 m,
             growing quadratically with range).
@@ -95,8 +101,9 @@ class AcquisitionConfig:
 
     corner_refinement: str = "subpix"
     corner_refinement_win_size: int = 5
+    corner_refinement_relative_win_size: float = 0.5
     corner_refinement_min_accuracy: float = 0.01
-    corner_sigma_px: float = 0.3
+    corner_sigma_px: float = 0.2
     depth_sigma_constant_m: float = 0.0012
     depth_sigma_quadratic_m_per_m2: float = 0.0019
     depth_sigma_reference_m: float = 0.4
@@ -135,7 +142,7 @@ class AcquisitionConfig:
                               f"{', '.join(CORNER_REFINEMENT_METHODS)}")
         if self.robust_kernel not in ROBUST_KERNELS:
             raise ConfigError(f"robust_kernel {self.robust_kernel!r}: use one of {', '.join(ROBUST_KERNELS)}")
-        positive = ("corner_sigma_px", "depth_sigma_constant_m", "depth_sample_fraction", "robust_threshold",
+        positive = ("corner_sigma_px", "corner_refinement_relative_win_size", "depth_sigma_constant_m", "depth_sample_fraction", "robust_threshold",
                     "outlier_chi2", "reference_prior_sigma", "depth_inlier_sigmas", "flip_max_normal_angle_deg",
                     "depth_max_offset_m")
         for name in positive:

@@ -82,11 +82,12 @@ def make_detector(dictionary: cv2.aruco.Dictionary, *, config: AcquisitionConfig
     """An ArucoDetector for ``dictionary`` with the config's corner refinement.
 
     ``parameters`` (e.g. read from a detector_params.yml) replaces the defaults; the refinement
-    method and its window still come from ``config``.
+    method and its windows still come from ``config``.
     """
     params = parameters if parameters is not None else cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = int(getattr(cv2.aruco, CORNER_REFINEMENT_METHODS[config.corner_refinement]))
     params.cornerRefinementWinSize = int(config.corner_refinement_win_size)
+    params.relativeCornerRefinmentWinSize = float(config.corner_refinement_relative_win_size)  # OpenCV's spelling
     params.cornerRefinementMinAccuracy = float(config.corner_refinement_min_accuracy)
     return cv2.aruco.ArucoDetector(dictionary, params)
 
