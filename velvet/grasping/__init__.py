@@ -1,5 +1,24 @@
 """Grasp planning for the Velvet Fingers: planning model + preset contacts, Eq. 1 energy, simulated
-annealing, Algorithm 1, grasp ranking."""
+annealing, Algorithm 1, grasp ranking.
+
+Modules:
+    gripper    VelvetFingersModel (VF2-derived dimensions, each a documented field), forward kinematics,
+               preset contact sets of Fig. 2, collision boxes and their surface samples, urdf_text
+               (the simulation's URDF from the same model: prismatic belt link per phalanx).
+    objects    mesh repair (trimesh) or refusal, open3d RaycastingScene closest points/occupancy,
+               a signed-distance grid (exact near the surface) for fast legality tests.
+    energy     Eq. 1, vectorised over contacts and states; s = 3 mm (why: energy.py's docstring and
+               tests/grasping/test_energy.py).
+    annealing  generic batched simulated annealing with GraspIt's Ingber schedule and neighbours.
+    planner    Algorithm 1 (PlannerConfig = Table I), Grasp, PlanningResult, plan_grasps.
+    ranking    the composite execution score (pure function).
+    visualize  rerun logging of grasps (Fig. 3) and energy traces.
+
+Legality is decided twice: during annealing against the distance grid at box-surface samples
+(5 mm on the fingers, 1 cm on the palm, groups far from the object skipped), and for every
+returned grasp by an exact check (object vertices inside the boxes, box-surface samples inside the
+mesh by ray parity, box corners below the table), both with a 2 mm penetration tolerance.
+"""
 
 from .annealing import AnnealingConfig, AnnealingResult, anneal
 from .energy import DEFAULT_DISTANCE_SCALE_M, contact_energy
