@@ -18,12 +18,13 @@ from velvet.errors import AcquisitionError
 
 #: gold.json's corners are hand-checked integers, "good to 1 px".
 GOLD_TOLERANCE_PX = 1.0
-#: The gold corners are the unrefined detector's integers. Sub-pixel refinement moves a few corners
-#: of blurred edges by up to ~1.8 px from them (measured: 4 of the grid board's 140 corners beyond
-#: 1 px, none elsewhere); it must not move any by more than this ...
+#: The gold corners are the unrefined detector's integers. Sub-pixel refinement (window 0.5 of the
+#: module size, the default: 2x closer to the truth on the synthetic renders) moves a few corners of
+#: blurred edges by up to ~1.7 px from them (measured: 7 of the grid board's 140 corners and 1 of the
+#: single markers' 24 beyond 1 px, none on the ChArUco photos); it must not move any by more than this ...
 SUBPIX_MAX_DEVIATION_PX = 2.0
 #: ... and keeps at least this fraction of every image's corners within the 1 px gold tolerance.
-SUBPIX_WITHIN_GOLD_FRACTION = 0.95
+SUBPIX_WITHIN_GOLD_FRACTION = 0.93
 #: The four calibration photos reprojected with the calibration they produced (rms 0.18 px).
 CHARUCO_RMS_PX = 0.5
 #: Corners of a rendered marker: sub-pixel refinement on a sharp synthetic edge.
