@@ -155,3 +155,31 @@ def test_rerun_recording_is_written(recordings, tmp_path):
     assert cli.main(["markers", str(recordings[1]), "--out", str(tmp_path / "m.json"), "--rerun", str(rrd),
                      "--min-views", "1", "-q"]) == 0
     assert rrd.stat().st_size > 10_000
+
+
+def test_duplicate_id_in_one_image_is_reported_and_dropped(recordings, tmp_path):
+    import cv2
+
+    data = _copy(recordings[0], tmp_path, "duplicate")
+    frames = json.loads((data / "groundtruth" / "marker_corners.json").read_text())["frames"]
+    view = next(i for i, f in enumerate(frames) if f)  # a frame that sees a marker
+    marker_id = int(sorted(frames[view], key=int)[0])
+    path = data / "color" / f"{view:06d}.png"
+    image = cv2.imread(str(path))
+    dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, json.loads((data / "markers.json").read_text())
+                                                           ["dictionary"]))
+    patch = cv2.cvtColor(cv2.aruco.generateImageMarker(dictionary, marker_id, 48, borderBits=1), cv2.COLOR_GRAY2BGR)
+    white = np.full((64, 64, 3), 255, np.uint8)
+    white[8:56, 8:56] = patch
+    # paste the copy where the frame shows no marker of its own
+    corners = np.concatenate([np.array(c["corners_px"]) for c in frames[view].values()])
+    for y, x in ((10, 10), (10, 566), (406, 10), (406, 566)):
+        if not np.any((corners[:, 0] > x - 20) & (corners[:, 0] < x + 84) & (corners[:, 1] > y - 20)
+                      & (corners[:, 1] < y + 84)):
+            image[y:y + 64, x:x + 64] = white
+            break
+    cv2.imwrite(str(path), image)
+    assert cli.main(["markers", str(data), "--out", str(tmp_path / "map.json"), "-q"]) == 0
+    report = json.loads((tmp_path / "map.report.json").read_text())
+    assert {"view": view, "marker_ids": [marker_id]} in report["detection"]["duplicate_ids"]
+    assert not any(r["view"] == view and r["marker_id"] == marker_id for r in report["graph"]["residuals"])
