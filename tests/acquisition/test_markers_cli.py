@@ -154,7 +154,16 @@ def test_rerun_recording_is_written(recordings, tmp_path):
     rrd = tmp_path / "markers.rrd"
     assert cli.main(["markers", str(recordings[1]), "--out", str(tmp_path / "m.json"), "--rerun", str(rrd),
                      "--min-views", "1", "-q"]) == 0
-    assert rrd.stat().st_size > 10_000
+    from rerun.chunk import RrdReader
+
+    paths = {chunk.entity_path for chunk in RrdReader(rrd).stream().to_chunks()}
+    marker_ids = MarkerMap.load(tmp_path / "m.json").ids
+    assert {f"/world/markers/{i}" for i in marker_ids} <= paths  # marker poses
+    assert {f"/world/markers/{i}/outline" for i in marker_ids} <= paths
+    views = [v["view"] for v in json.loads((tmp_path / "m.report.json").read_text())["views"]]
+    assert {f"/world/cameras/{v}/image" for v in views} <= paths  # camera frusta (pinholes)
+    assert any(p.endswith("/image/detections") for p in paths)  # images with detections
+    assert "/residuals/reprojection_rms_px" in paths
 
 
 def test_duplicate_id_in_one_image_is_reported_and_dropped(recordings, tmp_path):
