@@ -273,9 +273,13 @@ def _choose_reference(observations: Sequence[MarkerObservation], config: Acquisi
     # fixes its orientation: take the marker with the most rotation information (sum over its
     # observations of the inverse rotation variances), ties to the lowest id
     information = defaultdict(float)
+    views_of = defaultdict(set)
     for o in observations:
         information[o.marker_id] += float(np.trace(np.linalg.inv(o.covariance[:3, :3])))
-    return min(markers_seen, key=lambda m: (-information[m], m))
+        views_of[o.marker_id].add(o.view)
+    # a marker seen in too few views is left out of the map: it cannot be the reference either
+    candidates = [m for m in markers_seen if len(views_of[m]) >= config.min_views_per_marker] or list(markers_seen)
+    return min(candidates, key=lambda m: (-information[m], m))
 
 
 def solve_marker_graph(observations: Sequence[MarkerObservation], *, frames: Sequence[int], camera: PinholeCamera,
