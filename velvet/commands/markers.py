@@ -32,7 +32,8 @@ def register(subparsers, parents) -> None:
             "Detect the ArUco markers of markers.json in every frame, choose each marker's planar-pose "
             "solution with the depth image, and solve a gtsam marker graph. Without --map: build the map "
             "(map.json: T_world_marker and covariance per id, world = the reference marker's frame) and the "
-            "pose of every view. With --map: register every view against that fixed map. Writes the "
+            "pose of every view - from a training sequence, or in single-sequence mode from the scan itself. "
+            "With --map: register every view against that fixed map. Writes the "
             "trajectory (TUM), a JSON report and the config; views without a pose are listed with the reason."
         ),
     )
