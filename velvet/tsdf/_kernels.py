@@ -26,8 +26,10 @@ CACHE = not PARALLEL
 #: can lie in the truncation band of the frame (512 voxels per test keeps the test cheap and the blocks
 #: small against the band of ~8 voxels).
 BLOCK = 8
-#: Pixel tiles of the depth min/max map used by the block pass.
-TILE = 8
+#: Pixel tiles of the depth min/max map used by the block pass: 4 px (a 4^3 sub-block at 2 mm spans ~7 px
+#: at 0.6 m, so its depth range is read from 4-9 tiles; 8 px tiles widen the range at silhouettes, and a
+#: walk of every pixel's band segment (exact, tried) cost more than it saved).
+TILE = 4
 
 
 @contextlib.contextmanager
@@ -153,19 +155,21 @@ def active_blocks(dims, origin, voxel_size, R, t, fx, fy, cx, cy, width, height,
 @njit(cache=CACHE, parallel=PARALLEL, fastmath=True)
 def integrate_blocks(sdf, weight, color, use_color, blocks, origin, voxel_size, R, t, fx, fy, cx, cy,
                      depth, image, depth_min, depth_max, trunc_pos, trunc_neg, max_weight, inverse_square,
-                     block, tmin, tmax, tile):
+                     block, tmin, tmax, tile, subdivide):
     """Projective TSDF update of the voxels of the listed (M, 3) blocks; returns voxels updated.
 
-    Each block is split into 8 sub-blocks of half its edge, each re-tested against the band first.
+    With ``subdivide`` each block is split into 8 sub-blocks of half its edge, each re-tested against the
+    band first (blocks from :func:`active_blocks`); without, blocks are taken whole.
     """
     nx, ny, nz = sdf.shape
     h, w = depth.shape
     counts = np.zeros(len(blocks), dtype=np.int64)
-    sub = block // 2
+    sub = block // 2 if subdivide else block
+    parts = 8 if subdivide else 1
     half = 0.5 * voxel_size
     for b in prange(len(blocks)):
         n = 0
-        for s in range(8):
+        for s in range(parts):
             i0 = blocks[b, 0] * block + (sub if s & 1 else 0)
             j0 = blocks[b, 1] * block + (sub if s & 2 else 0)
             k0 = blocks[b, 2] * block + (sub if s & 4 else 0)
@@ -174,27 +178,35 @@ def integrate_blocks(sdf, weight, color, use_color, blocks, origin, voxel_size, 
             k1 = min(k0 + sub, nz)
             if i0 >= i1 or j0 >= j1 or k0 >= k1:
                 continue
-            if not box_in_band(origin[0] + i0 * voxel_size - half, origin[1] + j0 * voxel_size - half,
+            if subdivide and not box_in_band(origin[0] + i0 * voxel_size - half, origin[1] + j0 * voxel_size - half,
                                origin[2] + k0 * voxel_size - half, origin[0] + (i1 - 1) * voxel_size + half,
                                origin[1] + (j1 - 1) * voxel_size + half, origin[2] + (k1 - 1) * voxel_size + half,
                                R, t, fx, fy, cx, cy, w, h, tmin, tmax, tile, trunc_pos, trunc_neg):
                 continue
+            dxk = R[0, 2] * voxel_size
+            dyk = R[1, 2] * voxel_size
+            dzk = R[2, 2] * voxel_size
+            pz0 = origin[2] + k0 * voxel_size
             for i in range(i0, i1):
                 px = origin[0] + i * voxel_size
                 for j in range(j0, j1):
                     py = origin[1] + j * voxel_size
+                    # camera coordinates of voxel (i, j, k0), then one step of R's third column per k
+                    x0 = R[0, 0] * px + R[0, 1] * py + R[0, 2] * pz0 + t[0]
+                    y0 = R[1, 0] * px + R[1, 1] * py + R[1, 2] * pz0 + t[1]
+                    z0 = R[2, 0] * px + R[2, 1] * py + R[2, 2] * pz0 + t[2]
                     for k in range(k0, k1):
-                        pz = origin[2] + k * voxel_size
-                        z = R[2, 0] * px + R[2, 1] * py + R[2, 2] * pz + t[2]
+                        step = k - k0
+                        z = z0 + step * dzk
                         if z <= depth_min:
                             continue
-                        x = R[0, 0] * px + R[0, 1] * py + R[0, 2] * pz + t[0]
-                        y = R[1, 0] * px + R[1, 1] * py + R[1, 2] * pz + t[1]
                         iz = 1.0 / z
-                        u = int(math.floor(fx * x * iz + cx + 0.5))
-                        v = int(math.floor(fy * y * iz + cy + 0.5))
-                        if u < 0 or u >= w or v < 0 or v >= h:
+                        fu = fx * (x0 + step * dxk) * iz + cx + 0.5
+                        fv = fy * (y0 + step * dyk) * iz + cy + 0.5
+                        if fu < 0.0 or fu >= w or fv < 0.0 or fv >= h:
                             continue
+                        u = int(fu)
+                        v = int(fv)
                         d = depth[v, u]
                         if not (d >= depth_min and d <= depth_max):
                             continue
@@ -204,11 +216,12 @@ def integrate_blocks(sdf, weight, color, use_color, blocks, origin, voxel_size, 
                         wn = 1.0 / ((1.0 + d) * (1.0 + d)) if inverse_square else 1.0
                         w0 = weight[i, j, k]
                         wsum = w0 + wn
-                        sdf[i, j, k] = (sdf[i, j, k] * w0 + eta * wn) / wsum
+                        inv_sum = 1.0 / wsum
+                        sdf[i, j, k] = (sdf[i, j, k] * w0 + eta * wn) * inv_sum
                         if use_color:
                             for c in range(3):
                                 color[i, j, k, c] = np.uint8(
-                                    min(255.0, (color[i, j, k, c] * w0 + image[v, u, c] * wn) / wsum + 0.5))
+                                    min(255.0, (color[i, j, k, c] * w0 + image[v, u, c] * wn) * inv_sum + 0.5))
                         weight[i, j, k] = min(wsum, max_weight)
                         n += 1
         counts[b] = n

@@ -174,7 +174,7 @@ def _integrate(volume, depth, camera, T_world_camera, *, config, color):
             volume.sdf, volume.weight, vol_color, use_color, blocks, volume.origin_volume, volume.voxel_size_m,
             R, t, camera.fx, camera.fy, camera.cx, camera.cy, depth, image, config.depth_min_m, config.depth_max_m,
             volume.truncation_m, volume.truncation_neg_m, config.max_weight, config.weight_mode == "inverse_square",
-            _kernels.BLOCK, tmin, tmax, _kernels.TILE))
+            _kernels.BLOCK, tmin, tmax, _kernels.TILE, True))
     return IntegrationStats(blocks_active=len(blocks), blocks_total=int(flags.size), voxels_updated=updated)
 
 
