@@ -24,6 +24,11 @@ from ..fileio import atomic_write_json
 
 __all__ = ["MarkerMap", "RegisteredView", "Registration", "COVARIANCE_CONVENTION"]
 
+#: A map entry without a covariance (e.g. ground truth written as a map) is taken as exact to 0.1 mm /
+#: 0.1 mrad (variance 1e-8) rather than refused.
+UNKNOWN_COVARIANCE_VARIANCE = 1e-8
+#: JSON round-trips of a 4x4 keep rigidity to ~1e-15; hand-edited maps get this much slack.
+RIGIDITY_TOLERANCE = 1e-5
 COVARIANCE_CONVENTION = ("gtsam Pose3 tangent: T_world_marker = T_hat Exp(xi), xi = (omega_x, omega_y, omega_z, "
                          "v_x, v_y, v_z) in the marker frame; units rad^2, rad*m, m^2")
 
@@ -84,10 +89,10 @@ class MarkerMap:
                 marker_id = int(key)
                 T = np.asarray(entry["T_world_marker"], dtype=np.float64)
                 length = float(entry["length_m"])
-                cov = np.asarray(entry.get("covariance", np.eye(6) * 1e-8), dtype=np.float64)
+                cov = np.asarray(entry.get("covariance", np.eye(6) * UNKNOWN_COVARIANCE_VARIANCE), dtype=np.float64)
             except (KeyError, TypeError, ValueError) as error:
                 raise AcquisitionError(f"{source}: marker {key!r} is malformed ({error})") from None
-            if not geometry.is_transform(T, atol=1e-5) or cov.shape != (6, 6) or not np.all(np.isfinite(cov)):
+            if not geometry.is_transform(T, atol=RIGIDITY_TOLERANCE) or cov.shape != (6, 6) or not np.all(np.isfinite(cov)):
                 raise AcquisitionError(f"{source}: marker {key} needs a rigid 4x4 T_world_marker and a finite 6x6 "
                                        "covariance")
             poses[marker_id], covariances[marker_id], lengths[marker_id] = T, cov, length

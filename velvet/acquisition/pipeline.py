@@ -232,6 +232,8 @@ def log_registration(recorder: Recorder, registration: Registration, camera: Pin
 #: A marker id whose depth-checked observations mostly (this fraction, at least this many) say its
 #: size is wrong has a wrong length in markers.json: that is an error, not a per-view rejection.
 WRONG_SIZE_FRACTION = 0.5
+#: Marker lengths of a scan's markers.json and of the map must agree to a micrometre (same print).
+LENGTH_MATCH_TOLERANCE_M = 1e-6
 WRONG_SIZE_MIN_VIEWS = 3
 
 
@@ -304,7 +306,7 @@ def register_views(dataset, marker_map: MarkerMap, *, config: AcquisitionConfig 
     obs_set = collect_observations(dataset, config=config, recorder=recorder)
     _check_any(obs_set, dataset, spec)
     mismatched = sorted({o.marker_id for o in obs_set.observations if o.marker_id in marker_map.lengths_m
-                         and abs(o.length_m - marker_map.lengths_m[o.marker_id]) > 1e-6})
+                         and abs(o.length_m - marker_map.lengths_m[o.marker_id]) > LENGTH_MATCH_TOLERANCE_M})
     if mismatched:
         raise AcquisitionError(f"{dataset.root / 'markers.json'}: marker length of id(s) {mismatched} differs from "
                                "the map's; use the same markers.json as the training sequence")
