@@ -45,35 +45,40 @@ def _stats(values_ms) -> dict:
     return {"median_ms": float(np.median(v)), "min_ms": float(v.min()), "mean_ms": float(v.mean()), "n": int(len(v))}
 
 
-def _open3d_integrate(frames, camera, voxel_size, truncation_voxels, depth_max):
+def _interleaved_integrate(frames, camera, box, T_world_support, config):
+    """Integrate every frame into velvet's volume and Open3D's VoxelBlockGrid, alternating which goes first,
+    so both see the same load of the shared machine; returns (velvet ms, open3d ms, velvet volume)."""
     import open3d as o3d
     import open3d.core as o3c
 
+    trunc_voxels = config.truncation_m / config.voxel_size_m
     vbg = o3d.t.geometry.VoxelBlockGrid(attr_names=("tsdf", "weight", "color"),
                                         attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
-                                        attr_channels=((1), (1), (3)), voxel_size=voxel_size, block_resolution=8,
-                                        block_count=100000, device=o3c.Device("CPU:0"))
+                                        attr_channels=((1), (1), (3)), voxel_size=config.voxel_size_m,
+                                        block_resolution=8, block_count=100000, device=o3c.Device("CPU:0"))
+    volume = allocate_volume(box.box_min, box.box_max, config=config, T_world_volume=T_world_support)
     K = o3c.Tensor(camera.K, o3c.float64)
-    times = []
-    for depth_m, color, T in frames:
+    ours, theirs = [], []
+    for n, (depth_m, color, T) in enumerate(frames):
         depth = o3d.t.geometry.Image(o3c.Tensor(np.round(depth_m * 1000).astype(np.uint16)))
         image = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(color)))
         extrinsic = o3c.Tensor(geometry.invert(T), o3c.float64)
-        t0 = time.perf_counter()
-        blocks = vbg.compute_unique_block_coordinates(depth, K, extrinsic, 1000.0, depth_max, truncation_voxels)
-        vbg.integrate(blocks, depth, image, K, K, extrinsic, 1000.0, depth_max, truncation_voxels)
-        times.append(1000 * (time.perf_counter() - t0))
-    return times, vbg
 
+        def run_open3d():
+            t0 = time.perf_counter()
+            blocks = vbg.compute_unique_block_coordinates(depth, K, extrinsic, 1000.0, config.depth_max_m,
+                                                          trunc_voxels)
+            vbg.integrate(blocks, depth, image, K, K, extrinsic, 1000.0, config.depth_max_m, trunc_voxels)
+            theirs.append(1000 * (time.perf_counter() - t0))
 
-def _ours_integrate(frames, camera, box, T_world_support, config):
-    volume = allocate_volume(box.box_min, box.box_max, config=config, T_world_volume=T_world_support)
-    times = []
-    for depth_m, color, T in frames:
-        t0 = time.perf_counter()
-        integrate(volume, depth_m, camera, T, config=config, color=color)
-        times.append(1000 * (time.perf_counter() - t0))
-    return times, volume
+        def run_ours():
+            t0 = time.perf_counter()
+            integrate(volume, depth_m, camera, T, config=config, color=color)
+            ours.append(1000 * (time.perf_counter() - t0))
+
+        for job in ((run_ours, run_open3d) if n % 2 == 0 else (run_open3d, run_ours)):
+            job()
+    return ours, theirs, volume
 
 
 def _mask_to_box(depth_m, camera, T_world_camera, T_world_support, box):
@@ -111,19 +116,18 @@ def main() -> int:
             config=config)
         frames = [(dataset.read_depth(i), dataset.read_color(i), poses[i]) for i in range(len(dataset))]
         masked = [(_mask_to_box(d, camera, T, T_world_support, box), c, T) for d, c, T in frames]
-        trunc_vox = config.truncation_m / config.voxel_size_m
         results: dict = {"dataset": str(dataset_path), "frames": len(frames), "resolution": [camera.width, camera.height],
                          "voxel_size_m": config.voxel_size_m, "truncation_m": config.truncation_m,
                          "box_min_support_m": box.box_min.tolist(), "box_max_support_m": box.box_max.tolist()}
         # warm-up (numba cache load / JIT, Open3D kernels)
-        _ours_integrate(frames[:2], camera, box, T_world_support, config)
-        _open3d_integrate(frames[:2], camera, config.voxel_size_m, trunc_vox, config.depth_max_m)
+        _interleaved_integrate(frames[:2], camera, box, T_world_support, config)
         integration = {}
         for name, data in (("recorded_frames", frames), ("frames_masked_to_box", masked)):
-            ours, volume = _ours_integrate(data, camera, box, T_world_support, config)
-            theirs, _ = _open3d_integrate(data, camera, config.voxel_size_m, trunc_vox, config.depth_max_m)
+            ours, theirs, volume = _interleaved_integrate(data, camera, box, T_world_support, config)
             integration[name] = {"velvet": _stats(ours), "open3d_voxelblockgrid": _stats(theirs),
-                                 "ratio_median": float(np.median(ours) / np.median(theirs))}
+                                 "ratio_median": float(np.median(ours) / np.median(theirs)),
+                                 "ratio_min": float(np.min(ours) / np.min(theirs)),
+                                 "ratio_of_per_frame_times_median": float(np.median(np.array(ours) / np.array(theirs)))}
             print(name, json.dumps(integration[name]))
         results["integration"] = integration
         results["volume_voxels"] = list(volume.dims)
