@@ -27,7 +27,7 @@ import numpy as np
 
 from ..errors import ConfigError, PlanningError
 from ..mesh import Mesh
-from ..viz import NullRecorder, Recorder
+from ..viz import Recorder
 from .annealing import AnnealingConfig, anneal
 from .energy import DEFAULT_DISTANCE_SCALE_M, contact_energy
 from ._kernels import legal_states
@@ -372,8 +372,7 @@ def _base_frames(geometry: ObjectGeometry, vertex_ids: np.ndarray, parallel_cos:
 
 
 def plan_flavour(geometry: ObjectGeometry, flavour: str, count: int, *, config: PlannerConfig,
-                 rng: np.random.Generator, recorder: Recorder | None = None,
-                 keep_traces: int = 8) -> tuple[list[Grasp], dict, np.ndarray]:
+                 rng: np.random.Generator, keep_traces: int = 8) -> tuple[list[Grasp], dict, np.ndarray]:
     """Algorithm 1 for one flavour: up to ``count`` grasps. Returns (grasps, stats, traces)."""
     started = time.perf_counter()
     problem = GraspProblem(geometry, flavour, config)
@@ -513,8 +512,7 @@ def plan_grasps(mesh: Mesh | ObjectGeometry, mode: str, *, rng: np.random.Genera
     else:
         streams = rng.spawn(len(requested))
         for (flavour, n), stream in zip(requested.items(), streams):
-            found, flavour_stats, trace = plan_flavour(geometry, flavour, n, config=config, rng=stream,
-                                                       recorder=recorder)
+            found, flavour_stats, trace = plan_flavour(geometry, flavour, n, config=config, rng=stream)
             grasps += found
             stats[flavour] = flavour_stats
             traces[flavour] = trace
