@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from velvet.mesh import Mesh
-from velvet.tsdf.cleanup import boundary_loops, close_bottom, remove_small_components, taubin_smooth
+from velvet.tsdf.cleanup import (boundary_loops, close_bottom, decimate, fill_small_holes, remove_small_components,
+                                 taubin_smooth)
 from velvet.tsdf.marching import marching_tetrahedra
 from velvet.tsdf.meshing import is_watertight
 
@@ -123,6 +124,24 @@ def test_close_bottom_makes_a_watertight_solid():
     _check_closed(closed, euler=2)
     assert closed.vertices[:, 2].min() == pytest.approx(0.0)
     assert closed.volume() == pytest.approx(np.pi * radius**2 * height, rel=0.02)
+    # decimation (done last in the clean-up) keeps the closed solid closed
+    small = decimate(closed, target_faces=2000)
+    assert len(small.faces) <= 2000
+    _check_closed(small, euler=2)
+    assert small.volume() == pytest.approx(closed.volume(), rel=0.02)
+
+
+def test_fill_small_holes_closes_unobserved_patches():
+    n, r = 40, 14.0
+    g = _grid(n)
+    sdf = np.sqrt((g**2).sum(0)) - r
+    weight = np.ones_like(sdf)
+    weight[18:21, 18:21, 30:] = 0.0  # a small patch on top never seen
+    mesh = marching_tetrahedra(sdf, weight=weight)
+    assert len(boundary_loops(mesh)) == 1
+    filled, holes = fill_small_holes(mesh, max_vertices=120)
+    assert holes == 1
+    _check_closed(filled, euler=2)
 
 
 def test_remove_small_components_keeps_the_object():

@@ -76,11 +76,11 @@ def extract_mesh(volume: TSDFVolume, *, config: MeshConfig = MeshConfig(), suppo
         )
     mesh = remove_small_components(raw, min_fraction=config.min_component_fraction)
     mesh = taubin_smooth(mesh, iterations=config.taubin_iterations, lam=config.taubin_lambda, mu=config.taubin_mu)
-    mesh = decimate(mesh, target_faces=config.target_faces)
     bottom = None
     if config.close_bottom and support_z is not None:
         mesh, bottom = close_bottom(mesh, bottom_z=float(volume.origin_volume[2]), support_z=float(support_z),
                                     tolerance=_BOTTOM_TOLERANCE_VOXELS * volume.voxel_size_m)
     mesh, holes = fill_small_holes(mesh, max_vertices=config.max_hole_vertices)
+    mesh = decimate(mesh, target_faces=config.target_faces)  # last: it moves the bottom rim off its plane
     return MeshResult(mesh=mesh, raw_faces=len(raw.faces), bottom=bottom, watertight=is_watertight(mesh),
                       holes_filled=holes)

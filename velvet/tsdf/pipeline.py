@@ -159,7 +159,7 @@ def fuse_views(dataset, views: Sequence[tuple[int, np.ndarray]], volume: TSDFVol
 
 def _fuse_two_pass(dataset, views, volume: TSDFVolume, *, config: TSDFConfig, recorder: Recorder) -> FusionResult:
     """Fuse at the given poses, refine every view against that model of all views, fuse again."""
-    first = fuse_views(dataset, views, volume, config=config, track_poses=False)
+    first = fuse_views(dataset, views, volume, config=config, track_poses=False, recorder=recorder)
     t0 = time.perf_counter()
     tracking: dict[int, TrackingResult] = {}
     refined = []
