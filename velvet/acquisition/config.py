@@ -37,6 +37,11 @@ class AcquisitionConfig:
             after the pose model's shift and scale on the synthetic Xtion renders (0.12 vs 0.28 px;
             0.4: 0.21, 0.6: 0.13, 0.7: 0.18).
         corner_refinement_min_accuracy: stop criterion of the sub-pixel search, pixels.
+        min_marker_distance_rate: OpenCV's close-candidate filter, as a fraction of the marker
+            perimeter. OpenCV's default 0.125 lets the quad formed by a large marker's inner white
+            bits suppress the marker itself. On a 60-view synthetic marker table (375 fully visible
+            markers) 0.125 found 97.1%, 0.05 and 0.03 100%, 0.01 99.2%; 0.01 also misread a marker
+            of the real singlemarkersoriginal.jpg photo (124 decoded as a second 98), 0.05 does not.
     Observation noise model (see velvet.acquisition.observation):
         corner_sigma_px: standard deviation of one refined corner coordinate, pixels, beyond what
             the pose model absorbs (a common shift is the pose; a common shrink of blurred corners
@@ -103,6 +108,7 @@ class AcquisitionConfig:
     corner_refinement_win_size: int = 5
     corner_refinement_relative_win_size: float = 0.5
     corner_refinement_min_accuracy: float = 0.01
+    min_marker_distance_rate: float = 0.05
     corner_sigma_px: float = 0.2
     depth_sigma_constant_m: float = 0.0012
     depth_sigma_quadratic_m_per_m2: float = 0.0019

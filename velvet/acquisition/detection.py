@@ -89,6 +89,7 @@ def make_detector(dictionary: cv2.aruco.Dictionary, *, config: AcquisitionConfig
     params.cornerRefinementWinSize = int(config.corner_refinement_win_size)
     params.relativeCornerRefinmentWinSize = float(config.corner_refinement_relative_win_size)  # OpenCV's spelling
     params.cornerRefinementMinAccuracy = float(config.corner_refinement_min_accuracy)
+    params.minMarkerDistanceRate = float(config.min_marker_distance_rate)
     return cv2.aruco.ArucoDetector(dictionary, params)
 
 
