@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import sys
 import tempfile
@@ -116,7 +117,8 @@ def main() -> int:
             config=config)
         frames = [(dataset.read_depth(i), dataset.read_color(i), poses[i]) for i in range(len(dataset))]
         masked = [(_mask_to_box(d, camera, T, T_world_support, box), c, T) for d, c, T in frames]
-        results: dict = {"dataset": str(dataset_path), "frames": len(frames), "resolution": [camera.width, camera.height],
+        results: dict = {"load_average_1_5_15_at_start": list(os.getloadavg()), "cpus": os.cpu_count(),
+                         "dataset": str(dataset_path), "frames": len(frames), "resolution": [camera.width, camera.height],
                          "voxel_size_m": config.voxel_size_m, "truncation_m": config.truncation_m,
                          "box_min_support_m": box.box_min.tolist(), "box_max_support_m": box.box_max.tolist()}
         # warm-up (numba cache load / JIT, Open3D kernels)
@@ -164,6 +166,7 @@ def main() -> int:
         results["scan"] = {"exit_code": code, "views": len(dataset), "wall_s": wall,
                            "stages_s": scan_report.get("metrics", {}).get("timings_s"), "goal_s": 10.0}
         print("scan", json.dumps(results["scan"]))
+        results["load_average_1_5_15_at_end"] = list(os.getloadavg())
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=2) + "\n")
         print(f"wrote {args.out}")
