@@ -109,6 +109,17 @@ def _observable(points_world: np.ndarray, dataset, poses: np.ndarray) -> np.ndar
     return seen
 
 
+def _view_errors_mm(views_T: dict, gt_poses: np.ndarray, T_gt_map: np.ndarray, centre_world: np.ndarray) -> dict:
+    """How far each view's pose puts the object: the displacement (mm) of the object-box centre as that
+    camera sees it, between the pose used and the true pose (map world -> GT world by the reference marker)."""
+    errors = []
+    for index, T in views_T.items():
+        centre_camera = geometry.transform_points(geometry.invert(T), centre_world[None])
+        errors.append(1000 * np.linalg.norm(geometry.transform_points(T_gt_map @ T, centre_camera)
+                                            - geometry.transform_points(gt_poses[index], centre_camera)))
+    return {"median": float(np.median(errors)), "mean": float(np.mean(errors)), "max": float(np.max(errors))}
+
+
 def _metrics(mesh_gt_world: Mesh, gt_samples: np.ndarray, mesh_world: Mesh, rng) -> dict:
     ours = _sample(mesh_world, SAMPLES, rng)
     ours = ours[ours[:, 2] > EXCLUDE_BELOW_M]
@@ -189,11 +200,14 @@ def evaluate(name: str, work: Path, rng: np.random.Generator) -> dict:
         if label == "velvet":
             out[label]["tracking"] = {k: v for k, v in result.fusion.tracking_report().items() if k != "per_view"}
             box = (result.box_min_support, result.box_max_support)
+            refined_poses = result.fusion.T_world_camera
             T_world_support = result.T_world_support
     mesh_o3d, ms = _open3d_mesh(dataset, views, box, T_world_support, base)
     out["open3d"] = _metrics(mesh_gt, gt_samples, mesh_o3d.transformed(T_gt_map), rng) | {"integrate_ms_per_view": ms}
     out["tracker_gain_chamfer_mm"] = out["velvet_no_track"]["chamfer_mean_mm"] - out["velvet"]["chamfer_mean_mm"]
     centre = geometry.transform_points(T_world_support, ((box[0] + box[1]) / 2)[None])[0]
+    out["view_error_at_object_mm"] = {"marker_registration": _view_errors_mm(dict(views), gt_poses, T_gt_map, centre),
+                                      "after_tracker": _view_errors_mm(refined_poses, gt_poses, T_gt_map, centre)}
     degraded = _perturbed(views, centre, rng)
     out["perturbed_registration"] = {"translation_mm": 1000 * PERTURB_TRANSLATION_M,
                                      "rotation_deg": float(np.rad2deg(PERTURB_ROTATION_RAD))}
@@ -201,6 +215,8 @@ def evaluate(name: str, work: Path, rng: np.random.Generator) -> dict:
         result = scan_object(dataset, degraded, T_world_marker=registration.marker_map.T_world_marker, config=config)
         mesh_world = result.mesh.transformed(T_gt_map @ result.T_world_object)
         out["perturbed_registration"][label] = _metrics(mesh_gt, gt_samples, mesh_world, rng)
+        out["perturbed_registration"][label]["view_error_at_object_mm"] = _view_errors_mm(
+            result.fusion.T_world_camera, gt_poses, T_gt_map, centre)
         if label == "velvet":
             out["perturbed_registration"][label]["tracking"] = {
                 k: v for k, v in result.fusion.tracking_report().items() if k != "per_view"}
