@@ -5,7 +5,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["trilinear", "legal_states"]
+__all__ = ["trilinear", "legal_states", "grid_closest_points", "state_transforms", "grid_contact_energy",
+           "legal_states_nested"]
 
 
 @numba.njit(cache=True, inline="always")
@@ -99,6 +100,219 @@ def legal_states(T, alpha, signs, q, joints, box_signs, box_q, box_joints, box_s
                     x, y, z = _to_object(T, m, signs[k], sp, cp, q, joints, k)
                     if _sample(values, origin, inv_voxel, x, y, z, outside) < min_distance:
                         ok = False
+                        break
+                if not ok:
+                    break
+        out[m] = ok
+
+
+@numba.njit(cache=True, inline="always")
+def _sample_gradient(values, origin, inv_voxel, x, y, z):  # pragma: no cover - compiled
+    """Trilinear value and its analytic gradient (per metre) at (x, y, z); ``inside`` False beyond the grid."""
+    nx, ny, nz = values.shape
+    fx = (x - origin[0]) * inv_voxel
+    fy = (y - origin[1]) * inv_voxel
+    fz = (z - origin[2]) * inv_voxel
+    if fx < 0.0 or fy < 0.0 or fz < 0.0 or fx > nx - 1 or fy > ny - 1 or fz > nz - 1:
+        return False, 0.0, 0.0, 0.0, 0.0
+    ix = min(int(fx), nx - 2)
+    iy = min(int(fy), ny - 2)
+    iz = min(int(fz), nz - 2)
+    tx = fx - ix
+    ty = fy - iy
+    tz = fz - iz
+    v000 = values[ix, iy, iz]
+    v100 = values[ix + 1, iy, iz]
+    v010 = values[ix, iy + 1, iz]
+    v110 = values[ix + 1, iy + 1, iz]
+    v001 = values[ix, iy, iz + 1]
+    v101 = values[ix + 1, iy, iz + 1]
+    v011 = values[ix, iy + 1, iz + 1]
+    v111 = values[ix + 1, iy + 1, iz + 1]
+    c00 = v000 + (v100 - v000) * tx
+    c10 = v010 + (v110 - v010) * tx
+    c01 = v001 + (v101 - v001) * tx
+    c11 = v011 + (v111 - v011) * tx
+    c0 = c00 + (c10 - c00) * ty
+    c1 = c01 + (c11 - c01) * ty
+    d = c0 + (c1 - c0) * tz
+    # d/dtx of the interpolant: the same bilinear blend in (ty, tz) of the x-differences, etc.
+    dx00 = v100 - v000
+    dx10 = v110 - v010
+    dx01 = v101 - v001
+    dx11 = v111 - v011
+    gx = ((dx00 + (dx10 - dx00) * ty) * (1 - tz) + (dx01 + (dx11 - dx01) * ty) * tz) * inv_voxel
+    gy = ((c10 - c00) * (1 - tz) + (c11 - c01) * tz) * inv_voxel
+    gz = (c1 - c0) * inv_voxel
+    return True, d, gx, gy, gz
+
+
+@numba.njit(cache=True)
+def grid_closest_points(values, origin, inv_voxel, points, out, inside):  # pragma: no cover - compiled
+    """Closest surface points from the signed-distance grid: c = p - sdf(p) grad / |grad|.
+
+    ``out`` (N, 3) gets the closest points, ``inside`` (N,) False where p lies beyond the grid (or the
+    gradient vanishes) and ``out`` is undefined.
+    """
+    for i in range(points.shape[0]):
+        ok, d, gx, gy, gz = _sample_gradient(values, origin, inv_voxel, points[i, 0], points[i, 1], points[i, 2])
+        norm = np.sqrt(gx * gx + gy * gy + gz * gz)
+        if not ok or norm == 0.0:
+            inside[i] = False
+            continue
+        inside[i] = True
+        s = d / norm
+        out[i, 0] = points[i, 0] - s * gx
+        out[i, 1] = points[i, 1] - s * gy
+        out[i, 2] = points[i, 2] - s * gz
+
+
+@numba.njit(cache=True)
+def state_transforms(T_base, chains, states, out):  # pragma: no cover - compiled
+    """(M, 4, 4) T_object_gripper = B . Rot_y(roll) . Rot_z(pitch) . Trans(0, -d, 0) of (M, 4) states
+    (d, roll, pitch, alpha) around the base frames ``T_base[chains]`` (planner.gripper_transforms)."""
+    for m in range(states.shape[0]):
+        b = chains[m]
+        cr = np.cos(states[m, 1])
+        sr = np.sin(states[m, 1])
+        cp = np.cos(states[m, 2])
+        sp = np.sin(states[m, 2])
+        # Rot_y(roll) Rot_z(pitch), row by row.
+        a00 = cr * cp
+        a01 = -cr * sp
+        a02 = sr
+        a10 = sp
+        a11 = cp
+        a12 = 0.0
+        a20 = -sr * cp
+        a21 = sr * sp
+        a22 = cr
+        for i in range(3):
+            r0 = T_base[b, i, 0]
+            r1 = T_base[b, i, 1]
+            r2 = T_base[b, i, 2]
+            out[m, i, 0] = r0 * a00 + r1 * a10 + r2 * a20
+            out[m, i, 1] = r0 * a01 + r1 * a11 + r2 * a21
+            out[m, i, 2] = r0 * a02 + r1 * a12 + r2 * a22
+            out[m, i, 3] = T_base[b, i, 3] - states[m, 0] * out[m, i, 1]
+        out[m, 3, 0] = 0.0
+        out[m, 3, 1] = 0.0
+        out[m, 3, 2] = 0.0
+        out[m, 3, 3] = 1.0
+
+
+@numba.njit(cache=True)
+def grid_contact_energy(T, alpha, signs, q, joints, normals_q, values, origin, inv_voxel, inv_scale,
+                        touch_epsilon, out):  # pragma: no cover - compiled
+    """Eq. 1 of M states with closest points from the signed-distance grid.
+
+    Args:
+        T: (M, 4, 4) T_object_gripper; alpha: (M,) openings.
+        signs / q / joints: the contacts as in :func:`legal_states` (gripper point = Rot_z(sign alpha) q + joint);
+            normals_q: (C, 3) their outward normals mirrored the same way (gripper normal = Rot_z(sign alpha) n).
+        values / origin / inv_voxel: the signed-distance grid; inv_scale: 1 / s of Eq. 1.
+        touch_epsilon: below this distance a contact touches (no direction term).
+        out: (M,) energies. A contact beyond the grid uses the closest point of its clamp onto the
+            grid (an approximation of at most the margin's order, only for contacts >= the margin off).
+
+    With o = c - p = -sdf(p) g/|g|: |o| = |sdf(p)| and cos(n, o) = -sign(sdf) n . g/|g|.
+    """
+    nx_, ny_, nz_ = values.shape
+    for m in range(T.shape[0]):
+        a = alpha[m]
+        cp = np.cos(a)
+        sp = np.sin(a)
+        total = 0.0
+        for k in range(signs.shape[0]):
+            x, y, z = _to_object(T, m, signs[k], sp, cp, q, joints, k)
+            ok, d, gx, gy, gz = _sample_gradient(values, origin, inv_voxel, x, y, z)
+            if not ok:
+                # Beyond the grid: o = (closest point of the clamped point c) - p, i.e. |o| <= |p - c| + |sdf(c)|
+                # (an upper bound, > margin / s in E anyway; the returned grasps are rechecked exactly).
+                cx = min(max(x, origin[0]), origin[0] + (nx_ - 1) / inv_voxel)
+                cy = min(max(y, origin[1]), origin[1] + (ny_ - 1) / inv_voxel)
+                cz = min(max(z, origin[2]), origin[2] + (nz_ - 1) / inv_voxel)
+                ok, dc, gx, gy, gz = _sample_gradient(values, origin, inv_voxel, cx, cy, cz)
+                norm = np.sqrt(gx * gx + gy * gy + gz * gz)
+                if norm > 0.0:
+                    dc /= norm
+                ox = cx - dc * gx - x
+                oy = cy - dc * gy - y
+                oz = cz - dc * gz - z
+                d = np.sqrt(ox * ox + oy * oy + oz * oz)
+                # Express o as -d * g so the common code below applies (g along -o, d > 0).
+                gx = -ox
+                gy = -oy
+                gz = -oz
+            dist = abs(d)
+            if dist > touch_epsilon:
+                sg = signs[k]
+                if sg == 0:
+                    nx = normals_q[k, 0]
+                    ny = normals_q[k, 1]
+                else:
+                    sn = sp * sg
+                    nx = cp * normals_q[k, 0] - sn * normals_q[k, 1]
+                    ny = sn * normals_q[k, 0] + cp * normals_q[k, 1]
+                nz = normals_q[k, 2]
+                wx = T[m, 0, 0] * nx + T[m, 0, 1] * ny + T[m, 0, 2] * nz
+                wy = T[m, 1, 0] * nx + T[m, 1, 1] * ny + T[m, 1, 2] * nz
+                wz = T[m, 2, 0] * nx + T[m, 2, 1] * ny + T[m, 2, 2] * nz
+                norm = np.sqrt(gx * gx + gy * gy + gz * gz)
+                cos = 0.0
+                if norm > 0.0:
+                    cos = (wx * gx + wy * gy + wz * gz) / norm
+                    if d > 0.0:
+                        cos = -cos
+                total += 1.0 - cos
+            total += dist * inv_scale
+        out[m] = total
+
+
+@numba.njit(cache=True)
+def legal_states_nested(T, alpha, signs, q, joints, box_signs, box_q, box_joints, box_start, box_radius,
+                        sub_q, sub_joints, group_sub_start, sub_start, sub_radius,
+                        values, origin, inv_voxel, outside, min_distance,
+                        corner_signs, corner_q, corner_joints, support_z, out):  # pragma: no cover - compiled
+    """:func:`legal_states` with a second level: a group near the object tests its sub-groups'
+    centres (skipping those farther than their radius, colliding if one is inside) before their
+    samples. A sub-group is skipped only if none of its samples can be below ``min_distance`` <= 0
+    (the distance is 1-Lipschitz), so every sample :func:`legal_states` tests is still cleared; the
+    sub-group centres (inside the convex box, on its face for one-face sub-groups) are tested too."""
+    for m in range(T.shape[0]):
+        ok = True
+        a = alpha[m]
+        cp = np.cos(a)
+        sp = np.sin(a)
+        for k in range(corner_signs.shape[0]):
+            x, y, z = _to_object(T, m, corner_signs[k], sp, cp, corner_q, corner_joints, k)
+            if z < support_z:
+                ok = False
+                break
+        if ok:
+            for b in range(box_signs.shape[0]):
+                sg = box_signs[b]
+                x, y, z = _to_object(T, m, sg, sp, cp, box_q, box_joints, b)
+                d = _sample(values, origin, inv_voxel, x, y, z, outside)
+                if d >= box_radius[b]:
+                    continue
+                if d < min_distance:
+                    ok = False
+                    break
+                for j in range(group_sub_start[b], group_sub_start[b + 1]):
+                    x, y, z = _to_object(T, m, sg, sp, cp, sub_q, sub_joints, j)
+                    d = _sample(values, origin, inv_voxel, x, y, z, outside)
+                    if d >= sub_radius[j]:
+                        continue
+                    if d < min_distance:
+                        ok = False
+                        break
+                    for k in range(sub_start[j], sub_start[j + 1]):
+                        x, y, z = _to_object(T, m, sg, sp, cp, q, joints, k)
+                        if _sample(values, origin, inv_voxel, x, y, z, outside) < min_distance:
+                            ok = False
+                            break
+                    if not ok:
                         break
                 if not ok:
                     break

@@ -12,10 +12,16 @@ Budget: ``steps`` annealing steps per chain spread evenly over k in [K0, k_end],
 follows the same temperature range as GraspIt's 70 000-step plan (steps = k_end - K0 reproduces it
 exactly). Many chains run together as numpy arrays; the energy and legality callbacks get the states
 of the chains that need them with those chains' indices.
+
+:func:`anneal` runs one batch of chains in lock step. :func:`anneal_stream` keeps a fixed number of
+slots busy: each slot runs a chain on its own position in the schedule, a finished (or pruned)
+chain is handed back and its slot refilled at once, so the batches stay full. Pruning: after a
+given fraction of its budget a chain whose best energy is still above a threshold stops early.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Callable
 
@@ -23,7 +29,8 @@ import numpy as np
 
 from ..errors import ConfigError
 
-__all__ = ["AnnealingConfig", "AnnealingResult", "temperature", "schedule", "ingber_steps", "anneal"]
+__all__ = ["AnnealingConfig", "AnnealingResult", "StreamStats", "temperature", "schedule", "ingber_steps", "anneal",
+           "anneal_stream"]
 
 EnergyFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 LegalFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -122,7 +129,7 @@ def ingber_steps(rng: np.random.Generator, t: float, shape) -> np.ndarray:
 
 
 def _propose(x: np.ndarray, lower: np.ndarray, upper: np.ndarray, max_jump: np.ndarray, circular: np.ndarray,
-             t: float, rng: np.random.Generator, max_tries: int) -> np.ndarray:
+             t: float | np.ndarray, rng: np.random.Generator, max_tries: int) -> np.ndarray:
     new = x + ingber_steps(rng, t, x.shape) * max_jump
     period = np.where(circular, upper - lower, 1.0)  # non-circular entries may have an empty box
     wrapped = lower + np.mod(new - lower, period)
@@ -217,3 +224,151 @@ def anneal(energy_fn: EnergyFn, initial_states: np.ndarray, *, lower: np.ndarray
     return AnnealingResult(best_states=best_x, best_energies=best_e, final_states=x, final_energies=e,
                            trace=trace, accepted=accepted, energy_evaluations=energy_evals,
                            legality_evaluations=legal_evals, steps=len(temps))
+
+
+@dataclass(frozen=True)
+class StreamStats:
+    """Counts of one :func:`anneal_stream` run.
+
+    Attributes:
+        chains: chains started; pruned: chains stopped early by a prune rule.
+        steps: annealing steps run over all chains.
+        energy_evaluations / legality_evaluations: callback evaluations (states).
+        stopped: the ``finish`` callback asked to stop.
+    """
+
+    chains: int
+    pruned: int
+    steps: int
+    energy_evaluations: int
+    legality_evaluations: int
+    stopped: bool
+
+
+RefillFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
+FinishFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray], bool]
+
+
+def anneal_stream(energy_fn: EnergyFn, refill: RefillFn, finish: FinishFn, *, slots: int, n_vars: int,
+                  max_jump: np.ndarray, rng: np.random.Generator, config: AnnealingConfig = AnnealingConfig(),
+                  circular: np.ndarray | None = None, legal_fn: LegalFn | None = None,
+                  prune: tuple[tuple[float, float], ...] = ()) -> StreamStats:
+    """Simulated annealing of a stream of chains over ``slots`` slots kept busy (same moves and
+    acceptance as :func:`anneal`; each chain follows the whole schedule unless pruned).
+
+    Args:
+        energy_fn / legal_fn: as in :func:`anneal`, called with slot indices as the chain index.
+        refill: ``refill(free_slots (F,)) -> (initial (n, D), lower (n, D), upper (n, D))`` with
+            n <= F new chains for the first n free slots (n = 0: none now; the stream ends when no
+            chain runs and refill gives none).
+        finish: ``finish(slots (K,), best_states (K, D), best_energies (K,), traces (K, steps + 1),
+            pruned (K,) bool) -> stop`` for chains that completed or were pruned, before their slots
+            are refilled (traces hold NaN after a pruned chain's last step). True stops the stream.
+        slots: chains run at once. n_vars: D.
+        prune: ``(fraction, threshold)`` rules: after ``ceil(fraction * steps)`` steps a chain whose
+            best energy is above ``threshold`` stops.
+        max_jump / rng / config / circular: as in :func:`anneal`.
+
+    Returns:
+        :class:`StreamStats`.
+    """
+    if slots < 1:
+        raise ConfigError(f"anneal_stream: slots must be >= 1, got {slots}")
+    temps = schedule(config) * config.neighbour_scale
+    acc_temps = schedule(config)
+    n_steps = len(temps)
+    rules = [(min(n_steps, max(1, int(math.ceil(f * n_steps)))), float(thr)) for f, thr in prune]
+    max_jump = np.broadcast_to(np.asarray(max_jump, dtype=np.float64), (n_vars,))
+    circ_row = np.zeros(n_vars, bool) if circular is None else np.asarray(circular, dtype=bool).reshape(n_vars)
+    x = np.zeros((slots, n_vars))
+    lower = np.zeros((slots, n_vars))
+    upper = np.zeros((slots, n_vars))
+    e = np.zeros(slots)
+    best_x = np.zeros((slots, n_vars))
+    best_e = np.zeros(slots)
+    k = np.zeros(slots, dtype=np.int64)
+    active = np.zeros(slots, dtype=bool)
+    trace = np.full((slots, n_steps + 1), np.nan)
+    counts = dict(chains=0, pruned=0, steps=0, energy=0, legal=0)
+
+    def fill(free: np.ndarray) -> None:
+        if len(free) == 0:
+            return
+        init, lo, hi = refill(free)
+        n = len(init)
+        if n == 0:
+            return
+        if n > len(free):
+            raise ConfigError(f"anneal_stream: refill returned {n} chains for {len(free)} free slots")
+        s = free[:n]
+        lo = np.broadcast_to(np.asarray(lo, dtype=np.float64), (n, n_vars))
+        hi = np.broadcast_to(np.asarray(hi, dtype=np.float64), (n, n_vars))
+        if np.any(hi < lo):
+            raise ConfigError("anneal_stream: some upper bound is below its lower bound")
+        x[s], lower[s], upper[s] = init, lo, hi
+        e[s] = np.asarray(energy_fn(x[s], s), dtype=np.float64).reshape(n)
+        counts["energy"] += n
+        best_x[s], best_e[s] = x[s], e[s]
+        k[s] = 0
+        trace[s] = np.nan
+        trace[s, 0] = e[s]
+        active[s] = True
+        counts["chains"] += n
+
+    fill(np.arange(slots))
+    stopped = False
+    while active.any() and not stopped:
+        idx = np.flatnonzero(active)
+        t_rows = temps[k[idx]][:, None]
+        circ = np.broadcast_to(circ_row, (len(idx), n_vars))
+        candidate = x[idx].copy()
+        found = np.zeros(len(idx), dtype=bool)
+        pending = np.arange(len(idx))
+        for _ in range(config.max_neighbour_tries):
+            rows = idx[pending]
+            proposal = _propose(x[rows], lower[rows], upper[rows], max_jump, circ[pending], t_rows[pending],
+                                rng, config.max_resample_tries)
+            if legal_fn is None:
+                ok = np.ones(len(pending), dtype=bool)
+            else:
+                ok = np.asarray(legal_fn(proposal, rows), dtype=bool)
+                counts["legal"] += len(pending)
+            candidate[pending[ok]] = proposal[ok]
+            found[pending[ok]] = True
+            pending = pending[~ok]
+            if len(pending) == 0:
+                break
+        moving = np.flatnonzero(found)
+        if len(moving):
+            rows = idx[moving]
+            e_new = np.asarray(energy_fn(candidate[moving], rows), dtype=np.float64)
+            counts["energy"] += len(moving)
+            delta = e_new - e[rows]
+            with np.errstate(over="ignore"):
+                p_accept = np.exp(np.minimum(-delta * config.energy_scale / acc_temps[k[rows]], 0.0))
+            take = (delta < 0) | (rng.random(len(moving)) < p_accept)
+            r = rows[take]
+            x[r] = candidate[moving[take]]
+            e[r] = e_new[take]
+            better = r[e[r] < best_e[r]]
+            best_x[better] = x[better]
+            best_e[better] = e[better]
+        k[idx] += 1
+        counts["steps"] += len(idx)
+        trace[idx, k[idx]] = e[idx]
+        done = k[idx] >= n_steps
+        pruned = np.zeros(len(idx), dtype=bool)
+        for at, threshold in rules:
+            pruned |= (k[idx] == at) & (best_e[idx] > threshold) & ~done
+        finished = done | pruned
+        if finished.any():
+            s = idx[finished]
+            counts["pruned"] += int(pruned.sum())
+            active[s] = False
+            stopped = bool(finish(s, best_x[s].copy(), best_e[s].copy(), trace[s].copy(), pruned[finished]))
+            if not stopped:
+                fill(s)
+        if not active.any() and not stopped:
+            fill(np.arange(slots))
+    return StreamStats(chains=counts["chains"], pruned=counts["pruned"], steps=counts["steps"],
+                       energy_evaluations=counts["energy"], legality_evaluations=counts["legal"], stopped=stopped)

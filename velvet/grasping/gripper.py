@@ -367,6 +367,9 @@ class SurfaceSamples:
         box_start: (B + 1,) samples of box b are ``box_start[b]:box_start[b + 1]``.
         box_sign / box_center_local / box_radius: (B,), (B, 3), (B,) each box's finger sign, centre
             (same frames) and circumscribed-sphere radius (m).
+        sub_start / group_sub_start / sub_center_local / sub_radius: optional second level (sub-groups
+            nested in the groups): (S + 1,) sample ranges of the S sub-groups, (B + 1,) sub-group
+            ranges of the groups, (S, 3) centres, (S,) radii; None without sub-groups.
     """
 
     finger_sign: np.ndarray
@@ -375,6 +378,10 @@ class SurfaceSamples:
     box_sign: np.ndarray
     box_center_local: np.ndarray
     box_radius: np.ndarray
+    sub_start: np.ndarray | None = None
+    group_sub_start: np.ndarray | None = None
+    sub_center_local: np.ndarray | None = None
+    sub_radius: np.ndarray | None = None
 
     @staticmethod
     def _mirror(model: VelvetFingersModel, signs: np.ndarray, points: np.ndarray):
@@ -392,6 +399,16 @@ class SurfaceSamples:
         return (*self._mirror(model, self.finger_sign, self.points_local),
                 *self._mirror(model, self.box_sign, self.box_center_local),
                 self.box_start.astype(np.int64), self.box_radius.astype(np.float64))
+
+    def subgroup_kernel_arrays(self, model: VelvetFingersModel) -> tuple[np.ndarray, ...]:
+        """Arrays for ``_kernels.legal_states_nested``: :meth:`kernel_arrays` plus the sub-groups'
+        ``(q, joints)`` of their centres, ``group_sub_start``, ``sub_start`` and ``sub_radius``."""
+        if self.sub_start is None:
+            raise ValueError("these samples have no sub-groups (surface_samples(subgroup_size_m=...))")
+        sub_sign = np.repeat(self.box_sign, np.diff(self.group_sub_start))
+        _, sub_q, sub_joints = self._mirror(model, sub_sign, self.sub_center_local)
+        return (*self.kernel_arrays(model), sub_q, sub_joints, self.group_sub_start.astype(np.int64),
+                self.sub_start.astype(np.int64), self.sub_radius.astype(np.float64))
 
 
 def _box_face_grid(half: np.ndarray, spacing: float) -> np.ndarray:
@@ -431,21 +448,42 @@ SAMPLE_GROUP_SIZE_M = 0.02
 
 
 def surface_samples(model: VelvetFingersModel, *, spacing_m: float, palm_spacing_m: float | None = None,
-                    shrink_m: float = 0.0, group_size_m: float = SAMPLE_GROUP_SIZE_M) -> SurfaceSamples:
+                    shrink_m: float = 0.0, group_size_m: float = SAMPLE_GROUP_SIZE_M,
+                    subgroup_size_m: float | None = None) -> SurfaceSamples:
     """Samples on the faces of the collision boxes (shrunk by ``shrink_m``), at most ``spacing_m``
     apart (``palm_spacing_m`` on the palm), in groups of about ``group_size_m`` (the "boxes" of
-    :class:`SurfaceSamples` are these groups). Finger groups come first, inner (belt) side first."""
+    :class:`SurfaceSamples` are these groups). Finger groups come first, inner (belt) side first.
+    With ``subgroup_size_m`` (``group_size_m`` / an integer) each group is split into nested
+    sub-groups of that size, and its samples are ordered sub-group by sub-group."""
     boxes = sorted(_planning_pose_boxes(model, shrink_m), key=lambda b: b[0] == 0)
+    ratio = 1 if subgroup_size_m is None else int(round(group_size_m / subgroup_size_m))
+    if subgroup_size_m is not None and (ratio < 1 or abs(ratio * subgroup_size_m - group_size_m) > 1e-12):
+        raise ValueError(f"subgroup_size_m {subgroup_size_m} must divide group_size_m {group_size_m}")
+    fine = group_size_m / ratio
     signs, points, starts, centers, radii, group_signs = [], [], [0], [], [], []
+    sub_starts, group_sub, sub_centers, sub_radii = [0], [0], [], []
     for sign, center, half in boxes:
         step = spacing_m if sign != 0 or palm_spacing_m is None else palm_spacing_m
         grid = _box_face_grid(half, step)
-        cell = np.floor((grid + half) / group_size_m).astype(np.int64)
+        fine_cell = np.floor((grid + half) / fine).astype(np.int64)
+        cell = fine_cell // ratio  # nested: every fine cell lies in one group cell
         keys, inverse = np.unique(cell, axis=0, return_inverse=True)
         inverse = inverse.reshape(-1)
         group_order = np.argsort([-(k[1]) for k in keys], kind="stable")  # inner side (+y) first
         for g in group_order:
-            members = grid[inverse == g] + center
+            in_group = np.flatnonzero(inverse == g)
+            sub_keys, sub_inverse = np.unique(fine_cell[in_group], axis=0, return_inverse=True)
+            sub_inverse = sub_inverse.reshape(-1)
+            members = []
+            for j in range(len(sub_keys)):
+                sub = grid[in_group[sub_inverse == j]] + center
+                c = sub.mean(axis=0)
+                members.append(sub)
+                sub_starts.append(sub_starts[-1] + len(sub))
+                sub_centers.append(c)
+                sub_radii.append(float(np.linalg.norm(sub - c, axis=1).max()))
+            group_sub.append(group_sub[-1] + len(sub_keys))
+            members = np.concatenate(members)
             c = members.mean(axis=0)
             signs.append(np.full(len(members), sign))
             points.append(members)
@@ -453,8 +491,12 @@ def surface_samples(model: VelvetFingersModel, *, spacing_m: float, palm_spacing
             centers.append(c)
             radii.append(float(np.linalg.norm(members - c, axis=1).max()))
             group_signs.append(sign)
+    extra = {}
+    if subgroup_size_m is not None:
+        extra = dict(sub_start=np.array(sub_starts), group_sub_start=np.array(group_sub),
+                     sub_center_local=np.array(sub_centers), sub_radius=np.array(sub_radii))
     return SurfaceSamples(np.concatenate(signs), np.concatenate(points), np.array(starts),
-                          np.array(group_signs), np.array(centers), np.array(radii))
+                          np.array(group_signs), np.array(centers), np.array(radii), **extra)
 
 
 def box_corners(model: VelvetFingersModel, *, shrink_m: float = 0.0) -> SurfaceSamples:

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..errors import PlanningError
 from ..mesh import Mesh
-from ._kernels import trilinear
+from ._kernels import grid_closest_points, trilinear
 
 __all__ = ["ObjectGeometryConfig", "ObjectGeometry", "repair_mesh", "prepare_object", "min_width_m"]
 
@@ -38,10 +38,16 @@ class ObjectGeometryConfig:
         sdf_voxel_m: voxel size of the signed-distance grid (3 mm: legality tests tolerate about 2 mm
             of penetration, and the grid's error is about half a voxel).
         sdf_max_voxels: cap on the grid size (voxels get coarser for large objects; 2 M float32 = 8 MB).
-        sdf_margin_m: grid margin around the object (beyond it everything is "far outside").
+        sdf_margin_m: grid margin around the object (beyond it everything is "far outside"). 4 cm:
+            the annealing's energy reads closest points from the grid (see
+            :meth:`ObjectGeometry.grid_closest_points`), and a contact 4 cm off alone adds 13 of the
+            E_max = 20; contacts beyond the grid fall back to open3d.
         sdf_exact_band_voxels: voxels closer to the surface than this many voxel sizes get the exact
             distance to the mesh (open3d) instead of the distance transform's voxel-accurate one; 2.5
             covers every trilinear cell that straddles the surface.
+        sdf_exact_outside_m: outside voxels up to this far from the surface get the exact distance
+            too (3 cm: where the energy's contacts search, a contact 3 cm off adds 10 to E; beyond
+            it the transform's error of up to about a voxel is 1 in E per contact at s = 3 mm).
         support_plane: the object rests on a table at its lowest point (the scan's object frame: z up,
             base on the table); grasps must not put the gripper below that plane.
     """
@@ -51,8 +57,9 @@ class ObjectGeometryConfig:
     degenerate_area_m2: float = 1e-12
     sdf_voxel_m: float = 0.003
     sdf_max_voxels: int = 2_000_000
-    sdf_margin_m: float = 0.02
+    sdf_margin_m: float = 0.04
     sdf_exact_band_voxels: float = 2.5
+    sdf_exact_outside_m: float = 0.03
     support_plane: bool = True
 
 
@@ -167,6 +174,7 @@ class ObjectGeometry:
     nthreads: int = 0
     _scene: object = field(default=None, repr=False)
     closest_point_queries: int = 0
+    _edges: object = field(default=None, repr=False)
 
     def closest_points(self, points: np.ndarray) -> np.ndarray:
         """(N, 3) closest points on the mesh to (N, 3) query points (open3d RaycastingScene)."""
@@ -202,6 +210,46 @@ class ObjectGeometry:
         trilinear(self.sdf_values, self.sdf_origin, 1.0 / self.sdf_voxel_m, flat,
                             float(self.sdf_far_m), out)
         return out.reshape(shape)
+
+    @property
+    def mesh_edges(self) -> np.ndarray:
+        """(E, 2) unique vertex-index pairs of the mesh's edges (cached)."""
+        if self._edges is None:
+            faces = self.mesh.faces
+            e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+            self._edges = np.unique(e, axis=0)
+        return self._edges
+
+    def ray_hit_distance(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
+        """(N,) first surface hit along rays ``origins + t directions`` (t in units of the (N, 3)
+        direction vectors, inf without a hit), open3d ray casting."""
+        import open3d as o3d
+
+        rays = np.concatenate([origins, directions], axis=1).astype(np.float32)
+        result = self._scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.nthreads)
+        return result["t_hit"].numpy().astype(np.float64)
+
+    def grid_closest_points(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Approximate closest surface points from the signed-distance grid: c = p - sdf(p) g / |g|,
+        with sdf trilinear and g its analytic gradient (the annealing's energy; exact values within
+        ``sdf_exact_outside_m`` outside and ``sdf_exact_band_voxels`` inside).
+
+        Accuracy (tests/grasping/test_objects.py, 3 mm voxels): on planes exact up to float
+        rounding; elsewhere the trilinear error of about voxel^2 / (8 R) on a surface of curvature
+        radius R plus up to a fraction of a voxel within a voxel or two of sharp edges.
+
+        Args:
+            points: (N, 3) query points, object frame, metres.
+
+        Returns:
+            ``(closest (N, 3), valid (N,) bool)``: ``valid`` is False beyond the grid (those rows
+            are undefined; ask :meth:`closest_points`).
+        """
+        flat = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+        out = np.empty_like(flat)
+        valid = np.empty(len(flat), dtype=np.bool_)
+        grid_closest_points(self.sdf_values, self.sdf_origin, 1.0 / self.sdf_voxel_m, flat, out, valid)
+        return out, valid
 
     def __post_init__(self) -> None:
         # Distance reported outside the grid: its largest value (a lower bound out there).
@@ -252,7 +300,7 @@ def prepare_object(mesh: Mesh, *, name: str = "object",
     sdf = np.where(inside, -(inside_d - 0.5 * voxel), outside_d - 0.5 * voxel)
     # Near the surface (where legality is decided) replace the transform's +-half-voxel estimate by
     # the exact distance to the mesh, signed by the occupancy.
-    band = np.abs(sdf) < config.sdf_exact_band_voxels * voxel
+    band = (np.abs(sdf) < config.sdf_exact_band_voxels * voxel) | (~inside & (sdf < config.sdf_exact_outside_m))
     band_points = grid[band]
     exact = scene.compute_distance(o3d.core.Tensor(band_points), nthreads=nthreads).numpy().astype(np.float64)
     sdf[band] = np.where(inside[band], -exact, exact)

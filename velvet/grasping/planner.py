@@ -28,11 +28,12 @@ import numpy as np
 from ..errors import ConfigError, PlanningError
 from ..mesh import Mesh
 from ..viz import Recorder
-from .annealing import AnnealingConfig, anneal
+from .annealing import AnnealingConfig, anneal_stream
 from .energy import DEFAULT_DISTANCE_SCALE_M, contact_energy
-from ._kernels import legal_states
-from .gripper import (ContactSet, VelvetFingersModel, box_corners, collision_boxes, contact_set, contacts_gripper,
-                      link_frames, surface_samples)
+from ._kernels import grid_contact_energy, legal_states_nested, state_transforms
+from .energy import TOUCH_EPSILON_M
+from .gripper import (ContactSet, SurfaceSamples, VelvetFingersModel, box_corners, collision_boxes, contact_set,
+                      contacts_gripper, link_frames, surface_samples)
 from .objects import ObjectGeometry, ObjectGeometryConfig, prepare_object
 
 __all__ = ["FLAVOURS", "MODES", "STATE_NAMES", "PlannerConfig", "Grasp", "PlanningResult", "GraspProblem",
@@ -48,6 +49,20 @@ STATE_NAMES = ("d_m", "roll_rad", "pitch_rad", "alpha_rad")
 _D, _ROLL, _PITCH, _ALPHA = range(4)
 #: Safety margin of the annealing's grid-based legality test over the exact check, in voxels.
 GRID_MARGIN_VOXELS = 0.25
+#: Sub-groups of the legality samples (1 cm inside the groups): where the gripper is within a
+#: group's radius of the object (most of an enveloping state), only the sub-groups within their
+#: ~7 mm radius test their samples.
+#: Groups of 3 cm (not the gripper module's 2 cm default): fewer group centres per state, the 1 cm
+#: sub-groups keep the fine skipping (legality on recorded annealing states: 8.1 / 16.2 us per
+#: state on the sphere / sugar box vs 16.1 / 17.5 with 2 cm groups).
+LEGALITY_GROUP_M = 0.03
+LEGALITY_SUBGROUP_M = 0.01
+#: Near the end, start only this many times the chains the observed yield says are still needed.
+END_OVERSHOOT = 1.3
+#: open3d answers in float32: slack (m) on its distances where a decision must be conservative.
+FLOAT32_SLACK_M = 1e-6
+#: Energy models of the annealing: closest points from the signed-distance grid (fast) or open3d (exact).
+ENERGY_MODELS = ("grid", "exact")
 
 
 @dataclass(frozen=True)
@@ -71,11 +86,23 @@ class PlannerConfig:
         parallel_cos: a principal direction is "parallel to the approach" if |cos| exceeds this.
         chains_per_round: chains annealed together (memory / vectorisation trade-off).
         max_vertices: stop after this many sampled vertices (None: all of them).
-        verify_spacing_m: sample spacing of the exact collision check on the box faces.
+        verify_spacing_m: sample spacing of the exact collision check's occupancy samples on the box
+            faces (the check is exact without them: see :func:`grasp_collides`).
         legality_spacing_m / palm_legality_spacing_m: sample spacing on the finger / palm box faces
             for the annealing's legality test against the distance grid (5 mm on the fingers, where
             object edges meet the belts; 1 cm on the palm; what slips between is left to the exact
             check).
+        energy_model: closest points of the annealing's energy: ``"grid"`` (the object's
+            signed-distance grid, :meth:`ObjectGeometry.grid_closest_points`; about 0.1 mm / a few
+            degrees off near the surface, see tests/grasping/test_objects.py) or ``"exact"`` (open3d
+            RaycastingScene at every step). Either way every returned grasp's energy is recomputed
+            exactly and kept only if it is at most ``energy_max``.
+        recheck_margin: with the grid model, chains whose grid energy is at most ``energy_max`` plus
+            this get the exact recomputation (the grid's energy error is about 0.1-0.5 near E_max, so
+            a chain just above it on the grid may be below it exactly).
+        prune: ``(fraction, multiple)`` rules: a chain whose best energy after ``fraction`` of its
+            budget is above ``multiple * energy_max`` stops and frees its slot for a new chain (see
+            PRUNE_EVIDENCE in scripts/bench_planner.py for the measured trade-off). Empty: no pruning.
         annealing: the solver's settings (budget = ``annealing.steps``).
         gripper: the gripper model.
         geometry: mesh repair and distance-grid settings.
@@ -98,6 +125,9 @@ class PlannerConfig:
     verify_spacing_m: float = 0.005
     legality_spacing_m: float = 0.005
     palm_legality_spacing_m: float = 0.01
+    energy_model: str = "grid"
+    recheck_margin: float = 0.5
+    prune: tuple[tuple[float, float], ...] = ((0.25, 2.25), (0.5, 1.5), (0.75, 1.2))
     annealing: AnnealingConfig = field(default_factory=AnnealingConfig)
     gripper: VelvetFingersModel = field(default_factory=VelvetFingersModel)
     geometry: ObjectGeometryConfig = field(default_factory=ObjectGeometryConfig)
@@ -111,6 +141,8 @@ class PlannerConfig:
             raise ConfigError("PlannerConfig.chains_per_round must be at least `rolls`")
         if self.distance_scale_m <= 0 or self.energy_max <= 0:
             raise ConfigError("PlannerConfig: distance_scale_m and energy_max must be positive")
+        if self.energy_model not in ENERGY_MODELS:
+            raise ConfigError(f"PlannerConfig.energy_model {self.energy_model!r} is not one of {ENERGY_MODELS}")
         if len(self.max_jump) != len(STATE_NAMES):
             raise ConfigError(f"PlannerConfig.max_jump needs {len(STATE_NAMES)} values {STATE_NAMES}")
         g = self.gripper
@@ -268,9 +300,14 @@ class GraspProblem:
         self.model = config.gripper
         self.contacts: ContactSet = contact_set(config.gripper, flavour)
         tol = config.collision_tolerance_m
-        self._samples = surface_samples(config.gripper, spacing_m=config.legality_spacing_m,
-                                        palm_spacing_m=config.palm_legality_spacing_m).kernel_arrays(config.gripper)
+        self._samples = surface_samples(
+            config.gripper, spacing_m=config.legality_spacing_m, palm_spacing_m=config.palm_legality_spacing_m,
+            group_size_m=LEGALITY_GROUP_M, subgroup_size_m=LEGALITY_SUBGROUP_M).subgroup_kernel_arrays(config.gripper)
         self._corners = box_corners(config.gripper).kernel_arrays(config.gripper)[:3]
+        c = self.contacts
+        self._contact_arrays = SurfaceSamples._mirror(config.gripper, c.finger_sign, c.points_local)
+        self._contact_normals = SurfaceSamples._mirror(config.gripper, c.finger_sign, c.normals_local)[1]
+        self.exact_fallbacks = 0
         # Stricter than the exact check by the grid's interpolation error, so that annealed states
         # pass it: trilinear interpolation of exact distances errs by up to about voxel^2 / (8 R)
         # on a surface of curvature radius R, and by a fraction of a voxel near edges.
@@ -282,7 +319,11 @@ class GraspProblem:
         self.T_object_base = np.asarray(T_object_base, dtype=np.float64)
 
     def transforms(self, states: np.ndarray, chains: np.ndarray) -> np.ndarray:
-        return gripper_transforms(self.T_object_base[chains], states)
+        """(M, 4, 4) T_object_gripper of (M, 4) states of the given chains."""
+        states = np.ascontiguousarray(states, dtype=np.float64)
+        out = np.empty((len(states), 4, 4))
+        state_transforms(self.T_object_base, np.ascontiguousarray(chains, dtype=np.int64), states, out)
+        return out
 
     def contacts_object(self, states: np.ndarray, chains: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(M, C, 3) contact points and normals in the object frame."""
@@ -291,17 +332,36 @@ class GraspProblem:
         return _to_object(T, p), _to_object(T, n, vectors=True)
 
     def energy(self, states: np.ndarray, chains: np.ndarray) -> np.ndarray:
+        """(M,) Eq. 1 energies with the configured energy model (the annealing's objective)."""
+        if self.config.energy_model == "exact":
+            return self.exact_energy(states, chains)
+        states = np.ascontiguousarray(states, dtype=np.float64)
+        T = self.transforms(states, chains)
+        out = np.empty(len(states))
+        g = self.geometry
+        signs, q, joints = self._contact_arrays
+        grid_contact_energy(T, np.ascontiguousarray(states[:, _ALPHA]), signs, q, joints, self._contact_normals,
+                            g.sdf_values, g.sdf_origin, 1.0 / g.sdf_voxel_m, 1.0 / self.config.distance_scale_m,
+                            TOUCH_EPSILON_M, out)
+        beyond = np.flatnonzero(np.isnan(out))
+        if len(beyond):  # a contact beyond the grid: open3d for those states
+            self.exact_fallbacks += len(beyond)
+            out[beyond] = self.exact_energy(states[beyond], np.asarray(chains)[beyond])
+        return out
+
+    def exact_energy(self, states: np.ndarray, chains: np.ndarray) -> np.ndarray:
+        """(M,) Eq. 1 energies with exact closest points (open3d RaycastingScene)."""
         p, n = self.contacts_object(states, chains)
         return contact_energy(p, n, self.geometry.closest_points, distance_scale_m=self.config.distance_scale_m)
 
     def legal(self, states: np.ndarray, chains: np.ndarray) -> np.ndarray:
         """(M,) bool: no collision-box surface sample is deeper than the tolerance inside the object
         (distance grid) and no box corner is below the table."""
-        T = np.ascontiguousarray(self.transforms(states, chains))
+        T = self.transforms(states, chains)
         alpha = np.ascontiguousarray(states[:, _ALPHA])
         out = np.empty(len(states), dtype=np.bool_)
         g = self.geometry
-        legal_states(T, alpha, *self._samples, g.sdf_values, g.sdf_origin, 1.0 / g.sdf_voxel_m, g.sdf_far_m,
+        legal_states_nested(T, alpha, *self._samples, g.sdf_values, g.sdf_origin, 1.0 / g.sdf_voxel_m, g.sdf_far_m,
                      self._min_distance, *self._corners, self._support, out)
         return out
 
@@ -322,26 +382,78 @@ def _box_surface_samples(half: np.ndarray, spacing: float) -> np.ndarray:
     return np.concatenate(out)
 
 
+def _edges_cross_box(local_vertices: np.ndarray, edges: np.ndarray, half: np.ndarray) -> bool:
+    """Whether any segment (E, 2) of (V, 3) box-local vertices meets the open box |x| < half (slabs)."""
+    a = local_vertices[edges[:, 0]]
+    b = local_vertices[edges[:, 1]]
+    # Only edges whose bounding box overlaps the box can cross it.
+    near = np.all((np.minimum(a, b) < half) & (np.maximum(a, b) > -half), axis=1)
+    if not near.any():
+        return False
+    a, b = a[near], b[near]
+    d = b - a
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (-half - a) / d
+        t2 = (half - a) / d
+    lo = np.where(d != 0, np.minimum(t1, t2), np.where(np.abs(a) < half, -np.inf, np.inf))
+    hi = np.where(d != 0, np.maximum(t1, t2), np.where(np.abs(a) < half, np.inf, -np.inf))
+    t_in = np.maximum(lo.max(axis=1), 0.0)
+    t_out = np.minimum(hi.min(axis=1), 1.0)
+    return bool(np.any(t_in < t_out))
+
+
+#: The 12 edges of a box as pairs of indices into :func:`_box_corners` (corners differ in one sign).
+_BOX_EDGES = np.array([(i, j) for i in range(8) for j in range(i + 1, 8) if bin(i ^ j).count("1") == 1])
+
+
+def _box_edges_cross_surface(geometry: ObjectGeometry, corners: np.ndarray) -> bool:
+    """Whether any of the box's 12 edges (corners (8, 3), object frame) crosses the object's surface."""
+    a = corners[_BOX_EDGES[:, 0]]
+    b = corners[_BOX_EDGES[:, 1]]
+    return bool(np.any(geometry.ray_hit_distance(a, b - a) <= 1.0))
+
+
 def grasp_collides(geometry: ObjectGeometry, model: VelvetFingersModel, T_object_gripper: np.ndarray,
                    alpha_rad: float, *, tolerance_m: float, spacing_m: float) -> str | None:
     """Exact-ish collision check of one gripper pose; returns what collides, or None.
 
-    Each collision box, shrunk by ``tolerance_m``, must hold no object vertex, have no surface sample
-    (``spacing_m`` apart) inside the object (open3d occupancy), and no corner below the table.
+    Each collision box, shrunk by ``tolerance_m``, must hold no object vertex, be crossed by no
+    object edge (slab test) and none of its edges may cross the object's surface (open3d ray
+    casts), have no surface sample (``spacing_m`` apart) inside the object (open3d occupancy), and no
+    corner below the table. For a watertight object that is exact: two intersecting surfaces have an
+    edge of one crossing the other, and containment either way shows as a vertex inside the box or
+    a box sample inside the object. A box whose centre is farther outside the object than its
+    circumscribed radius (exact signed distance) needs only the table test.
     """
     frames = link_frames(model, alpha_rad)
     vertices = geometry.mesh.vertices
-    for box in collision_boxes(model):
+    boxes = collision_boxes(model)
+    placed = []
+    for box in boxes:
         half = np.maximum(np.array(box.half_extents) - tolerance_m, 1e-6)
         T_object_link = T_object_gripper @ frames[box.link]
         R = T_object_link[:3, :3]
-        center = T_object_link[:3, 3] + R @ np.array(box.center_link)
+        placed.append((half, R, T_object_link[:3, 3] + R @ np.array(box.center_link)))
+    # A box whose centre is outside the object by more than its circumscribed radius lies wholly
+    # outside it (exact signed distance, open3d): only its corners need the table test.
+    radii = np.array([np.linalg.norm(h) for h, _, _ in placed])
+    clear = geometry.signed_distance(np.array([c for _, _, c in placed])) >= radii + FLOAT32_SLACK_M
+    for box, (half, R, center), far in zip(boxes, placed, clear):
+        if far:
+            corners = _box_corners(half) @ R.T + center
+            if geometry.support_z_m is not None and corners[:, 2].min() < geometry.support_z_m - tolerance_m:
+                return f"{box.link} below the table"
+            continue
         local = (vertices - center) @ R
         if np.any(np.all(np.abs(local) < half, axis=1)):
             return f"object vertex inside {box.link}"
         corners = _box_corners(half) @ R.T + center
         if geometry.support_z_m is not None and corners[:, 2].min() < geometry.support_z_m - tolerance_m:
             return f"{box.link} below the table"
+        if _edges_cross_box(local, geometry.mesh_edges, half):
+            return f"object edge through {box.link}"
+        if _box_edges_cross_surface(geometry, corners):
+            return f"{box.link} edge through the object surface"
         samples = _box_surface_samples(half, spacing_m) @ R.T + center
         if geometry.occupancy(samples).any():
             return f"{box.link} surface inside the object"
@@ -373,14 +485,20 @@ def _base_frames(geometry: ObjectGeometry, vertex_ids: np.ndarray, parallel_cos:
 
 def plan_flavour(geometry: ObjectGeometry, flavour: str, count: int, *, config: PlannerConfig,
                  rng: np.random.Generator, keep_traces: int = 8) -> tuple[list[Grasp], dict, np.ndarray]:
-    """Algorithm 1 for one flavour: up to ``count`` grasps. Returns (grasps, stats, traces)."""
+    """Algorithm 1 for one flavour: up to ``count`` grasps. Returns (grasps, stats, traces).
+
+    Chains stream through ``config.chains_per_round`` slots (:func:`anneal_stream`): a chain that
+    completes its budget, or is pruned by ``config.prune``, frees its slot for the next chain
+    (the next legal start of the next sampled vertex). Near the end only as many chains are
+    started as the observed yield says are needed, so few are abandoned half-way.
+    """
     started = time.perf_counter()
     problem = GraspProblem(geometry, flavour, config)
     model = config.gripper
     n_j = config.rolls
+    n_slots = config.chains_per_round
     alpha0 = config.initial_alpha_rad[FLAVOURS.index(flavour)]
     d0 = gripper_reach_m(model, alpha0) + config.initial_standoff_m
-    annealing = replace(config.annealing, record_trace=True)
     order = rng.permutation(len(geometry.mesh.vertices))
     if config.max_vertices is not None:
         order = order[: config.max_vertices]
@@ -388,78 +506,117 @@ def plan_flavour(geometry: ObjectGeometry, flavour: str, count: int, *, config: 
                           -config.pitch_half_range_rad, np.nan])
     circular = np.array([False, config.roll_half_range_rad >= math.pi, config.pitch_half_range_rad >= math.pi,
                          False])
-    stats = dict(vertices=0, chains=0, illegal_starts=0, below_energy_max=0, rejected_by_check=0,
-                 energy_evaluations=0, legality_evaluations=0, steps=0, rounds=0)
+    stats = dict(vertices=0, chains=0, illegal_starts=0, pruned=0, below_energy_max=0,
+                 rejected_by_exact_energy=0, rejected_by_check=0, energy_evaluations=0, legality_evaluations=0,
+                 exact_fallbacks=0, exact_rechecks=0, steps=0)
     grasps: list[Grasp] = []
     traces: list[tuple[float, np.ndarray]] = []
-    position = 0
-    yield_per_vertex = None
-    while len(grasps) < count and position < len(order):
+    problem.set_bases(np.tile(np.eye(4), (n_slots, 1, 1)))
+    slot_x0 = np.zeros((n_slots, 4))
+    slot_vertex = np.zeros(n_slots, dtype=np.int64)
+    slot_roll = np.zeros(n_slots, dtype=np.int64)
+    # Legal starts not yet in a slot: (bases, x0, vertex, roll).
+    buffer = [np.zeros((0, 4, 4)), np.zeros((0, 4)), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)]
+    state = dict(position=0, in_flight=0, finished=0)
+    start_problem = GraspProblem(geometry, flavour, config)
+
+    def draw_starts(n: int) -> None:
+        """Sample vertices until the buffer holds n legal starts or the vertices run out."""
+        while len(buffer[1]) < n and state["position"] < len(order):
+            n_vertices = max(1, int(math.ceil((n - len(buffer[1])) / n_j)))
+            vertex_ids = order[state["position"]: state["position"] + n_vertices]
+            state["position"] += len(vertex_ids)
+            stats["vertices"] += len(vertex_ids)
+            bases = np.repeat(_base_frames(geometry, vertex_ids, config.parallel_cos), n_j, axis=0)
+            roll_index = np.tile(np.arange(n_j), len(vertex_ids))
+            x0 = np.zeros((len(bases), 4))
+            x0[:, _D] = d0
+            x0[:, _ROLL] = roll_index * (2 * math.pi / n_j)
+            x0[:, _ALPHA] = alpha0
+            start_problem.set_bases(bases)
+            legal0 = start_problem.legal(x0, np.arange(len(x0)))
+            stats["chains"] += len(x0)
+            stats["illegal_starts"] += int((~legal0).sum())
+            keep = np.flatnonzero(legal0)
+            for i, part in enumerate((bases[keep], x0[keep], np.repeat(vertex_ids, n_j)[keep], roll_index[keep])):
+                buffer[i] = np.concatenate([buffer[i], part])
+
+    def refill(free: np.ndarray):
         needed = count - len(grasps)
-        max_vertices = config.chains_per_round // n_j
-        if yield_per_vertex:
-            n_vertices = int(math.ceil(1.25 * needed / yield_per_vertex)) + 1
-            n_vertices = min(max(n_vertices, 4), max_vertices)
-        else:
-            n_vertices = max_vertices
-        vertex_ids = order[position: position + n_vertices]
-        position += len(vertex_ids)
-        stats["vertices"] += len(vertex_ids)
-        stats["rounds"] += 1
-        bases = np.repeat(_base_frames(geometry, vertex_ids, config.parallel_cos), n_j, axis=0)
-        roll_index = np.tile(np.arange(n_j), len(vertex_ids))
-        chain_vertex = np.repeat(vertex_ids, n_j)
-        x0 = np.zeros((len(bases), 4))
-        x0[:, _D] = d0
-        x0[:, _ROLL] = roll_index * (2 * math.pi / n_j)
-        x0[:, _ALPHA] = alpha0
-        problem.set_bases(bases)
-        legal0 = problem.legal(x0, np.arange(len(x0)))
-        stats["chains"] += len(x0)
-        stats["illegal_starts"] += int((~legal0).sum())
-        keep = np.flatnonzero(legal0)
-        if len(keep) == 0:
-            continue
-        bases, x0, roll_index, chain_vertex = bases[keep], x0[keep], roll_index[keep], chain_vertex[keep]
-        problem.set_bases(bases)
+        n = len(free)
+        if needed <= 0:
+            n = 0
+        elif state["finished"] and state["in_flight"]:
+            # Chains still expected to be needed, with the yield seen so far (at least half a grasp overall).
+            yield_per_chain = max(len(grasps), 0.5) / state["finished"]
+            wanted = int(math.ceil(END_OVERSHOOT * needed / yield_per_chain)) - state["in_flight"]
+            n = min(n, max(wanted, 0))
+        draw_starts(n)
+        n = min(n, len(buffer[1]))
+        slots = free[:n]
+        problem.T_object_base[slots] = buffer[0][:n]
+        slot_x0[slots], slot_vertex[slots], slot_roll[slots] = buffer[1][:n], buffer[2][:n], buffer[3][:n]
+        for i in range(len(buffer)):
+            buffer[i] = buffer[i][n:]
+        state["in_flight"] += n
+        x0 = slot_x0[slots]
         lower = x0 + lower_off
         upper = x0 - lower_off
         lower[:, _ALPHA], upper[:, _ALPHA] = model.alpha_min_rad, model.alpha_max_rad
         circ_lo = x0 - math.pi
         lower = np.where(circular, circ_lo, lower)
         upper = np.where(circular, circ_lo + 2 * math.pi, upper)
-        result = anneal(problem.energy, x0, lower=lower, upper=upper, max_jump=np.array(config.max_jump),
-                        rng=rng, config=annealing, circular=circular, legal_fn=problem.legal)
-        stats["energy_evaluations"] += result.energy_evaluations
-        stats["legality_evaluations"] += result.legality_evaluations
-        stats["steps"] += result.steps * len(x0)
-        good = np.flatnonzero(result.best_energies <= config.energy_max)
-        stats["below_energy_max"] += len(good)
-        T_all = problem.transforms(result.best_states[good], good) if len(good) else np.zeros((0, 4, 4))
-        found_this_round = 0
-        for T, chain in zip(T_all, good):
+        return x0.copy(), lower, upper
+
+    exact = config.energy_model == "exact"
+    margin = 0.0 if exact else config.recheck_margin
+
+    def finish(slots, best_states, best_energies, chain_traces, pruned) -> bool:
+        state["in_flight"] -= len(slots)
+        state["finished"] += len(slots)
+        cand = np.flatnonzero(~pruned & (best_energies <= config.energy_max + margin))
+        if not len(cand):
+            return False
+        energies = best_energies[cand]
+        if not exact:  # the grid's energy guided the search; the returned energy is exact
+            energies = problem.exact_energy(best_states[cand], slots[cand])
+            stats["exact_rechecks"] += len(cand)
+        stats["below_energy_max"] += int((best_energies[cand] <= config.energy_max).sum())
+        T_all = problem.transforms(best_states[cand], slots[cand])
+        for T, i, energy in zip(T_all, cand, energies):
             if len(grasps) >= count:
                 break
-            state = result.best_states[chain]
-            why = grasp_collides(geometry, model, T, float(state[_ALPHA]), tolerance_m=config.collision_tolerance_m,
+            slot = slots[i]
+            if energy > config.energy_max:
+                stats["rejected_by_exact_energy"] += 1
+                continue
+            st = best_states[i]
+            why = grasp_collides(geometry, model, T, float(st[_ALPHA]), tolerance_m=config.collision_tolerance_m,
                                  spacing_m=config.verify_spacing_m)
             if why is not None:
                 stats["rejected_by_check"] += 1
                 log.debug("object %r: %s grasp from vertex %d rejected: %s", geometry.name, flavour,
-                          chain_vertex[chain], why)
+                          slot_vertex[slot], why)
                 continue
-            grasps.append(Grasp(flavour=flavour, T_object_gripper=T, alpha_rad=float(state[_ALPHA]),
-                                energy=float(result.best_energies[chain]), vertex_index=int(chain_vertex[chain]),
-                                roll_index=int(roll_index[chain]), state=state.copy(), initial_state=x0[chain].copy()))
-            found_this_round += 1
-            traces.append((float(result.best_energies[chain]), result.trace[:, chain].copy()))
-        traces = sorted(traces, key=lambda item: item[0])[:keep_traces]
-        # Grasps per sampled vertex so far (at least half a grasp over all, so rounds stay bounded).
-        yield_per_vertex = max(len(grasps), 0.5) / stats["vertices"]
-        log.info("object %r, %s: round %d, %d chains, %d below E_max, %d grasps so far",
-                 geometry.name, flavour, stats["rounds"], len(x0), len(good), len(grasps))
+            grasps.append(Grasp(flavour=flavour, T_object_gripper=T, alpha_rad=float(st[_ALPHA]),
+                                energy=float(energy), vertex_index=int(slot_vertex[slot]),
+                                roll_index=int(slot_roll[slot]), state=st.copy(),
+                                initial_state=slot_x0[slot].copy()))
+            traces.append((float(energy), chain_traces[i].copy()))
+        traces[:] = sorted(traces, key=lambda item: item[0])[:keep_traces]
+        return len(grasps) >= count
+
+    prune = tuple((f, m * config.energy_max) for f, m in config.prune)
+    result = anneal_stream(problem.energy, refill, finish, slots=n_slots, n_vars=len(STATE_NAMES),
+                           max_jump=np.array(config.max_jump), rng=rng, config=config.annealing, circular=circular,
+                           legal_fn=problem.legal, prune=prune)
+    stats.update(pruned=result.pruned, steps=result.steps, energy_evaluations=result.energy_evaluations,
+                 legality_evaluations=result.legality_evaluations, exact_fallbacks=problem.exact_fallbacks,
+                 annealed_chains=result.chains)
     stats["seconds"] = time.perf_counter() - started
-    trace_array = np.stack([t for _, t in traces]) if traces else np.zeros((0, annealing.steps + 1))
+    log.info("object %r, %s: %d chains annealed (%d pruned), %d grasps", geometry.name, flavour, result.chains,
+             result.pruned, len(grasps))
+    trace_array = np.stack([t for _, t in traces]) if traces else np.zeros((0, config.annealing.steps + 1))
     return grasps, stats, trace_array
 
 
