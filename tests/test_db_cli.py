@@ -61,7 +61,7 @@ def test_show(db_path, capsys):
     assert "bounds (mm)  min -30.0 -40.0 -50.0  max 30.0 40.0 50.0" in out
     assert "12 triangles, 8 vertices" in out
     assert '"operator": "test"' in out
-    assert 'recordings/box' in out and '"rms_m": 0.0015' in out
+    assert 'recordings/box' in out and 'rms_m: 0.0015' in out
     assert "pinch 5" in out and "envelope 3" in out and "graph (64 bytes" in out
     assert velvet("show", "--db", db_path, "box", "--json") == 0
     details = json.loads(capsys.readouterr().out)

@@ -152,12 +152,15 @@ def run_show(args: argparse.Namespace, recorder: Recorder) -> int:
         f"bounds (mm)  min {fmt3(d['bounds_m']['min'])}  max {fmt3(d['bounds_m']['max'])}  size {fmt3(d['size_m'])}",
         f"mesh         {d['triangles']} triangles, {d['vertices']} vertices, area {1e4 * d['area_m2']:.1f} cm^2, "
         f"volume {1e6 * d['volume_m3']:.1f} cm^3{', vertex colours' if d['vertex_colors'] else ''}",
-        f"provenance   {json.dumps(d['provenance'], sort_keys=True)}",
+        f"provenance   {json.dumps(brief(d['provenance']), sort_keys=True)}",
         f"scans        {len(d['scans']) or 'none'}",
     ]
     for s in d["scans"]:
-        metrics = json.dumps(s["metrics"], sort_keys=True)
-        lines.append(f"  #{s['id']} {s['dataset']} ({s['created']}) metrics {metrics}")
+        lines.append(f"  #{s['id']} {s['dataset']} ({s['created']})")
+        for key, value in sorted(s["metrics"].items()):
+            lines.append(f"      {key}: {json.dumps(brief(value), sort_keys=True)}")
+    if d["scans"]:
+        lines.append("      (all details: velvet db show --json)")
     lines.append(f"features     {len(d['feature_models']) or 'none'}")
     for f in d["feature_models"]:
         lines.append(f"  #{f['id']} {f['kind']} ({f['bytes']} bytes, {f['created']})")
@@ -168,6 +171,26 @@ def run_show(args: argparse.Namespace, recorder: Recorder) -> int:
     lines.append(f"grasps       {', '.join(counts)}")
     print("\n".join(lines))
     return 0
+
+
+#: In the text view, containers longer than this are summarised by their size (per-view tracker
+#: details of a 60-view scan would fill screens); --json prints everything.
+BRIEF_MAX_ITEMS = 12
+
+
+def brief(value, *, max_items: int = BRIEF_MAX_ITEMS):
+    """A JSON value shortened for reading: long dicts/lists become "<N entries>", floats 4 digits."""
+    if isinstance(value, dict):
+        if len(value) > max_items:
+            return f"<{len(value)} entries>"
+        return {k: brief(v, max_items=max_items) for k, v in value.items()}
+    if isinstance(value, list):
+        if len(value) > max_items:
+            return f"<{len(value)} items>"
+        return [brief(v, max_items=max_items) for v in value]
+    if isinstance(value, float):
+        return float(f"{value:.4g}")
+    return value
 
 
 def mesh_file_bytes(mesh, suffix: str) -> bytes:
