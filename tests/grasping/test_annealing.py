@@ -108,3 +108,73 @@ def test_same_rng_seed_gives_the_same_chains():
     a, b, c = run(5), run(5), run(6)
     np.testing.assert_array_equal(a.best_states, b.best_states)
     assert not np.array_equal(a.best_states, c.best_states)
+
+
+# ---------------------------------------------------------------------------------- anneal_stream
+
+#: Streamed chains on the bowl: the same tolerance as lock-step annealing (same moves, same schedule).
+STREAM_SLOTS = 8
+STREAM_CHAINS = 30
+
+
+def _stream_bowl(prune, seed=0):
+    """Stream STREAM_CHAINS bowl chains (target t_j = j / 100 per variable) through STREAM_SLOTS slots;
+    return what the callbacks saw."""
+    from velvet.grasping.annealing import anneal_stream
+
+    targets = np.zeros((STREAM_SLOTS, 2))
+    issued, finished, batch_sizes = [], [], []
+    state = {"next": 0}
+
+    def refill(free):
+        n = min(len(free), STREAM_CHAINS - state["next"])
+        ids = np.arange(state["next"], state["next"] + n)
+        state["next"] += n
+        targets[free[:n]] = (ids / 100.0)[:, None]
+        for slot, j in zip(free[:n], ids):
+            issued.append((int(slot), int(j)))
+        x0 = np.full((n, 2), 0.9)
+        return x0, np.full((n, 2), -1.0), np.full((n, 2), 1.0)
+
+    def energy(x, slots):
+        batch_sizes.append(len(x))
+        return BOWL_SCALE * ((x - targets[slots]) ** 2).sum(axis=1)
+
+    def finish(slots, best_x, best_e, traces, pruned):
+        for s, x, e, tr, p in zip(slots, best_x, best_e, traces, pruned):
+            finished.append(dict(slot=int(s), target=float(targets[s, 0]), x=x, e=float(e), trace=tr, pruned=bool(p)))
+        return False
+
+    stats = anneal_stream(energy, refill, finish, slots=STREAM_SLOTS, n_vars=2, max_jump=np.array([0.5, 0.5]),
+                          rng=np.random.default_rng(seed), config=AnnealingConfig(steps=300), prune=prune)
+    return stats, issued, finished, batch_sizes
+
+
+def test_anneal_stream_runs_every_chain_once_and_reaches_each_optimum():
+    stats, issued, finished, batch_sizes = _stream_bowl(prune=())
+    assert stats.chains == STREAM_CHAINS == len(finished) and stats.pruned == 0
+    assert stats.steps == STREAM_CHAINS * 300
+    for f in finished:
+        assert np.abs(f["x"] - f["target"]).max() < OPTIMUM_TOLERANCE
+        assert not f["pruned"] and np.isfinite(f["trace"]).all()
+    # Slots stay full while chains remain: every step's batch has STREAM_SLOTS chains until the
+    # source runs dry (the last chains then finish together).
+    full_steps = (STREAM_CHAINS // STREAM_SLOTS) * 300
+    assert min(batch_sizes[: full_steps // 2]) == STREAM_SLOTS
+
+
+def test_anneal_stream_prunes_only_chains_above_the_threshold_at_the_checkpoint():
+    # Start energy 2 * 1e4 * (0.9 - t)^2 >= 2 * 1e4 * 0.61^2 = 7442: after 1 step no chain is at 0;
+    # a threshold no chain can meet after 30 % of the budget prunes them all there, one above every
+    # energy prunes none.
+    stats, _, finished, _ = _stream_bowl(prune=((0.3, -1.0),))
+    assert stats.pruned == STREAM_CHAINS and all(f["pruned"] for f in finished)
+    assert stats.steps == STREAM_CHAINS * 90
+    assert all(np.isnan(f["trace"][91:]).all() and np.isfinite(f["trace"][:91]).all() for f in finished)
+    stats, _, finished, _ = _stream_bowl(prune=((0.3, 1e9),))
+    assert stats.pruned == 0 and stats.steps == STREAM_CHAINS * 300
+    # A real threshold: exactly the chains whose best energy after 90 steps is above it stop.
+    stats, _, finished, _ = _stream_bowl(prune=((0.3, 1.0),))
+    for f in finished:
+        best_at_checkpoint = np.nanmin(f["trace"][:91])
+        assert f["pruned"] == (best_at_checkpoint > 1.0)

@@ -243,3 +243,50 @@ def test_e_max_never_met_reports_how_many_were_found(box_geometry):
     result = plan_grasps(box_geometry, "pinch", rng=np.random.default_rng(0), config=config, count=5, name="box")
     assert result.count() < 5
     assert f"found {result.count()} of 5" in result.reasons[0]
+
+
+# ------------------------------------------------------------------ grid energy, pruning, exact checks
+
+#: The returned energy is open3d's (float32 closest points): recomputing it gives the same value.
+EXACT_ENERGY_TOLERANCE = 1e-9
+
+
+@pytest.mark.parametrize("prune", [((0.1, 1.0),), ((0.25, 2.25), (0.5, 1.5), (0.75, 1.2))])
+def test_pruning_never_returns_a_grasp_above_e_max_and_energies_are_exact(box_geometry, prune):
+    """Aggressive (prune at 10 % of the budget anything above E_max) and default pruning with the
+    grid energy: every returned grasp's stored energy is the exact (open3d) Eq. 1 energy of its
+    state, at most E_max."""
+    config = replace(TEST_CONFIG, prune=prune, max_vertices=120)
+    result = plan_grasps(box_geometry, "pinch", rng=np.random.default_rng(3), config=config, count=10, name="box")
+    assert result.count() >= 1
+    problem = GraspProblem(box_geometry, "pinch", config)
+    for g in result.grasps:
+        assert g.energy <= config.energy_max
+        # Rebuild the chain's base frame from the stored pose and state, then recompute exactly.
+        from velvet.grasping.planner import _base_frames
+        problem.set_bases(_base_frames(box_geometry, np.array([g.vertex_index]), config.parallel_cos))
+        exact = problem.exact_energy(g.state[None], np.array([0]))[0]
+        assert exact == pytest.approx(g.energy, abs=EXACT_ENERGY_TOLERANCE)
+        np.testing.assert_allclose(problem.transforms(g.state[None], np.array([0]))[0], g.T_object_gripper,
+                                   atol=1e-12)
+    if prune == ((0.1, 1.0),):
+        assert result.stats["pinch"]["pruned"] > 0  # the rule did act
+
+
+def test_exact_check_finds_object_edges_between_face_samples():
+    """An object edge poking 1 mm into a box between the face samples (and with no object vertex
+    inside) is found by the segment test; a box edge crossing the object's surface by the ray test."""
+    from velvet.grasping.planner import _box_corners, _box_edges_cross_surface, _edges_cross_box
+
+    half = np.array([0.02, 0.01, 0.03])
+    # A long edge along z crossing the box's +x face 1 mm deep: endpoints far outside the box.
+    local = np.array([[half[0] - 0.001, 0.0, -0.5], [half[0] - 0.001, 0.0, 0.5], [half[0] + 0.001, 0.0, 0.0]])
+    assert not np.any(np.all(np.abs(local) < half, axis=1))
+    assert _edges_cross_box(local, np.array([[0, 1]]), half)
+    assert not _edges_cross_box(local + [0.002, 0, 0], np.array([[0, 1]]), half)  # 1 mm outside the face
+    cube = trimesh.creation.box(extents=(0.1, 0.1, 0.1))
+    geometry = prepare_object(Mesh(cube.vertices, cube.faces), name="cube")
+    corners = _box_corners(half)
+    assert _box_edges_cross_surface(geometry, corners + [0.05, 0.0, 0.0])  # straddles the x = 0.05 face
+    assert not _box_edges_cross_surface(geometry, corners + [0.2, 0.0, 0.0])  # clear of the cube
+    assert not _box_edges_cross_surface(geometry, corners)  # wholly inside: no edge crosses (occupancy's case)

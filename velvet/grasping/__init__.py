@@ -6,18 +6,22 @@ Modules:
                preset contact sets of Fig. 2, collision boxes and their surface samples, urdf_text
                (the simulation's URDF from the same model: prismatic belt link per phalanx).
     objects    mesh repair (trimesh) or refusal, open3d RaycastingScene closest points/occupancy,
-               a signed-distance grid (exact near the surface) for fast legality tests.
+               a signed-distance grid (exact values up to 3 cm out) for fast legality tests and
+               the annealing's closest points (p - sdf grad/|grad|).
     energy     Eq. 1, vectorised over contacts and states; s = 3 mm (why: energy.py's docstring and
                tests/grasping/test_energy.py).
-    annealing  generic batched simulated annealing with GraspIt's Ingber schedule and neighbours.
+    annealing  generic batched simulated annealing with GraspIt's Ingber schedule and neighbours;
+               anneal_stream keeps a fixed number of chain slots busy and prunes hopeless chains.
     planner    Algorithm 1 (PlannerConfig = Table I), Grasp, PlanningResult, plan_grasps.
     ranking    the composite execution score (pure function).
     visualize  rerun logging of grasps (Fig. 3) and energy traces.
 
 Legality is decided twice: during annealing against the distance grid at box-surface samples
-(5 mm on the fingers, 1 cm on the palm, groups far from the object skipped), and for every
-returned grasp by an exact check (object vertices inside the boxes, box-surface samples inside the
-mesh by ray parity, box corners below the table), both with a 2 mm penetration tolerance.
+(5 mm on the fingers, 1 cm on the palm, 3 cm groups and 1 cm sub-groups far from the object
+skipped), and for every returned grasp by an exact check (object vertices inside the boxes, object
+edges through them, box edges through the surface, box-surface samples inside the mesh by ray
+parity, box corners below the table), both with a 2 mm penetration tolerance. The energy likewise:
+the grid's during annealing, open3d's exact value for every returned grasp (kept only if <= E_max).
 """
 
 from .annealing import AnnealingConfig, AnnealingResult, anneal

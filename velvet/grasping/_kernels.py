@@ -278,7 +278,11 @@ def legal_states_nested(T, alpha, signs, q, joints, box_signs, box_q, box_joints
     centres (skipping those farther than their radius, colliding if one is inside) before their
     samples. A sub-group is skipped only if none of its samples can be below ``min_distance`` <= 0
     (the distance is 1-Lipschitz), so every sample :func:`legal_states` tests is still cleared; the
-    sub-group centres (inside the convex box, on its face for one-face sub-groups) are tested too."""
+    sub-group centres (inside the convex box, on its face for one-face sub-groups) are tested too.
+
+    The groups' samples share their finger's rigid map (object <- finger-local), composed once per
+    finger and state (groups are ordered finger by finger, so it changes a few times per state).
+    """
     for m in range(T.shape[0]):
         ok = True
         a = alpha[m]
@@ -290,9 +294,33 @@ def legal_states_nested(T, alpha, signs, q, joints, box_signs, box_q, box_joints
                 ok = False
                 break
         if ok:
+            last = 2  # no finger map yet
+            m00 = m01 = m02 = m03 = m10 = m11 = m12 = m13 = m20 = m21 = m22 = m23 = 0.0
             for b in range(box_signs.shape[0]):
                 sg = box_signs[b]
-                x, y, z = _to_object(T, m, sg, sp, cp, box_q, box_joints, b)
+                if sg != last:
+                    # object <- finger-local: T . [Rot_z(sg alpha) | joint]
+                    last = sg
+                    sn = sp * sg
+                    c = cp if sg != 0 else 1.0
+                    jx = box_joints[b, 0]
+                    jy = box_joints[b, 1]
+                    jz = box_joints[b, 2]
+                    m00 = T[m, 0, 0] * c + T[m, 0, 1] * sn
+                    m01 = -T[m, 0, 0] * sn + T[m, 0, 1] * c
+                    m02 = T[m, 0, 2]
+                    m03 = T[m, 0, 0] * jx + T[m, 0, 1] * jy + T[m, 0, 2] * jz + T[m, 0, 3]
+                    m10 = T[m, 1, 0] * c + T[m, 1, 1] * sn
+                    m11 = -T[m, 1, 0] * sn + T[m, 1, 1] * c
+                    m12 = T[m, 1, 2]
+                    m13 = T[m, 1, 0] * jx + T[m, 1, 1] * jy + T[m, 1, 2] * jz + T[m, 1, 3]
+                    m20 = T[m, 2, 0] * c + T[m, 2, 1] * sn
+                    m21 = -T[m, 2, 0] * sn + T[m, 2, 1] * c
+                    m22 = T[m, 2, 2]
+                    m23 = T[m, 2, 0] * jx + T[m, 2, 1] * jy + T[m, 2, 2] * jz + T[m, 2, 3]
+                x = m00 * box_q[b, 0] + m01 * box_q[b, 1] + m02 * box_q[b, 2] + m03
+                y = m10 * box_q[b, 0] + m11 * box_q[b, 1] + m12 * box_q[b, 2] + m13
+                z = m20 * box_q[b, 0] + m21 * box_q[b, 1] + m22 * box_q[b, 2] + m23
                 d = _sample(values, origin, inv_voxel, x, y, z, outside)
                 if d >= box_radius[b]:
                     continue
@@ -300,7 +328,9 @@ def legal_states_nested(T, alpha, signs, q, joints, box_signs, box_q, box_joints
                     ok = False
                     break
                 for j in range(group_sub_start[b], group_sub_start[b + 1]):
-                    x, y, z = _to_object(T, m, sg, sp, cp, sub_q, sub_joints, j)
+                    x = m00 * sub_q[j, 0] + m01 * sub_q[j, 1] + m02 * sub_q[j, 2] + m03
+                    y = m10 * sub_q[j, 0] + m11 * sub_q[j, 1] + m12 * sub_q[j, 2] + m13
+                    z = m20 * sub_q[j, 0] + m21 * sub_q[j, 1] + m22 * sub_q[j, 2] + m23
                     d = _sample(values, origin, inv_voxel, x, y, z, outside)
                     if d >= sub_radius[j]:
                         continue
@@ -308,7 +338,9 @@ def legal_states_nested(T, alpha, signs, q, joints, box_signs, box_q, box_joints
                         ok = False
                         break
                     for k in range(sub_start[j], sub_start[j + 1]):
-                        x, y, z = _to_object(T, m, sg, sp, cp, q, joints, k)
+                        x = m00 * q[k, 0] + m01 * q[k, 1] + m02 * q[k, 2] + m03
+                        y = m10 * q[k, 0] + m11 * q[k, 1] + m12 * q[k, 2] + m13
+                        z = m20 * q[k, 0] + m21 * q[k, 1] + m22 * q[k, 2] + m23
                         if _sample(values, origin, inv_voxel, x, y, z, outside) < min_distance:
                             ok = False
                             break

@@ -175,6 +175,7 @@ class ObjectGeometry:
     _scene: object = field(default=None, repr=False)
     closest_point_queries: int = 0
     _edges: object = field(default=None, repr=False)
+    _max_edge: object = field(default=None, repr=False)
 
     def closest_points(self, points: np.ndarray) -> np.ndarray:
         """(N, 3) closest points on the mesh to (N, 3) query points (open3d RaycastingScene)."""
@@ -219,6 +220,15 @@ class ObjectGeometry:
             e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
             self._edges = np.unique(e, axis=0)
         return self._edges
+
+    @property
+    def max_edge_m(self) -> float:
+        """Length (m) of the mesh's longest edge (cached)."""
+        if self._max_edge is None:
+            e = self.mesh_edges
+            self._max_edge = float(np.linalg.norm(self.mesh.vertices[e[:, 0]] - self.mesh.vertices[e[:, 1]],
+                                                  axis=1).max())
+        return self._max_edge
 
     def ray_hit_distance(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
         """(N,) first surface hit along rays ``origins + t directions`` (t in units of the (N, 3)

@@ -14,10 +14,17 @@ the gripper's reach at alpha_0 plus a stand-off, psi_0 = 0; the box of Table I i
 the others anneal, and each chain's best state is a grasp if its energy is at most E_max and an
 exact collision check against the object and the table passes. Vertices are drawn without
 replacement until n_G grasps are found or the vertices run out.
+
+Speed: the chains stream through a fixed number of slots (annealing.anneal_stream), a chain whose
+best energy stays far above E_max part-way through its budget is pruned and its slot goes to the
+next start; the annealing's energy reads closest points from the object's signed-distance grid
+(PlannerConfig.energy_model), and the energy stored with each grasp (and compared with E_max) is
+recomputed exactly with open3d.
 """
 
 from __future__ import annotations
 
+import copy
 import logging
 import math
 import time
@@ -382,8 +389,15 @@ def _box_surface_samples(half: np.ndarray, spacing: float) -> np.ndarray:
     return np.concatenate(out)
 
 
-def _edges_cross_box(local_vertices: np.ndarray, edges: np.ndarray, half: np.ndarray) -> bool:
-    """Whether any segment (E, 2) of (V, 3) box-local vertices meets the open box |x| < half (slabs)."""
+def _edges_cross_box(local_vertices: np.ndarray, edges: np.ndarray, half: np.ndarray,
+                     max_edge_m: float = np.inf) -> bool:
+    """Whether any segment (E, 2) of (V, 3) box-local vertices meets the open box |x| < half (slabs).
+    ``max_edge_m`` (the longest edge) lets only edges with both ends that near the box be tested."""
+    if np.isfinite(max_edge_m):
+        near_vertex = np.all(np.abs(local_vertices) < half + max_edge_m, axis=1)
+        edges = edges[near_vertex[edges[:, 0]] & near_vertex[edges[:, 1]]]
+        if not len(edges):
+            return False
     a = local_vertices[edges[:, 0]]
     b = local_vertices[edges[:, 1]]
     # Only edges whose bounding box overlaps the box can cross it.
@@ -450,7 +464,7 @@ def grasp_collides(geometry: ObjectGeometry, model: VelvetFingersModel, T_object
         corners = _box_corners(half) @ R.T + center
         if geometry.support_z_m is not None and corners[:, 2].min() < geometry.support_z_m - tolerance_m:
             return f"{box.link} below the table"
-        if _edges_cross_box(local, geometry.mesh_edges, half):
+        if _edges_cross_box(local, geometry.mesh_edges, half, geometry.max_edge_m):
             return f"object edge through {box.link}"
         if _box_edges_cross_surface(geometry, corners):
             return f"{box.link} edge through the object surface"
@@ -518,7 +532,7 @@ def plan_flavour(geometry: ObjectGeometry, flavour: str, count: int, *, config: 
     # Legal starts not yet in a slot: (bases, x0, vertex, roll).
     buffer = [np.zeros((0, 4, 4)), np.zeros((0, 4)), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)]
     state = dict(position=0, in_flight=0, finished=0)
-    start_problem = GraspProblem(geometry, flavour, config)
+    start_problem = copy.copy(problem)  # same samples, its own base frames
 
     def draw_starts(n: int) -> None:
         """Sample vertices until the buffer holds n legal starts or the vertices run out."""
