@@ -223,3 +223,15 @@ def test_is_transform_rejects_non_rigid():
 def test_rotation_angle_near_pi_is_accurate():
     angle = np.pi - 1e-9
     assert geometry.rotation_angle(geometry.from_rotvec([angle, 0, 0])[:3, :3]) == pytest.approx(angle, abs=1e-7)
+
+
+def test_look_at_roll_turns_the_image_about_the_optical_axis():
+    eye, target = np.array([0.3, -0.4, 0.6]), np.zeros(3)
+    plain = geometry.look_at(eye, target)
+    rolled = geometry.look_at(eye, target, roll_rad=np.pi / 2)
+    # the optical axis and the position stay; image x turns into image y (a quarter turn)
+    np.testing.assert_allclose(rolled[:3, 2], plain[:3, 2], atol=1e-12)
+    np.testing.assert_allclose(rolled[:3, 3], eye, atol=1e-12)
+    np.testing.assert_allclose(rolled[:3, 0], plain[:3, 1], atol=1e-12)
+    np.testing.assert_allclose(rolled[:3, 1], -plain[:3, 0], atol=1e-12)
+    assert geometry.is_transform(rolled)

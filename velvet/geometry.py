@@ -221,11 +221,12 @@ def log_se3(T: np.ndarray) -> np.ndarray:
     return np.concatenate([omega, V_inv @ translation_of(T)])
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0)) -> np.ndarray:
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0), *,
+            roll_rad: float = 0.0) -> np.ndarray:
     """``T_world_camera`` of an OpenCV camera (z forward, y down) at ``eye`` looking at ``target``.
 
     ``up`` is the world direction that should appear up in the image; it must not be parallel to
-    the viewing direction.
+    the viewing direction. ``roll_rad`` then rolls the camera about its optical axis.
     """
     eye = np.asarray(eye, dtype=np.float64)
     z = np.asarray(target, dtype=np.float64) - eye
@@ -237,4 +238,8 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0
         raise ValueError("look_at: `up` is parallel to the viewing direction; pass another `up`")
     x /= n
     y = np.cross(z, x)
-    return make_transform(np.stack([x, y, z], axis=1), eye)
+    R = np.stack([x, y, z], axis=1)
+    if roll_rad:
+        c, s = np.cos(roll_rad), np.sin(roll_rad)
+        R = R @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return make_transform(R, eye)

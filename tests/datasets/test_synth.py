@@ -16,7 +16,7 @@ from velvet.cli import main
 from velvet.datasets import open_dataset
 from velvet.datasets.synth.sensor import T_camera_projector, disparity_step_m, projector_camera, projector_shadow
 from velvet.datasets.synth import (SensorConfig, Surface, SynthConfig, TableConfig, Texture, apply_depth_model,
-                                   axial_sigma_m, build_scene, camera_looking_at, load_mesh_object, make_object,
+                                   axial_sigma_m, build_scene, load_mesh_object, make_object,
                                    object_dimensions, object_names, render, render_labels, synth_markers,
                                    synth_scan, xtion_camera)
 
@@ -201,7 +201,7 @@ def _wall_parts():
 def _flat_wall(distance_m: float):
     """A large textured plane at z = 0 and a camera straight above it at ``distance_m``."""
     scene = build_scene([Surface(*_wall_parts())])
-    T_world_camera = camera_looking_at([0.0, 0.0, distance_m], [0.0, 0.0, 0.0], up=(0.0, 1.0, 0.0))
+    T_world_camera = geometry.look_at([0.0, 0.0, distance_m], [0.0, 0.0, 0.0], up=(0.0, 1.0, 0.0))
     return scene, T_world_camera
 
 
@@ -226,12 +226,12 @@ def test_sensor_model_range_and_grazing():
     camera = xtion_camera()
     scene, _ = _flat_wall(1.0)
     # too close: no depth at all
-    frame = render(scene, camera, camera_looking_at([0, 0, 0.4], [0, 0, 0], up=(0, 1, 0)))
+    frame = render(scene, camera, geometry.look_at([0, 0, 0.4], [0, 0, 0], up=(0, 1, 0)))
     noisy = apply_depth_model(frame.depth_m, frame.normals_camera, camera, config=SensorConfig(),
                               rng=np.random.default_rng(0))
     assert np.count_nonzero(noisy) == 0
     # a plane seen at ~85 degrees: depth is missing where the ray grazes it
-    frame = render(scene, camera, camera_looking_at([0, -2.0, 0.12], [0, 0, 0], up=(0, 0, 1)))
+    frame = render(scene, camera, geometry.look_at([0, -2.0, 0.12], [0, 0, 0], up=(0, 0, 1)))
     noisy = apply_depth_model(frame.depth_m, frame.normals_camera, camera, config=SensorConfig(),
                               rng=np.random.default_rng(0))
     hit = frame.depth_m > 0
@@ -284,11 +284,11 @@ def test_objects_have_stated_size_and_textures_with_features(name):
     camera = xtion_camera()
     scene = build_scene([Surface(mesh.vertices, mesh.faces, texture, label=1)])
     eye = np.array([0.35, -0.3, high[2] + 0.3])
-    frame = render(scene, camera, camera_looking_at(eye, [0.0, 0.0, high[2] / 2]))
+    frame = render(scene, camera, geometry.look_at(eye, [0.0, 0.0, high[2] / 2]))
     gray = cv2.cvtColor(np.clip(frame.color, 0, 255).astype(np.uint8), cv2.COLOR_RGB2GRAY)
     keypoints = cv2.ORB_create(nfeatures=2000).detect(gray, (frame.label == 1).astype(np.uint8) * 255)
     assert len(keypoints) >= MIN_ORB_KEYPOINTS, len(keypoints)
-    labels, _ = render_labels(scene, camera, camera_looking_at(eye, [0.0, 0.0, high[2] / 2]))
+    labels, _ = render_labels(scene, camera, geometry.look_at(eye, [0.0, 0.0, high[2] / 2]))
     assert np.array_equal(labels, frame.label)
 
 

@@ -16,7 +16,7 @@ rasteriser (raster.py): depth at pixel centres in OpenCV's convention, supersamp
 from .generate import (SynthConfig, SynthObject, load_marker_layout, render_recording, synth_markers, synth_scan,
                        visible_marker_corners, xtion_camera)
 from .objects import Texture, load_mesh_object, make_object, object_dimensions, object_names
-from .paths import HandheldPathConfig, HemispherePathConfig, camera_looking_at, handheld_path, hemisphere_path
+from .paths import HandheldPathConfig, HemispherePathConfig, handheld_path, hemisphere_path
 from .scene import (MarkerConfig, MarkerLayout, RenderConfig, RenderedFrame, Scene, Surface, TableConfig,
                     build_scene, make_marker_layout, make_table_surfaces, marker_corners_marker, render,
                     render_labels)
@@ -29,7 +29,7 @@ __all__ = [
     "synth_markers", "synth_scan", "synth_clutter", "ClutterConfig", "place_objects", "render_recording",
     "visible_marker_corners", "load_marker_layout",
     "xtion_camera", "object_names", "make_object", "object_dimensions", "load_mesh_object",
-    "camera_looking_at", "handheld_path", "hemisphere_path", "build_scene", "make_marker_layout",
+    "handheld_path", "hemisphere_path", "build_scene", "make_marker_layout",
     "make_table_surfaces", "marker_corners_marker", "render", "render_labels", "apply_color_model",
     "apply_depth_model", "axial_sigma_m",
 ]

@@ -33,7 +33,6 @@ from ...progress import track
 from ..bop import DEFAULT_BOP_DEPTH_SCALE_MM, BopObjectPose, BopSceneWriter, write_bop_camera, write_bop_models
 from .generate import SynthConfig, SynthObject, xtion_camera
 from .objects import object_names
-from .paths import camera_looking_at
 from .scene import Surface, build_scene, make_marker_layout, make_table_surfaces, render, render_labels
 from .sensor import apply_color_model, sensor_depth
 
@@ -128,7 +127,7 @@ def _camera_pose(config: ClutterConfig, centre: np.ndarray, rng: np.random.Gener
     elevation = np.radians(rng.uniform(*config.elevation_deg))
     azimuth = rng.uniform(-np.pi, np.pi)
     direction = np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
-    return camera_looking_at(centre + distance * direction, centre, roll_rad=np.radians(rng.uniform(-5.0, 5.0)))
+    return geometry.look_at(centre + distance * direction, centre, roll_rad=np.radians(rng.uniform(-5.0, 5.0)))
 
 
 def _render_observation(writer: BopSceneWriter, table_surfaces, objects, obj_ids, T_world_objects, T_world_camera,

@@ -13,7 +13,7 @@ import numpy as np
 from ... import geometry
 from ...errors import ConfigError
 
-__all__ = ["HandheldPathConfig", "HemispherePathConfig", "camera_looking_at", "handheld_path", "hemisphere_path"]
+__all__ = ["HandheldPathConfig", "HemispherePathConfig", "handheld_path", "hemisphere_path"]
 
 
 @dataclass(frozen=True)
@@ -58,25 +58,6 @@ class HemispherePathConfig:
     target_jitter_m: float = 0.03
 
 
-def camera_looking_at(eye: np.ndarray, target: np.ndarray, *, up: np.ndarray = (0.0, 0.0, 1.0),
-                      roll_rad: float = 0.0) -> np.ndarray:
-    """``T_world_camera`` at ``eye`` looking at ``target`` with world ``up`` pointing up in the image
-    (image y axis towards -up), then rolled by ``roll_rad`` about the optical axis."""
-    eye = np.asarray(eye, dtype=np.float64)
-    z = np.asarray(target, dtype=np.float64) - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, np.asarray(up, dtype=np.float64))
-    n = np.linalg.norm(x)
-    if n < 1e-9:
-        raise ConfigError("camera_looking_at: the viewing direction is parallel to `up`")
-    x /= n
-    y = np.cross(z, x)
-    R = np.stack([x, y, z], axis=1)
-    c, s = np.cos(roll_rad), np.sin(roll_rad)
-    R = R @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return geometry.make_transform(R, eye)
-
-
 def _smooth(n: int, rng: np.random.Generator, *, harmonics: int = 3) -> np.ndarray:
     """(n,) smooth signal in [-1, 1]: a sum of low-frequency sinusoids with random phases."""
     t = np.linspace(0.0, 1.0, n, endpoint=False)
@@ -119,7 +100,7 @@ def handheld_path(n_views: int, *, marker_centres_world: np.ndarray, config: Han
             dist = d_lo
         direction = np.array([np.cos(elevation[k]) * np.cos(azimuth[k]), np.cos(elevation[k]) * np.sin(azimuth[k]),
                               np.sin(elevation[k])])
-        poses.append(camera_looking_at(target + dist * direction, target, roll_rad=roll[k]))
+        poses.append(geometry.look_at(target + dist * direction, target, roll_rad=roll[k]))
     return np.stack(poses)
 
 
@@ -140,5 +121,5 @@ def hemisphere_path(n_views: int, *, centre_world: np.ndarray, config: Hemispher
         target = centre + rng.normal(0.0, config.target_jitter_m / np.sqrt(3), 3)
         direction = np.array([np.cos(elevation[k]) * np.cos(azimuth[k]), np.cos(elevation[k]) * np.sin(azimuth[k]),
                               np.sin(elevation[k])])
-        poses.append(camera_looking_at(target + distance[k] * direction, target, roll_rad=roll[k]))
+        poses.append(geometry.look_at(target + distance[k] * direction, target, roll_rad=roll[k]))
     return np.stack(poses)
