@@ -20,9 +20,11 @@ import argparse
 import json
 import os
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +41,8 @@ from velvet.tsdf.pipeline import find_object_box, support_frame  # noqa: E402
 
 #: Repetitions of the mesh extraction (min / median over these).
 MESH_REPEATS = 5
+#: Seconds the spinning background process runs before the loaded measurement starts (it gets its core).
+BUSY_SETTLE_S = 0.5
 
 
 def _stats(values_ms) -> dict:
@@ -46,20 +50,24 @@ def _stats(values_ms) -> dict:
     return {"median_ms": float(np.median(v)), "min_ms": float(v.min()), "mean_ms": float(v.mean()), "n": int(len(v))}
 
 
-def _interleaved_integrate(frames, camera, box, T_world_support, config):
-    """Integrate every frame into velvet's volume and Open3D's VoxelBlockGrid, alternating which goes first,
-    so both see the same load of the shared machine; returns (velvet ms, open3d ms, velvet volume)."""
+def _interleaved_integrate(frames, camera, box, T_world_support, configs):
+    """Integrate every frame into one velvet volume per entry of ``configs`` ({name: TSDFConfig}) and into
+    Open3D's VoxelBlockGrid, rotating which goes first per frame so all see the same load of the shared
+    machine; returns ({name: velvet ms per frame}, open3d ms per frame, the last velvet volume)."""
     import open3d as o3d
     import open3d.core as o3c
 
+    config = next(iter(configs.values()))
     trunc_voxels = config.truncation_m / config.voxel_size_m
     vbg = o3d.t.geometry.VoxelBlockGrid(attr_names=("tsdf", "weight", "color"),
                                         attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
                                         attr_channels=((1), (1), (3)), voxel_size=config.voxel_size_m,
                                         block_resolution=8, block_count=100000, device=o3c.Device("CPU:0"))
-    volume = allocate_volume(box.box_min, box.box_max, config=config, T_world_volume=T_world_support)
+    volumes = {name: allocate_volume(box.box_min, box.box_max, config=c, T_world_volume=T_world_support)
+               for name, c in configs.items()}
     K = o3c.Tensor(camera.K, o3c.float64)
-    ours, theirs = [], []
+    ours = {name: [] for name in configs}
+    theirs = []
     for n, (depth_m, color, T) in enumerate(frames):
         depth = o3d.t.geometry.Image(o3c.Tensor(np.round(depth_m * 1000).astype(np.uint16)))
         image = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(color)))
@@ -72,14 +80,26 @@ def _interleaved_integrate(frames, camera, box, T_world_support, config):
             vbg.integrate(blocks, depth, image, K, K, extrinsic, 1000.0, config.depth_max_m, trunc_voxels)
             theirs.append(1000 * (time.perf_counter() - t0))
 
-        def run_ours():
+        def run_ours(name):
             t0 = time.perf_counter()
-            integrate(volume, depth_m, camera, T, config=config, color=color)
-            ours.append(1000 * (time.perf_counter() - t0))
+            integrate(volumes[name], depth_m, camera, T, config=configs[name], color=color)
+            ours[name].append(1000 * (time.perf_counter() - t0))
 
-        for job in ((run_ours, run_open3d) if n % 2 == 0 else (run_open3d, run_ours)):
+        jobs = [run_open3d] + [lambda name=name: run_ours(name) for name in configs]
+        shift = n % len(jobs)
+        for job in jobs[shift:] + jobs[:shift]:
             job()
-    return ours, theirs, volume
+    return ours, theirs, volumes[next(iter(configs))]
+
+
+def _integration_results(ours, theirs) -> dict:
+    out = {"open3d_voxelblockgrid": _stats(theirs)}
+    for name, ms in ours.items():
+        out[name] = _stats(ms) | {
+            "ratio_median": float(np.median(ms) / np.median(theirs)),
+            "ratio_min": float(np.min(ms) / np.min(theirs)),
+            "ratio_of_per_frame_times_median": float(np.median(np.array(ms) / np.array(theirs)))}
+    return out
 
 
 def _mask_to_box(depth_m, camera, T_world_camera, T_world_support, box):
@@ -95,6 +115,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dataset", type=Path, default=None, help="a `velvet synth scan` recording (default: make one)")
     parser.add_argument("--object", default="keg")
+    parser.add_argument("--integration-only", action="store_true", help="skip the meshing and scan parts")
     parser.add_argument("--out", type=Path, default=REPO / "out" / "bench_tsdf.json")
     args = parser.parse_args()
     work = Path(tempfile.mkdtemp(prefix="bench_tsdf_"))
@@ -121,17 +142,35 @@ def main() -> int:
                          "dataset": str(dataset_path), "frames": len(frames), "resolution": [camera.width, camera.height],
                          "voxel_size_m": config.voxel_size_m, "truncation_m": config.truncation_m,
                          "box_min_support_m": box.box_min.tolist(), "box_max_support_m": box.box_max.tolist()}
+        variants = {"velvet": config,  # the default: threads chosen per frame from the idle CPUs
+                    "velvet_1_thread": replace(config, integration_threads=1),
+                    "velvet_2_threads": replace(config, integration_threads=2)}
         # warm-up (numba cache load / JIT, Open3D kernels)
-        _interleaved_integrate(frames[:2], camera, box, T_world_support, config)
+        _interleaved_integrate(frames[:2], camera, box, T_world_support, variants)
         integration = {}
-        for name, data in (("recorded_frames", frames), ("frames_masked_to_box", masked)):
-            ours, theirs, volume = _interleaved_integrate(data, camera, box, T_world_support, config)
-            integration[name] = {"velvet": _stats(ours), "open3d_voxelblockgrid": _stats(theirs),
-                                 "ratio_median": float(np.median(ours) / np.median(theirs)),
-                                 "ratio_min": float(np.min(ours) / np.min(theirs)),
-                                 "ratio_of_per_frame_times_median": float(np.median(np.array(ours) / np.array(theirs)))}
+        runs = (("recorded_frames", frames), ("frames_masked_to_box", masked))
+        for name, data in runs[1:] if args.integration_only else runs:
+            ours, theirs, volume = _interleaved_integrate(data, camera, box, T_world_support, variants)
+            integration[name] = _integration_results(ours, theirs) | {"load_average_1_5_15": list(os.getloadavg())}
             print(name, json.dumps(integration[name]))
+        # the same, with the other core kept busy by a spinning process (a loaded machine)
+        spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        try:
+            time.sleep(BUSY_SETTLE_S)
+            ours, theirs, _ = _interleaved_integrate(masked, camera, box, T_world_support, variants)
+        finally:
+            spinner.kill()
+            spinner.wait()
+        integration["frames_masked_to_box_other_core_busy"] = _integration_results(ours, theirs) | {
+            "load_average_1_5_15": list(os.getloadavg())}
+        print("busy", json.dumps(integration["frames_masked_to_box_other_core_busy"]))
         results["integration"] = integration
+        if args.integration_only:
+            results["load_average_1_5_15_at_end"] = list(os.getloadavg())
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(json.dumps(results, indent=2) + "\n")
+            print(f"wrote {args.out}")
+            return 0
         results["volume_voxels"] = list(volume.dims)
         # mesh extraction on the fused volume (from the masked run: same as the recorded one inside the box)
         from skimage.measure import marching_cubes

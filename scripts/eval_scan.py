@@ -12,8 +12,10 @@ the same registered frames:
 Every mesh goes into the ground-truth world through the reference marker's true pose (so registration
 error counts). Compared on the *observable* surface: ground-truth surface samples that some recorded depth
 image sees (within OBSERVED_TOLERANCE_M), above EXCLUDE_BELOW_M (the face on the table and velvet's
-closed-on bottom are not observations). Metrics: accuracy (mesh -> GT), completeness (observable GT ->
-mesh), Chamfer = their mean, F-score at 2 mm. Writes JSON (default out/eval_scan.json).
+closed-on bottom are not observations); accuracy likewise on the mesh samples some recorded depth image
+sees (a closed model's unseen underside, extruded down to the support, is a completion: its share is
+reported as unobservable_fraction, the accuracy over all samples as accuracy_mean_mm_all_surface).
+Metrics: accuracy (mesh -> GT), completeness (observable GT -> mesh), Chamfer = their mean, F-score at 2 mm. Writes JSON (default out/eval_scan.json).
 
     .venv/bin/python scripts/eval_scan.py [--objects keg ball] [--out out/eval_scan.json]
 """
@@ -120,10 +122,16 @@ def _view_errors_mm(views_T: dict, gt_poses: np.ndarray, T_gt_map: np.ndarray, c
     return {"median": float(np.median(errors)), "mean": float(np.mean(errors)), "max": float(np.max(errors))}
 
 
-def _metrics(mesh_gt_world: Mesh, gt_samples: np.ndarray, mesh_world: Mesh, rng) -> dict:
+def _metrics(mesh_gt_world: Mesh, gt_samples: np.ndarray, mesh_world: Mesh, rng, dataset, gt_poses) -> dict:
     ours = _sample(mesh_world, SAMPLES, rng)
     ours = ours[ours[:, 2] > EXCLUDE_BELOW_M]
-    accuracy = _distance_to(mesh_gt_world, ours)
+    # accuracy on the observable part of the mesh, as completeness is on the observable ground truth: a
+    # closed model's unseen underside (extruded down to the support) is a completion, not a measurement
+    observable = _observable(ours, dataset, gt_poses)
+    unobservable_fraction = float(1.0 - observable.mean())
+    accuracy_all = _distance_to(mesh_gt_world, ours)
+    ours = ours[observable]
+    accuracy = accuracy_all[observable]
     completeness = _distance_to(mesh_world, gt_samples)
     precision = float(np.mean(accuracy < FSCORE_M))
     recall = float(np.mean(completeness < FSCORE_M))
@@ -132,7 +140,8 @@ def _metrics(mesh_gt_world: Mesh, gt_samples: np.ndarray, mesh_world: Mesh, rng)
             "chamfer_mean_mm": 500 * float(accuracy.mean() + completeness.mean()),
             "precision_2mm": precision, "recall_2mm": recall,
             "fscore_2mm": 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0,
-            "faces": len(mesh_world.faces)}
+            "faces": len(mesh_world.faces), "unobservable_fraction": unobservable_fraction,
+            "accuracy_mean_mm_all_surface": 1000 * float(accuracy_all.mean())}
 
 
 def _open3d_mesh(dataset, views, box, T_world_support, config: TSDFConfig) -> tuple[Mesh, float]:
@@ -194,7 +203,7 @@ def evaluate(name: str, work: Path, rng: np.random.Generator) -> dict:
         result = scan_object(dataset, views, T_world_marker=registration.marker_map.T_world_marker, config=config)
         seconds = time.perf_counter() - t0
         mesh_world = result.mesh.transformed(T_gt_map @ result.T_world_object)
-        out[label] = _metrics(mesh_gt, gt_samples, mesh_world, rng) | {
+        out[label] = _metrics(mesh_gt, gt_samples, mesh_world, rng, dataset, gt_poses) | {
             "seconds": seconds, "watertight": result.meshing.watertight,
             "integrate_ms_per_view": result.fusion.timings_s["integrate_ms_per_view"]}
         if label == "velvet":
@@ -203,7 +212,7 @@ def evaluate(name: str, work: Path, rng: np.random.Generator) -> dict:
             refined_poses = result.fusion.T_world_camera
             T_world_support = result.T_world_support
     mesh_o3d, ms = _open3d_mesh(dataset, views, box, T_world_support, base)
-    out["open3d"] = _metrics(mesh_gt, gt_samples, mesh_o3d.transformed(T_gt_map), rng) | {"integrate_ms_per_view": ms}
+    out["open3d"] = _metrics(mesh_gt, gt_samples, mesh_o3d.transformed(T_gt_map), rng, dataset, gt_poses) | {"integrate_ms_per_view": ms}
     out["tracker_gain_chamfer_mm"] = out["velvet_no_track"]["chamfer_mean_mm"] - out["velvet"]["chamfer_mean_mm"]
     centre = geometry.transform_points(T_world_support, ((box[0] + box[1]) / 2)[None])[0]
     out["view_error_at_object_mm"] = {"marker_registration": _view_errors_mm(dict(views), gt_poses, T_gt_map, centre),
@@ -214,7 +223,7 @@ def evaluate(name: str, work: Path, rng: np.random.Generator) -> dict:
     for label, config in (("velvet", base), ("velvet_no_track", replace(base, tracker=TrackerConfig(enabled=False)))):
         result = scan_object(dataset, degraded, T_world_marker=registration.marker_map.T_world_marker, config=config)
         mesh_world = result.mesh.transformed(T_gt_map @ result.T_world_object)
-        out["perturbed_registration"][label] = _metrics(mesh_gt, gt_samples, mesh_world, rng)
+        out["perturbed_registration"][label] = _metrics(mesh_gt, gt_samples, mesh_world, rng, dataset, gt_poses)
         out["perturbed_registration"][label]["view_error_at_object_mm"] = _view_errors_mm(
             result.fusion.T_world_camera, gt_poses, T_gt_map, centre)
         if label == "velvet":

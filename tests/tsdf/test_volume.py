@@ -89,3 +89,65 @@ def test_unobserved_volume_has_no_surface():
 def test_refuses_a_volume_too_large_for_memory():
     with pytest.raises(ConfigError, match=r"GiB.*voxel size of at least"):
         allocate_volume([0, 0, 0], [2.0, 2.0, 2.0], config=TSDFConfig(voxel_size_m=0.002))
+
+
+def test_threaded_integration_matches_one_thread():
+    """Chunks of blocks fused concurrently write disjoint voxels: the same volume as one thread, exactly."""
+    camera = small_camera(320, 240)
+    poses = orbit_poses([0.02, 0.0, 0.04], radius=0.45, elevations_deg=[40], count=3)
+    volumes = []
+    for threads in (1, 2):
+        config = TSDFConfig(voxel_size_m=0.003, truncation_m=0.012, truncation_neg_m=0.006, integrate_color=False,
+                            integration_threads=threads)
+        volume = allocate_volume([-0.06, -0.06, config.support_clearance_m], [0.11, 0.06, 0.11], config=config)
+        for T in poses:
+            integrate(volume, render_depth(camera, T, spheres=[SPHERE], boxes=[BOX], plane_z=0.0), camera, T,
+                      config=config)
+        volumes.append(volume)
+    assert np.count_nonzero(volumes[0].weight) > 0
+    np.testing.assert_array_equal(volumes[0].sdf, volumes[1].sdf)
+    np.testing.assert_array_equal(volumes[0].weight, volumes[1].weight)
+
+
+#: A ball resting on the table (centre at its radius above it): cameras looking down see it only down to
+#: some latitude, so the underside near the contact is never observed.
+BALL = ((0.0, 0.0, 0.04), 0.04)
+#: The issue's accuracy goal (Chamfer mean <= 1 mm, at 2 mm voxels) scaled to the 3 mm voxels used here.
+CHAMFER_GOAL_VOXELS = 0.5
+#: Observable part of the ball for the Chamfer: the upper hemisphere (every camera ring sees it).
+OBSERVED_ABOVE_M = 0.04
+
+
+def test_closed_bottom_makes_a_ball_watertight_and_keeps_it_accurate():
+    from scipy.spatial import cKDTree
+
+    from velvet.tsdf.meshing import is_watertight
+
+    camera = small_camera(320, 240)
+    poses = orbit_poses([0.0, 0.0, 0.04], radius=0.45, elevations_deg=[25, 60], count=6)
+    config = TSDFConfig(voxel_size_m=0.003, truncation_m=0.012, truncation_neg_m=0.006, integrate_color=False)
+    volume = allocate_volume([-0.06, -0.06, config.support_clearance_m], [0.06, 0.06, 0.1], config=config)
+    for T in poses:
+        integrate(volume, render_depth(camera, T, spheres=[BALL], plane_z=0.0), camera, T, config=config)
+    open_result = extract_mesh(volume, config=MeshConfig(close_bottom=False), support_z=0.0)
+    assert not open_result.watertight, "the underside is unobserved: without closing the mesh is open"
+    result = extract_mesh(volume, config=MeshConfig(), support_z=0.0)
+    mesh = result.mesh
+    assert result.watertight and is_watertight(mesh)
+    assert mesh.to_trimesh().is_watertight  # manifold edges, consistent winding (an independent check)
+    assert result.voxels_filled_inside > 0
+    assert np.isclose(mesh.vertices[:, 2].min(), 0.0), "the bottom rests on the support plane"
+    centre, radius = BALL
+    # the closed solid holds the ball's observed part and lies inside the ball's bounding cylinder
+    volume_m3 = mesh.volume()
+    assert 0.5 * (4 / 3) * np.pi * radius**3 < volume_m3 < np.pi * radius**2 * 2 * radius
+    # Chamfer on the observed upper hemisphere
+    up = mesh.vertices[mesh.vertices[:, 2] > OBSERVED_ABOVE_M]
+    accuracy = np.abs(np.linalg.norm(up - np.asarray(centre), axis=1) - radius)
+    rng = np.random.default_rng(5)
+    directions = rng.normal(size=(4000, 3))
+    directions[:, 2] = np.abs(directions[:, 2])
+    truth = np.asarray(centre) + radius * directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    completeness = cKDTree(mesh.vertices).query(truth)[0]
+    chamfer = 0.5 * (accuracy.mean() + completeness.mean())
+    assert chamfer < CHAMFER_GOAL_VOXELS * config.voxel_size_m

@@ -44,15 +44,13 @@ def threads(count: int):
         numba.set_num_threads(previous)
 
 
-@njit(cache=CACHE, parallel=PARALLEL, fastmath=True)
-def depth_tiles(depth, depth_min, depth_max, tile):
-    """(th, tw) min and max valid depth per tile of ``tile`` x ``tile`` pixels (inf / -inf when none)."""
+@njit(cache=CACHE, parallel=PARALLEL, fastmath=True, nogil=True)
+def depth_tiles(depth, depth_min, depth_max, tile, tmin, tmax, ty0, ty1):
+    """Fill rows [ty0, ty1) of the (th, tw) maps ``tmin`` / ``tmax`` with the min and max valid depth per
+    tile of ``tile`` x ``tile`` pixels (inf / -inf when none)."""
     h, w = depth.shape
-    th = (h + tile - 1) // tile
-    tw = (w + tile - 1) // tile
-    tmin = np.full((th, tw), np.inf, dtype=np.float32)
-    tmax = np.full((th, tw), -np.inf, dtype=np.float32)
-    for ty in prange(th):
+    tw = tmin.shape[1]
+    for ty in prange(ty0, ty1):
         for tx in range(tw):
             lo = np.float32(np.inf)
             hi = np.float32(-np.inf)
@@ -66,7 +64,6 @@ def depth_tiles(depth, depth_min, depth_max, tile):
                             hi = d
             tmin[ty, tx] = lo
             tmax[ty, tx] = hi
-    return tmin, tmax
 
 
 @njit(cache=True, inline="always")
@@ -125,19 +122,18 @@ def box_in_band(lo0, lo1, lo2, hi0, hi1, hi2, R, t, fx, fy, cx, cy, width, heigh
     return zmin <= dhi + trunc_neg and zmax >= dlo - trunc_pos
 
 
-@njit(cache=CACHE, parallel=PARALLEL, fastmath=True)
+@njit(cache=CACHE, parallel=PARALLEL, fastmath=True, nogil=True)
 def active_blocks(dims, origin, voxel_size, R, t, fx, fy, cx, cy, width, height, tmin, tmax, tile,
-                  trunc_pos, trunc_neg, block):
-    """Flags (nbx, nby, nbz) of blocks whose voxels may lie in the frame's truncation band.
+                  trunc_pos, trunc_neg, block, flags, bi0, bi1):
+    """Set flags[bi, bj, bk] (a (nbx, nby, nbz) uint8 array) for the blocks with bi0 <= bi < bi1 whose
+    voxels may lie in the frame's truncation band (0 for the others).
 
     R, t map volume coordinates to camera coordinates.
     """
-    nbx = (dims[0] + block - 1) // block
-    nby = (dims[1] + block - 1) // block
-    nbz = (dims[2] + block - 1) // block
-    flags = np.zeros((nbx, nby, nbz), dtype=np.uint8)
+    nby = flags.shape[1]
+    nbz = flags.shape[2]
     half = 0.5 * voxel_size
-    for bi in prange(nbx):
+    for bi in prange(bi0, bi1):
         for bj in range(nby):
             for bk in range(nbz):
                 lo0 = origin[0] + bi * block * voxel_size - half
@@ -149,10 +145,11 @@ def active_blocks(dims, origin, voxel_size, R, t, fx, fy, cx, cy, width, height,
                 if box_in_band(lo0, lo1, lo2, hi0, hi1, hi2, R, t, fx, fy, cx, cy, width, height, tmin, tmax,
                                tile, trunc_pos, trunc_neg):
                     flags[bi, bj, bk] = 1
-    return flags
+                else:
+                    flags[bi, bj, bk] = 0
 
 
-@njit(cache=CACHE, parallel=PARALLEL, fastmath=True)
+@njit(cache=CACHE, parallel=PARALLEL, fastmath=True, nogil=True)
 def integrate_blocks(sdf, weight, color, use_color, blocks, origin, voxel_size, R, t, fx, fy, cx, cy,
                      depth, image, depth_min, depth_max, trunc_pos, trunc_neg, max_weight, inverse_square,
                      block, tmin, tmax, tile, subdivide):

@@ -73,10 +73,12 @@ def _boundary_edges(faces: np.ndarray) -> np.ndarray:
     return directed[keys[pos] != reverse]
 
 
-def taubin_smooth(mesh: Mesh, *, iterations: int, lam: float, mu: float, fix_boundary: bool = True) -> Mesh:
+def taubin_smooth(mesh: Mesh, *, iterations: int, lam: float, mu: float, fix_boundary: bool = True,
+                  fixed: np.ndarray | None = None) -> Mesh:
     """Taubin's lambda/mu smoothing with the uniform umbrella operator (volume-preserving low-pass).
 
-    Boundary vertices stay fixed when ``fix_boundary`` (the open bottom stays on its plane).
+    Boundary vertices stay fixed when ``fix_boundary`` (the open bottom stays on its plane), and so do
+    the vertices flagged in ``fixed`` ((V,) bool, e.g. a bottom lying on the support plane).
     """
     if iterations <= 0 or mesh.is_empty:
         return mesh
@@ -87,6 +89,8 @@ def taubin_smooth(mesh: Mesh, *, iterations: int, lam: float, mu: float, fix_bou
     movable = np.ones(len(mesh.vertices), dtype=bool)
     if fix_boundary:
         movable[_boundary_edges(mesh.faces).ravel()] = False
+    if fixed is not None:
+        movable &= ~np.asarray(fixed, dtype=bool)
     factor = movable[:, None].astype(np.float64)
     v = mesh.vertices.copy()
     for _ in range(iterations):

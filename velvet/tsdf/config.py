@@ -136,6 +136,10 @@ class TSDFConfig:
         threads: numba threads for the kernels when they are built multi-threaded (VELVET_TSDF_PARALLEL=1;
             0 = all). The default build is serial: on the shared 2-core machine OpenMP's barriers made 2
             threads 2-5x slower than 1 whenever the other core was busy (measured here).
+        integration_threads: Python threads fusing chunks of active blocks concurrently with the serial,
+            GIL-free integration kernel (0 = chosen per frame: the CPUs this process may use that the
+            1-minute load average shows idle, at least 1). Work is handed out in small chunks from a
+            queue, so a core taken by another process slows its thread only, not the whole frame.
         tracker, mesh: the parts below.
     """
 
@@ -151,6 +155,7 @@ class TSDFConfig:
     box_padding_m: float = 0.02
     support_clearance_m: float = 0.003
     threads: int = 1
+    integration_threads: int = 0
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     mesh: MeshConfig = field(default_factory=MeshConfig)
 
@@ -170,3 +175,6 @@ class TSDFConfig:
                               f"{self.depth_max_m}")
         if not self.max_weight > 0:
             raise ConfigError(f"TSDFConfig: max_weight must be positive, got {self.max_weight}")
+        if self.integration_threads < 0:
+            raise ConfigError(f"TSDFConfig: integration_threads must be >= 0 (0 = one per CPU), got "
+                              f"{self.integration_threads}")

@@ -16,7 +16,11 @@ surface, not with the box.
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,6 +39,16 @@ __all__ = ["TSDFVolume", "IntegrationStats", "allocate_volume", "volume_memory_b
 #: Bytes per voxel: float32 SDF + float32 weight (+ 3 uint8 colour).
 _BYTES_PER_VOXEL = 8
 _BYTES_PER_VOXEL_COLOR = 3
+#: Chunks of active blocks per integration thread: enough that a thread slowed by another process on its
+#: core hands most of the work to the others, few enough that the per-chunk dispatch (~20 us) stays small
+#: against a frame (~5-10 ms).
+_CHUNKS_PER_THREAD = 8
+#: What this process adds to the load average while it integrates (one busy thread).
+_OWN_LOAD = 1.0
+#: A core counts as idle when other processes use less than half of it on average.
+_IDLE_ROUNDING = 0.5
+#: Below this many active blocks per thread one thread is faster (dispatch would dominate).
+_MIN_BLOCKS_PER_THREAD = 16
 
 
 @dataclass(frozen=True, eq=False)
@@ -151,13 +165,13 @@ def _integrate(volume, depth, camera, T_world_camera, *, config, color):
     T_camera_volume = geometry.invert(T_world_camera) @ volume.T_world_volume
     R = np.ascontiguousarray(T_camera_volume[:3, :3])
     t = np.ascontiguousarray(T_camera_volume[:3, 3])
-    tmin, tmax = _kernels.depth_tiles(depth, np.float32(config.depth_min_m), np.float32(config.depth_max_m),
-                                      _kernels.TILE)
+    tile = _kernels.TILE
+    shape_tiles = (-(-camera.height // tile), -(-camera.width // tile))
+    tmin = np.empty(shape_tiles, dtype=np.float32)
+    tmax = np.empty(shape_tiles, dtype=np.float32)
+    dmin, dmax = np.float32(config.depth_min_m), np.float32(config.depth_max_m)
     dims = np.array(volume.dims, dtype=np.int64)
-    flags = _kernels.active_blocks(dims, volume.origin_volume, volume.voxel_size_m, R, t, camera.fx, camera.fy,
-                                   camera.cx, camera.cy, camera.width, camera.height, tmin, tmax, _kernels.TILE,
-                                   volume.truncation_m, volume.truncation_neg_m, _kernels.BLOCK)
-    blocks = np.argwhere(flags).astype(np.int64)
+    flags = np.empty(tuple(-(-dims // _kernels.BLOCK)), dtype=np.uint8)
     use_color = volume.color is not None and color is not None
     if use_color:
         image = np.ascontiguousarray(color, dtype=np.uint8)
@@ -168,14 +182,82 @@ def _integrate(volume, depth, camera, T_world_camera, *, config, color):
     else:
         image = np.zeros((1, 1, 3), dtype=np.uint8)
         vol_color = np.zeros((1, 1, 1, 3), dtype=np.uint8)
-    updated = 0
-    if len(blocks):
-        updated = int(_kernels.integrate_blocks(
-            volume.sdf, volume.weight, vol_color, use_color, blocks, volume.origin_volume, volume.voxel_size_m,
+
+    def tiles(rows):
+        _kernels.depth_tiles(depth, dmin, dmax, tile, tmin, tmax, rows[0], rows[1])
+        return 0
+
+    def cull(slabs):
+        _kernels.active_blocks(dims, volume.origin_volume, volume.voxel_size_m, R, t, camera.fx, camera.fy,
+                               camera.cx, camera.cy, camera.width, camera.height, tmin, tmax, tile,
+                               volume.truncation_m, volume.truncation_neg_m, _kernels.BLOCK, flags, slabs[0],
+                               slabs[1])
+        return 0
+
+    def fuse(chunk):
+        return int(_kernels.integrate_blocks(
+            volume.sdf, volume.weight, vol_color, use_color, chunk, volume.origin_volume, volume.voxel_size_m,
             R, t, camera.fx, camera.fy, camera.cx, camera.cy, depth, image, config.depth_min_m, config.depth_max_m,
             volume.truncation_m, volume.truncation_neg_m, config.max_weight, config.weight_mode == "inverse_square",
-            _kernels.BLOCK, tmin, tmax, _kernels.TILE, True))
+            _kernels.BLOCK, tmin, tmax, tile, True))
+
+    workers = integration_workers(config.integration_threads)
+    with ThreadPoolExecutor(max_workers=workers - 1) if workers > 1 else contextlib.nullcontext() as pool:
+        _run_chunks(pool, workers - 1, tiles, _ranges(shape_tiles[0], workers))
+        _run_chunks(pool, workers - 1, cull, _ranges(flags.shape[0], workers))
+        blocks = np.argwhere(flags).astype(np.int64)
+        updated = 0
+        if len(blocks):
+            pieces = (np.array_split(blocks, _CHUNKS_PER_THREAD * workers)
+                      if len(blocks) >= _MIN_BLOCKS_PER_THREAD * workers else [blocks])
+            updated = _run_chunks(pool, workers - 1, fuse, pieces)
     return IntegrationStats(blocks_active=len(blocks), blocks_total=int(flags.size), voxels_updated=updated)
+
+
+def _ranges(n: int, workers: int) -> list[tuple[int, int]]:
+    """[start, stop) ranges splitting n items into about ``_CHUNKS_PER_THREAD * workers`` pieces."""
+    pieces = max(1, min(n, _CHUNKS_PER_THREAD * workers if workers > 1 else 1))
+    edges = np.linspace(0, n, pieces + 1).round().astype(int)
+    return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+
+
+def _run_chunks(pool, helper_threads, job, chunks) -> int:
+    """Sum of job(chunk) over chunks; with a pool, ``helper_threads`` of its threads and this one take
+    chunks from one queue.
+
+    The kernels release the GIL and the chunks write disjoint parts of the outputs, so they run
+    concurrently without locks; handing out many small chunks balances the load (a thread whose core is
+    busy with another process simply takes fewer, nobody waits at a barrier for it).
+    """
+    if pool is None or len(chunks) == 1:
+        return sum(job(c) for c in chunks)
+    queue = iter(chunks)  # next() on it is atomic under the GIL
+
+    def drain():
+        total = 0
+        for chunk in queue:
+            total += job(chunk)
+        return total
+
+    helpers = [pool.submit(drain) for _ in range(helper_threads)]
+    total = drain()
+    return total + sum(f.result() for f in helpers)
+
+
+def integration_workers(requested: int) -> int:
+    """Threads for :func:`integrate`: ``requested``, or with 0 the CPUs this process may use that other
+    processes leave idle (the 1-minute load average, counting this process as one), at least 1."""
+    if requested > 0:
+        return requested
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cpus = os.cpu_count() or 1
+    try:
+        others = max(0.0, os.getloadavg()[0] - _OWN_LOAD)
+    except OSError:  # load average unavailable
+        others = 0.0
+    return int(max(1, min(cpus, math.floor(cpus - others + _IDLE_ROUNDING))))
 
 
 def sample_sdf(volume: TSDFVolume, points_world: np.ndarray, *, min_weight: float = 0.0, threads: int = 1
