@@ -108,8 +108,11 @@ class PlannerConfig:
             this get the exact recomputation (the grid's energy error is about 0.1-0.5 near E_max, so
             a chain just above it on the grid may be below it exactly).
         prune: ``(fraction, multiple)`` rules: a chain whose best energy after ``fraction`` of its
-            budget is above ``multiple * energy_max`` stops and frees its slot for a new chain (see
-            PRUNE_EVIDENCE in scripts/bench_planner.py for the measured trade-off). Empty: no pruning.
+            budget is above ``multiple * energy_max`` stops and frees its slot for a new chain.
+            Empty: no pruning. The default (45 / 30 / 24 after 25 / 50 / 75 % of 200 steps) was
+            chosen on the energy traces of 950 (sphere) and 1200 (sugar box) envelope chains: it
+            keeps 93 % / 86 % of the chains that end below E_max and raises the below-E_max chains
+            per annealing step by 1.36x / 1.28x over no pruning.
         annealing: the solver's settings (budget = ``annealing.steps``).
         gripper: the gripper model.
         geometry: mesh repair and distance-grid settings.
@@ -211,8 +214,10 @@ class PlanningResult:
         mode: ``"pinch"``, ``"envelope"`` or ``"mixed"``.
         requested: {flavour: grasps asked for}.
         grasps: the grasps, per flavour in the order found.
-        stats: {flavour: {vertices, chains, illegal_starts, below_energy_max, rejected_by_check,
-            energy_evaluations, legality_evaluations, steps, seconds}}.
+        stats: {flavour: {vertices, chains (starts tried), illegal_starts, annealed_chains, pruned,
+            below_energy_max (annealing's energy), exact_rechecks, rejected_by_exact_energy,
+            rejected_by_check, energy_evaluations, legality_evaluations, exact_fallbacks, steps,
+            seconds}}.
         reasons: human-readable reasons for fewer grasps than requested (empty if all were found).
         repairs: what mesh repair changed.
         traces: {flavour: (K, steps + 1)} energy traces of the chains of the K best grasps.
