@@ -5,7 +5,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["trilinear", "legal_states", "grid_closest_points", "state_transforms", "grid_contact_energy",
+__all__ = ["trilinear", "grid_closest_points", "state_transforms", "grid_contact_energy",
            "legal_states_nested"]
 
 
@@ -54,56 +54,6 @@ def _to_object(T, m, sg, sp, cp, q, joints, k):  # pragma: no cover - compiled
     y = T[m, 1, 0] * gx + T[m, 1, 1] * gy + T[m, 1, 2] * gz + T[m, 1, 3]
     z = T[m, 2, 0] * gx + T[m, 2, 1] * gy + T[m, 2, 2] * gz + T[m, 2, 3]
     return x, y, z
-
-
-@numba.njit(cache=True)
-def legal_states(T, alpha, signs, q, joints, box_signs, box_q, box_joints, box_start, box_radius,
-                 values, origin, inv_voxel, outside, min_distance,
-                 corner_signs, corner_q, corner_joints, support_z, out):  # pragma: no cover - compiled
-    """Legality of M gripper states, stopping at the first offending sample of each state.
-
-    Args:
-        T: (M, 4, 4) T_object_gripper; alpha: (M,) openings.
-        signs / q / joints: (P,) finger sign, (P, 3) finger-local samples mirrored for the minus
-            finger, (P, 3) joint offsets (zero for palm samples): gripper point = Rot_z(sign alpha) q + joint.
-        box_*: the same for the boxes' centres, ``box_start`` (B + 1,) sample ranges and
-            ``box_radius`` (B,) circumscribed radii: a box whose centre is farther than its radius
-            from the object is skipped, one whose centre is inside collides.
-        values / origin / inv_voxel / outside: the object's signed-distance grid.
-        min_distance: a sample is in collision when its grid distance is below this (-tolerance).
-        corner_*: the boxes' corners, tested against the table plane z >= support_z.
-        out: (M,) bool result.
-
-    Serial on purpose: numba's parallel loop was 8x slower here (thread start-up per call on a
-    shared 2-core machine, with calls of a few hundred states).
-    """
-    for m in range(T.shape[0]):
-        ok = True
-        a = alpha[m]
-        cp = np.cos(a)
-        sp = np.sin(a)
-        for k in range(corner_signs.shape[0]):
-            x, y, z = _to_object(T, m, corner_signs[k], sp, cp, corner_q, corner_joints, k)
-            if z < support_z:
-                ok = False
-                break
-        if ok:
-            for b in range(box_signs.shape[0]):
-                x, y, z = _to_object(T, m, box_signs[b], sp, cp, box_q, box_joints, b)
-                d = _sample(values, origin, inv_voxel, x, y, z, outside)
-                if d >= box_radius[b]:
-                    continue
-                if d < min_distance:
-                    ok = False
-                    break
-                for k in range(box_start[b], box_start[b + 1]):
-                    x, y, z = _to_object(T, m, signs[k], sp, cp, q, joints, k)
-                    if _sample(values, origin, inv_voxel, x, y, z, outside) < min_distance:
-                        ok = False
-                        break
-                if not ok:
-                    break
-        out[m] = ok
 
 
 @numba.njit(cache=True, inline="always")
@@ -208,7 +158,8 @@ def grid_contact_energy(T, alpha, signs, q, joints, normals_q, values, origin, i
 
     Args:
         T: (M, 4, 4) T_object_gripper; alpha: (M,) openings.
-        signs / q / joints: the contacts as in :func:`legal_states` (gripper point = Rot_z(sign alpha) q + joint);
+        signs / q / joints: (C,) finger sign, (C, 3) finger-local contacts mirrored for the minus finger,
+            (C, 3) joint offsets (zero on the palm): gripper point = Rot_z(sign alpha) q + joint;
             normals_q: (C, 3) their outward normals mirrored the same way (gripper normal = Rot_z(sign alpha) n).
         values / origin / inv_voxel: the signed-distance grid; inv_scale: 1 / s of Eq. 1.
         touch_epsilon: below this distance a contact touches (no direction term).
@@ -274,11 +225,26 @@ def legal_states_nested(T, alpha, signs, q, joints, box_signs, box_q, box_joints
                         sub_q, sub_joints, group_sub_start, sub_start, sub_radius,
                         values, origin, inv_voxel, outside, min_distance,
                         corner_signs, corner_q, corner_joints, support_z, out):  # pragma: no cover - compiled
-    """:func:`legal_states` with a second level: a group near the object tests its sub-groups'
-    centres (skipping those farther than their radius, colliding if one is inside) before their
-    samples. A sub-group is skipped only if none of its samples can be below ``min_distance`` <= 0
-    (the distance is 1-Lipschitz), so every sample :func:`legal_states` tests is still cleared; the
-    sub-group centres (inside the convex box, on its face for one-face sub-groups) are tested too.
+    """Legality of M gripper states, stopping at the first offending sample of each state.
+
+    Args:
+        T: (M, 4, 4) T_object_gripper; alpha: (M,) openings.
+        signs / q / joints: (P,) finger sign, (P, 3) finger-local samples mirrored for the minus
+            finger, (P, 3) joint offsets (zero for palm samples): gripper point = Rot_z(sign alpha) q + joint.
+        box_*: the same for the boxes' centres, ``box_start`` (B + 1,) sample ranges and
+            ``box_radius`` (B,) circumscribed radii: a box whose centre is farther than its radius
+            from the object is skipped, one whose centre is inside collides.
+        sub_q / sub_joints / group_sub_start / sub_start / sub_radius: a second level of groups
+            inside each box, tested the same way before their samples.
+        values / origin / inv_voxel / outside: the object's signed-distance grid.
+        min_distance: a sample is in collision when its grid distance is below this (-tolerance).
+        corner_*: the boxes' corners, tested against the table plane z >= support_z.
+        out: (M,) bool result.
+
+    A (sub-)group is skipped only if none of its samples can be below ``min_distance`` <= 0 (the
+    distance is 1-Lipschitz), so every sample is still cleared; the sub-group centres (inside the
+    convex box, on its face for one-face sub-groups) are tested too. Serial on purpose: numba's
+    parallel loop was slower on the few hundred states per call the planner makes.
 
     The groups' samples share their finger's rigid map (object <- finger-local), composed once per
     finger and state (groups are ordered finger by finger, so it changes a few times per state).

@@ -394,7 +394,7 @@ class SurfaceSamples:
         return signs, np.ascontiguousarray(q), joints
 
     def kernel_arrays(self, model: VelvetFingersModel) -> tuple[np.ndarray, ...]:
-        """Arrays for ``_kernels.legal_states``: per sample and per box ``(signs, q, joints)`` with
+        """Arrays for ``_kernels.legal_states_nested`` (first level): per sample and per box ``(signs, q, joints)`` with
         gripper-frame point = Rot_z(sign alpha) q + joint, then box_start and box_radius."""
         return (*self._mirror(model, self.finger_sign, self.points_local),
                 *self._mirror(model, self.box_sign, self.box_center_local),
