@@ -135,6 +135,7 @@ def test_closed_bottom_makes_a_ball_watertight_and_keeps_it_accurate():
     mesh = result.mesh
     assert result.watertight and is_watertight(mesh)
     assert mesh.to_trimesh().is_watertight  # manifold edges, consistent winding (an independent check)
+    assert mesh.to_trimesh().euler_number == 2, "one closed surface without handles, as a ball"
     assert result.voxels_filled_inside > 0
     assert np.isclose(mesh.vertices[:, 2].min(), 0.0), "the bottom rests on the support plane"
     centre, radius = BALL

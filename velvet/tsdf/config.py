@@ -92,6 +92,10 @@ class MeshConfig:
             0.5 / -0.53 are Taubin's classic values).
         target_faces: decimate to about this many faces (open3d quadric decimation); 0 = no decimation.
         close_bottom: close the unseen bottom of the object on the support plane (watertight model).
+        fill_min_weight: when closing, voxels with less weight count as unobserved and are decided inside /
+            outside from the voxels above them: 2.0 is ~5 measurements at 0.7 m with inverse-square
+            weights; single grazing noisy measurements near an unseen underside otherwise leave handles
+            (a scanned ball: genus 17 at 0, genus 0 at 2.0; measured here).
         max_hole_vertices: other boundary loops (patches no view saw) of at most this many vertices are
             closed by a fan; 120 vertices at ~1.5 mm spacing is a hole of up to ~5 cm across. 0 = none.
     """
@@ -103,12 +107,15 @@ class MeshConfig:
     taubin_mu: float = -0.53
     target_faces: int = 0
     close_bottom: bool = True
+    fill_min_weight: float = 2.0
     max_hole_vertices: int = 120
 
     def __post_init__(self) -> None:
         if not (self.taubin_lambda > 0 > self.taubin_mu and -self.taubin_mu >= self.taubin_lambda):
             raise ConfigError(f"MeshConfig: Taubin needs lambda > 0 > mu and |mu| >= lambda, got "
                               f"{self.taubin_lambda}, {self.taubin_mu}")
+        if self.fill_min_weight < 0:
+            raise ConfigError(f"MeshConfig: fill_min_weight must be >= 0, got {self.fill_min_weight}")
         if self.taubin_iterations < 0 or self.target_faces < 0:
             raise ConfigError("MeshConfig: taubin_iterations and target_faces must be >= 0")
 

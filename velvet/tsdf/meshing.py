@@ -105,7 +105,8 @@ def extract_mesh(volume: TSDFVolume, *, config: MeshConfig = MeshConfig(), suppo
     filled = 0
     with _kernels.threads(threads):
         if closing:
-            sdf, filled = fill_unobserved(volume.sdf, volume.weight, min_weight=config.min_weight,
+            sdf, filled = fill_unobserved(volume.sdf, volume.weight,
+                                          min_weight=max(config.min_weight, config.fill_min_weight),
                                           inside_m=volume.truncation_neg_m, outside_m=volume.truncation_m)
             raw = marching_tetrahedra(sdf, voxel_size=volume.voxel_size_m, origin=volume.origin_volume,
                                       color=volume.color)
