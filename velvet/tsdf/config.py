@@ -93,9 +93,10 @@ class MeshConfig:
         target_faces: decimate to about this many faces (open3d quadric decimation); 0 = no decimation.
         close_bottom: close the unseen bottom of the object on the support plane (watertight model).
         fill_min_weight: when closing, voxels with less weight count as unobserved and are decided inside /
-            outside from the voxels above them: 2.0 is ~5 measurements at 0.7 m with inverse-square
-            weights; single grazing noisy measurements near an unseen underside otherwise leave handles
-            (a scanned ball: genus 17 at 0, genus 0 at 2.0; measured here).
+            outside from the voxels above them. 0 (default) keeps every measurement; on the synthetic ball
+            (eval_scan) this leaves small handles near the unseen underside (genus 17) at Chamfer 0.197 mm,
+            F@2mm 0.991, while 2.0 (~5 measurements at 0.7 m with inverse-square weights) gives genus 0 but
+            Chamfer 0.916 mm, F@2mm 0.900 (below the 0.95 goal): the sparse rim is replaced by the extrusion.
         max_hole_vertices: other boundary loops (patches no view saw) of at most this many vertices are
             closed by a fan; 120 vertices at ~1.5 mm spacing is a hole of up to ~5 cm across. 0 = none.
     """
@@ -107,7 +108,7 @@ class MeshConfig:
     taubin_mu: float = -0.53
     target_faces: int = 0
     close_bottom: bool = True
-    fill_min_weight: float = 2.0
+    fill_min_weight: float = 0.0
     max_hole_vertices: int = 120
 
     def __post_init__(self) -> None:
