@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 
 import pytest
 
@@ -128,3 +130,23 @@ def test_info_on_a_raw_recording_suggests_the_converter(realdata, capsys):
     assert f"velvet convert open3d {realdata / 'open3d-testdata'} --out DIR" in err
     err = _error(["info", str(realdata / "slambook2-kinect" / "ch5" / "rgbd")], capsys)
     assert "velvet convert pairs" in err
+
+
+def test_every_registered_subcommand_has_help(capsys):
+    from velvet.commands import COMMANDS
+
+    for name in COMMANDS:
+        with pytest.raises(SystemExit) as stop:
+            main([name, "--help"])
+        assert stop.value.code == 0
+        assert f"usage: velvet {name}" in capsys.readouterr().out
+
+
+def test_top_level_help_imports_no_command_module():
+    # `velvet --help` must stay instant: listing commands must not import open3d/gtsam/numba stages
+    code = ("import sys; from velvet.cli import main\n"
+            "try:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+            "loaded = [m for m in sys.modules if m.startswith('velvet.commands.')]\n"
+            "print(sorted(loaded))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip().splitlines()[-1] == "[]"

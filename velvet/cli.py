@@ -16,17 +16,7 @@ from . import __version__
 from .errors import VelvetError
 from .viz import open_recorder
 
-# Subcommand modules in the order --help lists them.
-COMMAND_MODULES = [
-    "velvet.commands.info",
-    "velvet.commands.convert",
-    "velvet.commands.db",
-    "velvet.commands.markers",
-    "velvet.commands.synth",
-    "velvet.commands.scan",
-    "velvet.commands.fuse",
-    "velvet.commands.plan",
-]
+from .commands import COMMANDS
 
 log = logging.getLogger("velvet")
 
@@ -42,7 +32,12 @@ def _common_options() -> argparse.ArgumentParser:
     return common
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``velvet`` parser with the full parser of ``command`` only.
+
+    Other subcommands get a placeholder that only lists their summary, so that running one
+    command imports one command module and ``velvet --help`` imports none.
+    """
     parser = argparse.ArgumentParser(
         prog="velvet",
         description=(
@@ -53,9 +48,18 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"velvet {__version__}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     parents = [_common_options()]
-    for name in COMMAND_MODULES:
-        importlib.import_module(name).register(subparsers, parents)
+    for name, summary in COMMANDS.items():
+        if name == command:
+            importlib.import_module(f"velvet.commands.{name}").register(subparsers, parents)
+        else:
+            subparsers.add_parser(name, help=summary, add_help=False)
     return parser
+
+
+def _chosen_command(argv: list[str]) -> str | None:
+    """The subcommand named in argv (the first non-option word), if it is one of ours."""
+    word = next((a for a in argv if not a.startswith("-")), None)
+    return word if word in COMMANDS else None
 
 
 def _configure_logging(verbose: int, quiet: bool) -> None:
@@ -66,7 +70,9 @@ def _configure_logging(verbose: int, quiet: bool) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = _chosen_command(argv)
+    parser = build_parser(command)
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()

@@ -1,6 +1,22 @@
 """One module per ``velvet`` subcommand.
 
-Each module defines ``register(subparsers, parents)``, which adds its parser with
-``parents=parents`` (the common --rerun/--verbose options) and sets ``func=run`` where
-``run(args, recorder) -> int`` is the exit status. cli.COMMAND_MODULES lists them in --help order.
+Each module ``velvet/commands/<name>.py`` defines ``register(subparsers, parents)``, which adds its
+parser with ``parents=parents`` (the common --rerun/--verbose options) and ``help=COMMANDS[name]``
+and sets ``func=run`` where ``run(args, recorder) -> int`` is the exit status.
+
+:data:`COMMANDS` is the registry: the CLI lists these summaries for ``velvet --help`` and imports
+only the module of the subcommand that runs, so a command does not pay for importing every
+stage's libraries (open3d, gtsam, numba kernels) at start-up.
 """
+
+#: Subcommand name -> one-line summary, in ``velvet --help`` order.
+COMMANDS = {
+    "info": "summarise a recorded RGB-D dataset",
+    "convert": "convert TUM RGB-D, Open3D, BOP, image pairs or organized PCD clouds into velvet's format",
+    "db": "list, show, export or remove objects of a model database",
+    "markers": "build an ArUco marker map, or register views against one",
+    "synth": "synthetic RGB-D recordings with ground truth",
+    "scan": "scan an object among markers into the model database",
+    "fuse": "TSDF-fuse a recording that has camera poses into a mesh",
+    "plan": "plan Velvet Fingers grasps of database objects",
+}

@@ -22,6 +22,7 @@ from ..datasets.readers import (
 from .. import __version__
 from ..errors import ConfigError
 from ..viz import Recorder
+from . import COMMANDS
 
 _PRESETS_HELP = ", ".join(f"{name} ({v[0]:g} {v[1]:g} {v[2]:g} {v[3]:g})" for name, v in INTRINSICS_PRESETS.items())
 
@@ -54,7 +55,7 @@ def _intrinsics_option(parser: argparse.ArgumentParser) -> None:
 
 def register(subparsers, parents) -> None:
     parser = subparsers.add_parser(
-        "convert", help="convert TUM RGB-D, Open3D, BOP, image pairs or organized PCD clouds into velvet's format",
+        "convert", help=COMMANDS["convert"],
         description="Convert a recording from another layout into velvet's dataset format.\n\n" + _OUTPUT_HELP,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

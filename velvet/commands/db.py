@@ -12,6 +12,7 @@ from ..db import DEFAULT_BUSY_TIMEOUT_S, FLAVOURS, GraspRecord, ModelDatabase, O
 from ..errors import DatabaseError
 from ..fileio import atomic_write_bytes, atomic_write_json
 from ..viz import Recorder
+from . import COMMANDS
 
 #: Mesh export formats by file extension (PLY keeps float64 vertices exactly; GLB stores float32).
 MESH_FORMATS = {".ply": "ply", ".obj": "obj", ".glb": "glb"}
@@ -25,7 +26,7 @@ GRASP_AXIS_LENGTH_M = 0.03
 
 def register(subparsers, parents) -> None:
     parser = subparsers.add_parser(
-        "db", help="list, show, export or remove objects of a model database",
+        "db", help=COMMANDS["db"],
         description=(
             "Inspect and maintain a velvet model database (one SQLite file holding object meshes, scans, "
             "feature models and grasps). Reading never creates a file."

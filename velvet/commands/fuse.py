@@ -20,6 +20,7 @@ from ..tsdf import TSDFConfig, allocate_volume, extract_mesh
 from ..tsdf.config import MeshConfig, TrackerConfig
 from ..tsdf.pipeline import fuse_views
 from ..viz import Recorder
+from . import COMMANDS
 
 log = logging.getLogger(__name__)
 
@@ -32,7 +33,7 @@ _AUTO_BOX_PERCENTILES = (1.0, 99.0)
 
 def register(subparsers, parents) -> None:
     parser = subparsers.add_parser(
-        "fuse", parents=parents, help="TSDF-fuse a recording that has camera poses into a mesh",
+        "fuse", parents=parents, help=COMMANDS["fuse"],
         description=(
             "Fuse the depth images of a dataset with known camera poses (TUM trajectory of T_world_camera, or the "
             "dataset's own poses.txt) into a TSDF and write the marching-tetrahedra mesh as PLY (world frame). "

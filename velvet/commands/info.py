@@ -12,6 +12,7 @@ from ..datasets import open_dataset
 from ..errors import ConfigError
 from ..progress import track
 from ..viz import Recorder
+from . import COMMANDS
 
 #: Back-project every n-th pixel for the rerun point cloud: 640x480 / 16 ~ 19k points per frame.
 POINT_STRIDE = 4
@@ -19,7 +20,7 @@ POINT_STRIDE = 4
 
 def register(subparsers, parents) -> None:
     parser = subparsers.add_parser(
-        "info", parents=parents, help="summarise a recorded RGB-D dataset",
+        "info", parents=parents, help=COMMANDS["info"],
         description=(
             "Print frames, resolution, intrinsics, depth range and markers of a dataset in velvet's format "
             "(camera.json with depth_scale, color/, depth/, optional markers.json and groundtruth/). "

@@ -21,13 +21,14 @@ from ..datasets import open_dataset, write_tum_trajectory
 from ..errors import ConfigError
 from ..fileio import atomic_write_json, write_config
 from ..viz import Recorder
+from . import COMMANDS
 
 log = logging.getLogger(__name__)
 
 
 def register(subparsers, parents) -> None:
     parser = subparsers.add_parser(
-        "markers", parents=parents, help="build an ArUco marker map, or register views against one",
+        "markers", parents=parents, help=COMMANDS["markers"],
         description=(
             "Detect the ArUco markers of markers.json in every frame, choose each marker's planar-pose "
             "solution with the depth image, and solve a gtsam marker graph. Without --map: build the map "

@@ -19,6 +19,7 @@ from ..grasping.planner import FLAVOURS, MODES, PlannerConfig, PlanningResult, s
 from ..mesh import Mesh
 from ..progress import track
 from ..viz import Recorder
+from . import COMMANDS
 
 log = logging.getLogger(__name__)
 
@@ -28,7 +29,7 @@ REPORT_FORMAT = 1
 
 def register(subparsers, parents) -> None:
     parser = subparsers.add_parser(
-        "plan", parents=parents, help="plan Velvet Fingers grasps of database objects",
+        "plan", parents=parents, help=COMMANDS["plan"],
         description=(
             "Plan grasps for the Velvet Fingers gripper (energy of Eq. 1 minimised by simulated annealing over "
             "wrist distance, roll, pitch and opening, Algorithm 1 with Table I defaults) for one or more objects of "

@@ -20,13 +20,14 @@ from ..tsdf import TSDFConfig
 from ..tsdf.config import MeshConfig, TrackerConfig
 from ..tsdf.scan import scan_object
 from ..viz import Recorder
+from . import COMMANDS
 
 log = logging.getLogger(__name__)
 
 
 def register(subparsers, parents) -> None:
     parser = subparsers.add_parser(
-        "scan", parents=parents, help="scan an object among markers into the model database",
+        "scan", parents=parents, help=COMMANDS["scan"],
         description=(
             "The scan-an-object pipeline: detect the ArUco markers, build the marker map from this recording (or "
             "register against --map), find the object above the marker plane near the markers' centre (or use "

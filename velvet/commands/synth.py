@@ -9,6 +9,7 @@ from pathlib import Path
 
 from ..errors import ConfigError
 from ..viz import Recorder
+from . import COMMANDS
 
 
 def _common(parser: argparse.ArgumentParser, *, views: int | None) -> None:
@@ -38,7 +39,7 @@ def _marker_options(parser: argparse.ArgumentParser) -> None:
 
 def register(subparsers, parents) -> None:
     parser = subparsers.add_parser(
-        "synth", parents=parents, help="synthetic RGB-D recordings with ground truth",
+        "synth", parents=parents, help=COMMANDS["synth"],
         description=(
             "Render synthetic RGB-D recordings of a table with printed ArUco markers and objects, seen by a "
             "simulated Asus Xtion (640x480, fx 570), with exact ground truth in groundtruth/."
