@@ -27,9 +27,7 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Iterator, Mapping, Sequence
@@ -43,7 +41,8 @@ from ..errors import DatasetError
 from ..fileio import atomic_write_json
 from ..mesh import Mesh
 from ..progress import track
-from .recorded import DEPTH_PLAUSIBLE_RANGE_M, DatasetWriter, read_color_image, write_tum_trajectory
+from .recorded import (DEPTH_PLAUSIBLE_RANGE_M, DatasetWriter, publish_folder, read_color_image, stage_folder,
+                       write_tum_trajectory)
 
 log = logging.getLogger(__name__)
 
@@ -229,28 +228,6 @@ def _load_json(path: Path):
         raise DatasetError(f"{path}: not valid JSON ({error})") from None
 
 
-def _stage(destination: Path, overwrite: bool) -> Path:
-    if destination.exists() and not overwrite:
-        raise DatasetError(f"{destination}: already exists; choose another output or pass overwrite (--force)")
-    destination.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{destination.name}.", dir=destination.parent))
-
-
-def _publish(staging: Path, destination: Path) -> None:
-    for sub in staging.rglob("*"):
-        if sub.is_file():
-            with open(sub, "rb") as f:
-                os.fsync(f.fileno())
-    if destination.exists():
-        backup = destination.with_name(f".{destination.name}.old")
-        shutil.rmtree(backup, ignore_errors=True)
-        os.replace(destination, backup)
-        os.replace(staging, destination)
-        shutil.rmtree(backup, ignore_errors=True)
-    else:
-        os.replace(staging, destination)
-
-
 def _check_depth_unit(raw: np.ndarray, depth_scale_mm: float, *, source: str) -> None:
     """DatasetError when depth_scale (mm per unit) makes the median depth implausible; suggests one that fits."""
     valid = raw[raw > 0]
@@ -299,7 +276,7 @@ class BopSceneWriter:
         self.scene_dir = Path(scene_dir)
         self.camera = camera
         self.depth_scale_mm = float(depth_scale_mm)
-        self.staging = _stage(self.scene_dir, overwrite)
+        self.staging = stage_folder(self.scene_dir, overwrite)
         for sub in ("rgb", "depth"):
             (self.staging / sub).mkdir()
         self._scene_camera: dict[str, dict] = {}
@@ -395,7 +372,7 @@ class BopSceneWriter:
         else:
             log.warning("%s: some annotations have neither masks nor info; scene_gt_info.json not written",
                         self.scene_dir)
-        _publish(self.staging, self.scene_dir)
+        publish_folder(self.staging, self.scene_dir)
         self._committed = True
         return self.scene_dir
 
@@ -472,7 +449,7 @@ def write_bop_models(models_dir: str | Path, meshes: Mapping[int, Mesh], *,
     models_dir = Path(models_dir)
     if not meshes:
         raise DatasetError(f"{models_dir}: no meshes given; nothing written")
-    staging = _stage(models_dir, overwrite)
+    staging = stage_folder(models_dir, overwrite)
     try:
         info = {}
         for obj_id in sorted(meshes):
@@ -504,7 +481,7 @@ def write_bop_models(models_dir: str | Path, meshes: Mapping[int, Mesh], *,
                 entry["symmetries_discrete"] = discrete
             info[str(int(obj_id))] = entry
         atomic_write_json(staging / "models_info.json", info)
-        _publish(staging, models_dir)
+        publish_folder(staging, models_dir)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise

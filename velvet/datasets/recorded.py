@@ -431,6 +431,32 @@ def write_tum_trajectory(path: str | Path, timestamps: np.ndarray, T_world_camer
     return atomic_write_text(path, "\n".join(lines) + "\n")
 
 
+def stage_folder(destination: Path, overwrite: bool) -> Path:
+    """A new hidden staging folder beside ``destination``, where an output is built before
+    :func:`publish_folder` moves it into place; refuses an existing destination unless ``overwrite``."""
+    if destination.exists() and not overwrite:
+        raise DatasetError(f"{destination}: already exists; choose another output or pass overwrite (--force)")
+    destination.parent.mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(prefix=f".{destination.name}.", dir=destination.parent))
+
+
+def publish_folder(staging: Path, destination: Path) -> None:
+    """fsync every file of ``staging``, then rename it to ``destination`` (replacing an old one): a
+    crash leaves the old folder or the new one, never a half-written one."""
+    for sub in staging.rglob("*"):
+        if sub.is_file():
+            with open(sub, "rb") as f:
+                os.fsync(f.fileno())
+    if destination.exists():
+        backup = destination.with_name(f".{destination.name}.old")
+        shutil.rmtree(backup, ignore_errors=True)
+        os.replace(destination, backup)
+        os.replace(staging, destination)
+        shutil.rmtree(backup, ignore_errors=True)
+    else:
+        os.replace(staging, destination)
+
+
 class DatasetWriter:
     """Write a dataset in the project's format, all or nothing.
 
@@ -448,16 +474,13 @@ class DatasetWriter:
     def __init__(self, root: str | Path, camera: PinholeCamera, *, depth_scale: float = 1000.0,
                  markers: MarkerSpec | None = None, overwrite: bool = False) -> None:
         self.root = Path(root)
-        if self.root.exists() and not overwrite:
-            raise DatasetError(f"{self.root}: already exists; choose another output or pass overwrite (--force)")
         if not depth_scale > 0:
             raise DatasetError(f"depth_scale must be positive, got {depth_scale}")
         self.camera = camera
         self.depth_scale = float(depth_scale)
         self.markers = markers
         self.overwrite = overwrite
-        self.root.parent.mkdir(parents=True, exist_ok=True)
-        self.staging = Path(tempfile.mkdtemp(prefix=f".{self.root.name}.", dir=self.root.parent))
+        self.staging = stage_folder(self.root, overwrite)
         (self.staging / "color").mkdir()
         (self.staging / "depth").mkdir()
         self._timestamps: list[float] = []
@@ -533,18 +556,7 @@ class DatasetWriter:
             atomic_write_json(self.staging / "markers.json", self.markers.to_dict())
         if any(t != i for i, t in enumerate(self._timestamps)):
             atomic_write_text(self.staging / "timestamps.txt", "\n".join(f"{t:.6f}" for t in self._timestamps) + "\n")
-        for sub in self.staging.rglob("*"):
-            if sub.is_file():
-                with open(sub, "rb") as f:
-                    os.fsync(f.fileno())
-        if self.root.exists():
-            backup = self.root.with_name(f".{self.root.name}.old")
-            shutil.rmtree(backup, ignore_errors=True)
-            os.replace(self.root, backup)
-            os.replace(self.staging, self.root)
-            shutil.rmtree(backup, ignore_errors=True)
-        else:
-            os.replace(self.staging, self.root)
+        publish_folder(self.staging, self.root)
         self._committed = True
         return self.root
 
