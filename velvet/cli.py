@@ -18,9 +18,6 @@ from .viz import open_recorder
 
 from .commands import COMMANDS
 
-log = logging.getLogger("velvet")
-
-
 def _common_options() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     group = common.add_argument_group("logging")
@@ -63,9 +60,8 @@ def _chosen_command(argv: list[str]) -> str | None:
 
 
 def _configure_logging(verbose: int, quiet: bool) -> None:
-    level = logging.WARNING if quiet else (logging.INFO if verbose <= 1 else logging.DEBUG)
-    if not quiet and verbose == 0:
-        level = logging.INFO
+    # INFO by default (progress of long stages), DEBUG from -vv, WARNING with --quiet.
+    level = logging.WARNING if quiet else (logging.DEBUG if verbose >= 2 else logging.INFO)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
 
 
