@@ -9,7 +9,8 @@ each timing the best of --repeat passes with the files in the OS cache:
   parameters (sub-pixel refinement), and detection alone on images already in memory;
 - `velvet markers DATASET --out map.json` run in-process (velvet.cli.main: detection, depth,
   observation model, gtsam graph with marginals, writing map, trajectory and report), and the same
-  command as a fresh process (adds interpreter start-up and imports).
+  command as a fresh process (adds interpreter start-up and imports), --repeat-fresh times, each
+  run right after a raw pass so that a drifting machine load hits both alike.
 
 Goal (issue 4): the whole `velvet markers` run <= 1.5 x the raw detection time + 1 s.
 
@@ -59,6 +60,8 @@ def main(argv=None) -> int:
     parser.add_argument("--views", type=int, default=200)
     parser.add_argument("--markers", type=int, default=20)
     parser.add_argument("--repeat", type=int, default=2)
+    parser.add_argument("--repeat-fresh", type=int, default=5,
+                        help="fresh-process runs, each paired with a raw pass (default 5)")
     parser.add_argument("--seed", type=int, default=5)
     args = parser.parse_args(argv)
 
@@ -82,6 +85,9 @@ def main(argv=None) -> int:
             if record:
                 counts.append(0 if ids is None else len(ids))
 
+    def raw_loop_default():
+        raw_loop(raw_detector)
+
     load_before = os.getloadavg()
     raw_loop(raw_detector, record=True)  # warm the OS file cache and OpenCV
     t_raw = _best(lambda: raw_loop(raw_detector), args.repeat)
@@ -97,14 +103,21 @@ def main(argv=None) -> int:
         t_ours = _best(lambda: cli.main(argv_cli), args.repeat)
         report = json.loads(map_path.with_suffix("").with_name("map.report.json").read_text())
         env = dict(os.environ, VELVET_PROGRESS="0")
-        t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "velvet.cli", *argv_cli], check=True, env=env,
-                       stdout=subprocess.DEVNULL)
-        t_process = time.perf_counter() - t0
+
+        def fresh_process():
+            subprocess.run([sys.executable, "-m", "velvet.cli", *argv_cli], check=True, env=env,
+                           stdout=subprocess.DEVNULL)
+
+        # A shared machine drifts by tens of percent within a minute: fresh-process runs alternate
+        # with raw passes, so each pair sees the same conditions; the goal compares the best of each.
+        pairs = [(_best(raw_loop_default, 1)[0], _best(fresh_process, 1)[0]) for _ in range(args.repeat_fresh)]
+        t_process = min(p[1] for p in pairs)
+        t_raw_paired = min(p[0] for p in pairs)
 
     load_after = os.getloadavg()
     (t_raw, c_raw), (t_raw_subpix, c_raw_subpix), (t_detect_only, c_detect_only) = t_raw, t_raw_subpix, t_detect_only
     (t_ours, c_ours) = t_ours
+    t_raw = min(t_raw, t_raw_paired)  # the fastest raw pass of the run: the strictest budget
     budget = GOAL_FACTOR * t_raw + GOAL_OFFSET_S
     result = {
         "description": "velvet markers vs raw cv2.aruco detection on the same images (best of repeats, warm cache)",
@@ -119,6 +132,8 @@ def main(argv=None) -> int:
         "raw_cv2_aruco_cpu_s": {"imread_and_detect_default_params": c_raw, "imread_and_detect_subpix": c_raw_subpix,
                                 "detect_only_in_memory": c_detect_only},
         "velvet_markers_s": {"in_process": t_ours, "fresh_process": t_process,
+                             "fresh_process_pairs_raw_then_velvet_s": pairs,
+                             "fresh_process_budget_from_paired_raw_s": GOAL_FACTOR * t_raw_paired + GOAL_OFFSET_S,
                              "stages_s": report["detection"]["timings_s"]},
         "velvet_markers_cpu_s": {"in_process": c_ours},
         "goal": {"budget_s": budget, "rule": f"<= {GOAL_FACTOR} x raw (imread + detect, default params) + {GOAL_OFFSET_S} s",

@@ -17,6 +17,7 @@ Writes JSON (default out/bench_tsdf.json).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
@@ -29,15 +30,14 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from velvet import geometry
+from velvet.cli import main as velvet_main
+from velvet.datasets import open_dataset
+from velvet.datasets.synth import SynthConfig, synth_scan
+from velvet.tsdf import TSDFConfig, allocate_volume, integrate, integration_pool, marching_tetrahedra
+from velvet.tsdf.pipeline import find_object_box, support_frame
 
-from velvet import geometry  # noqa: E402
-from velvet.cli import main as velvet_main  # noqa: E402
-from velvet.datasets import open_dataset  # noqa: E402
-from velvet.datasets.synth import SynthConfig, synth_scan  # noqa: E402
-from velvet.tsdf import TSDFConfig, allocate_volume, integrate, marching_tetrahedra  # noqa: E402
-from velvet.tsdf.pipeline import find_object_box, support_frame  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 #: Repetitions of the mesh extraction (min / median over these).
 MESH_REPEATS = 5
@@ -66,6 +66,9 @@ def _interleaved_integrate(frames, camera, box, T_world_support, configs):
     volumes = {name: allocate_volume(box.box_min, box.box_max, config=c, T_world_volume=T_world_support)
                for name, c in configs.items()}
     K = o3c.Tensor(camera.K, o3c.float64)
+    # helper threads lent to every frame, as `velvet scan` / `velvet fuse` do
+    stack = contextlib.ExitStack()
+    pools = {name: stack.enter_context(integration_pool(c)) for name, c in configs.items()}
     ours = {name: [] for name in configs}
     theirs = []
     for n, (depth_m, color, T) in enumerate(frames):
@@ -82,13 +85,15 @@ def _interleaved_integrate(frames, camera, box, T_world_support, configs):
 
         def run_ours(name):
             t0 = time.perf_counter()
-            integrate(volumes[name], depth_m, camera, T, config=configs[name], color=color)
+            integrate(volumes[name], depth_m, camera, T, config=configs[name], color=color,
+                      pool=pools[name])
             ours[name].append(1000 * (time.perf_counter() - t0))
 
         jobs = [run_open3d] + [lambda name=name: run_ours(name) for name in configs]
         shift = n % len(jobs)
         for job in jobs[shift:] + jobs[:shift]:
             job()
+    stack.close()
     return ours, theirs, volumes[next(iter(configs))]
 
 

@@ -33,19 +33,18 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from velvet import geometry
+from velvet.acquisition import build_marker_map
+from velvet.datasets import open_dataset
+from velvet.datasets.recorded import read_tum_trajectory
+from velvet.datasets.synth import SynthConfig, synth_scan
+from velvet.datasets.synth.objects import object_names
+from velvet.mesh import Mesh
+from velvet.tsdf import TSDFConfig
+from velvet.tsdf.config import TrackerConfig
+from velvet.tsdf.scan import scan_object
 
-from velvet import geometry  # noqa: E402
-from velvet.acquisition import build_marker_map  # noqa: E402
-from velvet.datasets import open_dataset  # noqa: E402
-from velvet.datasets.recorded import read_tum_trajectory  # noqa: E402
-from velvet.datasets.synth import SynthConfig, synth_scan  # noqa: E402
-from velvet.datasets.synth.objects import object_names  # noqa: E402
-from velvet.mesh import Mesh  # noqa: E402
-from velvet.tsdf import TSDFConfig  # noqa: E402
-from velvet.tsdf.config import TrackerConfig  # noqa: E402
-from velvet.tsdf.scan import scan_object  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 #: Surface samples per mesh for the distances.
 SAMPLES = 60_000

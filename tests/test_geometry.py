@@ -235,3 +235,42 @@ def test_look_at_roll_turns_the_image_about_the_optical_axis():
     np.testing.assert_allclose(rolled[:3, 0], plain[:3, 1], atol=1e-12)
     np.testing.assert_allclose(rolled[:3, 1], -plain[:3, 0], atol=1e-12)
     assert geometry.is_transform(rolled)
+
+
+# geometry.py converts rotations with numpy alone (scipy.spatial costs 0.4 s of import per
+# command); scipy's Rotation is the independent reference here.
+
+@FAST
+@given(rotvecs(max_angle=np.pi), st.integers(0, 3))
+def test_rotation_conversions_match_scipy(rotvec, _):
+    from scipy.spatial.transform import Rotation
+
+    reference = Rotation.from_rotvec(rotvec)
+    R = geometry.rotvec_to_matrix(rotvec)
+    np.testing.assert_allclose(R, reference.as_matrix(), atol=ATOL)
+    q = geometry.matrix_to_quat_xyzw(R)
+    q_ref = reference.as_quat()
+    q_ref = -q_ref if q_ref[3] < 0 else q_ref
+    if abs(q_ref[3]) > 1e-6:  # at w = 0 (angle pi) q and -q are both valid
+        np.testing.assert_allclose(q, q_ref, atol=ATOL_TRIG)
+    np.testing.assert_allclose(geometry.quat_xyzw_to_matrix(q), R, atol=ATOL)
+    if np.linalg.norm(rotvec) < np.pi - ANGLE_MARGIN:
+        np.testing.assert_allclose(geometry.matrix_to_rotvec(R), reference.as_rotvec(), atol=ATOL_TRIG)
+
+
+def test_rotation_conversions_are_batched_and_exact_on_analytic_cases():
+    angles = np.array([0.0, 1e-9, 1e-4, 0.5, np.pi / 2, np.pi - 1e-6])
+    axes = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [1, -1, 1], [0, 1, 1]], dtype=float)
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    rotvec = axes * angles[:, None]
+    R = geometry.rotvec_to_matrix(rotvec)
+    assert R.shape == (6, 3, 3)
+    for k in range(6):  # each element equals the single-rotation call
+        np.testing.assert_allclose(R[k], geometry.rotvec_to_matrix(rotvec[k]), atol=0)
+    np.testing.assert_allclose(geometry.matrix_to_rotvec(R), rotvec, atol=1e-9)
+    # a half turn about z: q = (0, 0, 1, 0), exactly
+    half_turn = np.diag([-1.0, -1.0, 1.0])
+    np.testing.assert_allclose(np.abs(geometry.matrix_to_quat_xyzw(half_turn)), [0, 0, 1, 0], atol=1e-15)
+    assert np.linalg.norm(geometry.matrix_to_rotvec(half_turn)) == pytest.approx(np.pi, abs=1e-12)
+    with pytest.raises(ValueError, match="quat_xyzw"):
+        geometry.quat_xyzw_to_matrix(np.zeros(4))

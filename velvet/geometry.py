@@ -5,12 +5,17 @@ cancel: ``T_a_c = T_a_b @ T_b_c``. Every transform is a float64 array of shape (
 (N, 4, 4) where stated); rotations are (3, 3); translations in metres. Quaternions carry their
 component order in the function name (``xyzw`` or ``wxyz``). Rotation vectors are axis * angle in
 radians.
+
+Only numpy: scipy.spatial.transform would cost about 0.4 s of import (it pulls in scipy.sparse)
+in every command that touches a pose, ``velvet markers`` included. The conversions below are the
+textbook ones (Rodrigues; Shepperd's branch on the largest quaternion component, so that no branch
+divides by a small number; the rotation vector from the quaternion with atan2, accurate at 0 and
+at pi); tests check them against scipy.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 __all__ = [
     "identity",
@@ -21,6 +26,10 @@ __all__ = [
     "invert",
     "transform_points",
     "rotate_vectors",
+    "rotvec_to_matrix",
+    "matrix_to_rotvec",
+    "matrix_to_quat_xyzw",
+    "quat_xyzw_to_matrix",
     "from_rotvec",
     "to_rotvec",
     "from_quat_xyzw",
@@ -103,25 +112,95 @@ def rotate_vectors(T_a_b: np.ndarray, vectors_b: np.ndarray) -> np.ndarray:
     return np.asarray(vectors_b) @ np.asarray(T_a_b)[:3, :3].T
 
 
+def rotvec_to_matrix(rotvec: np.ndarray) -> np.ndarray:
+    """(…, 3, 3) rotation matrices of (…, 3) rotation vectors (axis * angle, rad): Rodrigues."""
+    w = np.asarray(rotvec, dtype=np.float64)
+    theta = np.linalg.norm(w, axis=-1)[..., None, None]
+    W = np.zeros(w.shape[:-1] + (3, 3))
+    W[..., 0, 1], W[..., 0, 2] = -w[..., 2], w[..., 1]
+    W[..., 1, 0], W[..., 1, 2] = w[..., 2], -w[..., 0]
+    W[..., 2, 0], W[..., 2, 1] = -w[..., 1], w[..., 0]
+    small = theta < 1e-6
+    safe = np.where(small, 1.0, theta)
+    # Below 1e-6 rad the Taylor terms beyond these are under 1e-13: exact in float64.
+    a = np.where(small, 1.0 - theta**2 / 6.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(safe)) / safe**2)
+    return np.eye(3) + a * W + b * (W @ W)
+
+
+def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
+    """(…, 4) unit quaternions (x, y, z, w), w >= 0, of (…, 3, 3) rotation matrices.
+
+    Shepperd's method: of the four candidate formulas, each element uses the one whose divisor
+    (4 x the largest of |w|, |x|, |y|, |z|) is at least 1, so the result is accurate everywhere.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    trace = m00 + m11 + m22
+    # Candidate k: 4 q_k^2 = 1 + 2 R_kk - trace (k = x, y, z) and 4 w^2 = 1 + trace.
+    squares = np.stack([1.0 + 2.0 * m00 - trace, 1.0 + 2.0 * m11 - trace, 1.0 + 2.0 * m22 - trace,
+                        1.0 + trace], axis=-1)
+    choice = np.argmax(squares, axis=-1)
+    big = 0.5 * np.sqrt(np.maximum(np.take_along_axis(squares, choice[..., None], -1)[..., 0], 0.0))
+    d = 0.25 / big
+    # Off-diagonal sums and differences give the three other components for each choice.
+    sx, sy, sz = R[..., 1, 0] + R[..., 0, 1], R[..., 2, 0] + R[..., 0, 2], R[..., 2, 1] + R[..., 1, 2]
+    dx, dy, dz = R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]
+    candidates = np.stack([
+        np.stack([big, sx * d, sy * d, dx * d], axis=-1),
+        np.stack([sx * d, big, sz * d, dy * d], axis=-1),
+        np.stack([sy * d, sz * d, big, dz * d], axis=-1),
+        np.stack([dx * d, dy * d, dz * d, big], axis=-1),
+    ], axis=-2)
+    q = np.take_along_axis(candidates, choice[..., None, None], -2)[..., 0, :]
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(q[..., 3:] < 0.0, -q, q)
+
+
+def quat_xyzw_to_matrix(quat_xyzw: np.ndarray) -> np.ndarray:
+    """(…, 3, 3) rotation matrices of (…, 4) quaternions (x, y, z, w), normalised here."""
+    q = np.asarray(quat_xyzw, dtype=np.float64)
+    norm = np.linalg.norm(q, axis=-1, keepdims=True)
+    if np.any(norm == 0.0) or not np.all(np.isfinite(norm)):
+        raise ValueError("quat_xyzw: a quaternion must be finite and non-zero")
+    x, y, z, w = np.moveaxis(q / norm, -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=-1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=-1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=-1),
+    ], axis=-2)
+
+
+def matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
+    """(…, 3) rotation vectors (angle in [0, pi]) of (…, 3, 3) rotation matrices."""
+    q = matrix_to_quat_xyzw(R)
+    v, w = q[..., :3], q[..., 3]
+    s = np.linalg.norm(v, axis=-1)
+    angle = 2.0 * np.arctan2(s, w)
+    small = s < 1e-8
+    # angle / sin(angle / 2) -> 2 + angle^2 / 12 as the angle -> 0 (and s ~ angle / 2).
+    scale = np.where(small, 2.0 + angle**2 / 12.0, angle / np.where(small, 1.0, s))
+    return v * scale[..., None]
+
+
 def from_rotvec(rotvec: np.ndarray, translation: np.ndarray | None = None) -> np.ndarray:
     """Transform from a (3,) rotation vector (axis * angle, rad) and an optional translation (m)."""
-    return make_transform(Rotation.from_rotvec(np.asarray(rotvec, dtype=np.float64)).as_matrix(), translation)
+    return make_transform(rotvec_to_matrix(np.asarray(rotvec, dtype=np.float64).reshape(3)), translation)
 
 
 def to_rotvec(T: np.ndarray) -> np.ndarray:
-    """(3,) rotation vector (axis * angle, rad, angle in [0, pi]) of a transform's rotation."""
-    return Rotation.from_matrix(rotation_of(T)).as_rotvec()
+    """(…, 3) rotation vector (axis * angle, rad, angle in [0, pi]) of a (…, 4, 4) transform's rotation."""
+    return matrix_to_rotvec(rotation_of(T))
 
 
 def from_quat_xyzw(quat_xyzw: np.ndarray, translation: np.ndarray | None = None) -> np.ndarray:
     """Transform from a unit quaternion in (x, y, z, w) order (normalised here) and a translation."""
-    return make_transform(Rotation.from_quat(np.asarray(quat_xyzw, dtype=np.float64)).as_matrix(), translation)
+    return make_transform(quat_xyzw_to_matrix(np.asarray(quat_xyzw, dtype=np.float64).reshape(4)), translation)
 
 
 def to_quat_xyzw(T: np.ndarray) -> np.ndarray:
     """(4,) unit quaternion (x, y, z, w) of a transform's rotation, with w >= 0."""
-    q = Rotation.from_matrix(rotation_of(T)).as_quat()
-    return -q if q[3] < 0 else q
+    return matrix_to_quat_xyzw(rotation_of(T))
 
 
 def from_quat_wxyz(quat_wxyz: np.ndarray, translation: np.ndarray | None = None) -> np.ndarray:
@@ -150,7 +229,7 @@ def is_transform(T: np.ndarray, *, atol: float = 1e-6) -> bool:
 
 def rotation_angle(R: np.ndarray) -> float:
     """Angle (rad, in [0, pi]) of a (3, 3) rotation matrix, numerically safe near 0 and pi."""
-    return float(np.linalg.norm(Rotation.from_matrix(R).as_rotvec()))
+    return float(np.linalg.norm(matrix_to_rotvec(R)))
 
 
 def rotation_distance(T_a: np.ndarray, T_b: np.ndarray) -> float:
@@ -172,8 +251,10 @@ def interpolate(T_start: np.ndarray, T_end: np.ndarray, fraction: float | np.nda
     f = np.asarray(fraction, dtype=np.float64)
     scalar = f.ndim == 0
     f = np.clip(np.atleast_1d(f), 0.0, 1.0)
-    rots = Rotation.from_matrix(np.stack([rotation_of(T_start), rotation_of(T_end)]))
-    R = Slerp([0.0, 1.0], rots)(f).as_matrix()
+    # Slerp as R_start Exp(f log(R_start^T R_end)): the shorter arc, as scipy's Slerp takes.
+    R_start = rotation_of(T_start)
+    relative = matrix_to_rotvec(R_start.T @ rotation_of(T_end))
+    R = R_start @ rotvec_to_matrix(f[:, None] * relative)
     t = (1.0 - f)[:, None] * translation_of(T_start) + f[:, None] * translation_of(T_end)
     out = np.tile(np.eye(4), (len(f), 1, 1))
     out[:, :3, :3] = R

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import pytest
 
 from velvet.errors import ConfigError, ReconstructionError
-from velvet.tsdf import TSDFConfig, allocate_volume, extract_mesh, integrate, raycast, sample_sdf
+from velvet.tsdf import TSDFConfig, allocate_volume, extract_mesh, integrate, integration_pool, raycast, sample_sdf
 from velvet.tsdf.config import MeshConfig
 
 from tsdf_scenes import orbit_poses, render_depth, small_camera
@@ -96,15 +98,43 @@ def test_threaded_integration_matches_one_thread():
     camera = small_camera(320, 240)
     poses = orbit_poses([0.02, 0.0, 0.04], radius=0.45, elevations_deg=[40], count=3)
     volumes = []
-    for threads in (1, 2):
+    for threads, shared_pool in ((1, False), (2, False), (2, True)):
         config = TSDFConfig(voxel_size_m=0.003, truncation_m=0.012, truncation_neg_m=0.006, integrate_color=False,
                             integration_threads=threads)
         volume = allocate_volume([-0.06, -0.06, config.support_clearance_m], [0.11, 0.06, 0.11], config=config)
-        for T in poses:
-            integrate(volume, render_depth(camera, T, spheres=[SPHERE], boxes=[BOX], plane_z=0.0), camera, T,
-                      config=config)
+        with integration_pool(config) if shared_pool else contextlib.nullcontext() as pool:
+            for T in poses:
+                integrate(volume, render_depth(camera, T, spheres=[SPHERE], boxes=[BOX], plane_z=0.0), camera, T,
+                          config=config, pool=pool)
         volumes.append(volume)
     assert np.count_nonzero(volumes[0].weight) > 0
+    for other in volumes[1:]:  # own threads per frame, and one pool lent to every frame
+        np.testing.assert_array_equal(volumes[0].sdf, other.sdf)
+        np.testing.assert_array_equal(volumes[0].weight, other.weight)
+
+
+def test_missing_depth_as_nan_inf_or_negative_is_skipped_like_zero():
+    """The kernels read raw depth (no NaN scrub per frame): NaN, +-inf and negative pixels must fuse
+    exactly as 0 (no data) does, whatever fastmath assumes."""
+    camera = small_camera(320, 240)
+    T = orbit_poses([0.02, 0.0, 0.04], radius=0.45, elevations_deg=[40], count=1)[0]
+    depth = render_depth(camera, T, spheres=[SPHERE], boxes=[BOX], plane_z=0.0).astype(np.float32)
+    holes = np.zeros(depth.shape, dtype=bool)
+    holes[::3, ::2] = True
+    holes[100:140, 150:200] = True  # a large hole across the object as well
+    marked = depth.copy()
+    codes = np.array([np.nan, np.inf, -np.inf, -0.5], dtype=np.float32)
+    marked[holes] = codes[np.arange(holes.sum()) % len(codes)]
+    zeroed = np.where(holes, np.float32(0.0), depth)
+    config = TSDFConfig(voxel_size_m=0.003, truncation_m=0.012, truncation_neg_m=0.006, integrate_color=False,
+                        integration_threads=1)
+    volumes = []
+    for image in (zeroed, marked):
+        volume = allocate_volume([-0.06, -0.06, config.support_clearance_m], [0.11, 0.06, 0.11], config=config)
+        integrate(volume, image, camera, T, config=config)
+        volumes.append(volume)
+    assert np.count_nonzero(volumes[0].weight) > 0
+    assert np.all(np.isfinite(volumes[1].sdf)) and np.all(np.isfinite(volumes[1].weight))
     np.testing.assert_array_equal(volumes[0].sdf, volumes[1].sdf)
     np.testing.assert_array_equal(volumes[0].weight, volumes[1].weight)
 

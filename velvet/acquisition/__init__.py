@@ -5,11 +5,13 @@ Public API (CONTRACTS.md)::
 
     from velvet.acquisition import (MarkerMap, RegisteredView, Registration, AcquisitionConfig,
                                     build_marker_map, register_views)
+
+The graph functions (and gtsam with them) load on first use, so that ``velvet markers`` can start
+reading images before gtsam and numba are imported.
 """
 
 from .config import AcquisitionConfig
 from .detection import FrameDetections, MarkerDetection, detect_markers, load_dictionary, make_detector
-from .graph import register_with_map, solve_marker_graph
 from .markermap import MarkerMap, RegisteredView, Registration
 from .observation import MarkerObservation, RejectedObservation, observe_marker
 from .pipeline import ObservationSet, build_marker_map, collect_observations, register_views
@@ -34,3 +36,14 @@ __all__ = [
     "solve_marker_graph",
     "register_with_map",
 ]
+
+
+_LAZY = {"register_with_map": "graph", "solve_marker_graph": "graph"}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        from importlib import import_module
+
+        return getattr(import_module(f".{_LAZY[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

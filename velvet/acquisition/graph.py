@@ -33,7 +33,6 @@ from typing import Sequence
 
 import gtsam
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from .. import geometry
 from ..camera import PinholeCamera
@@ -98,7 +97,7 @@ def medoid_pose(poses: Sequence[np.ndarray]) -> np.ndarray:
 
 def _batch_log_se3(T: np.ndarray) -> np.ndarray:
     """(K, 6) twists (omega, v) of a (K, 4, 4) stack; the batched form of geometry.log_se3."""
-    omega = Rotation.from_matrix(T[:, :3, :3]).as_rotvec()
+    omega = geometry.matrix_to_rotvec(T[:, :3, :3])
     theta = np.linalg.norm(omega, axis=1)
     W = np.zeros((len(T), 3, 3))
     W[:, 0, 1], W[:, 0, 2] = -omega[:, 2], omega[:, 1]

@@ -64,7 +64,6 @@ import numpy as np
 
 from .. import geometry
 from ..camera import PinholeCamera
-from . import _kernels
 from .config import AcquisitionConfig
 from .detection import MarkerDetection
 
@@ -141,6 +140,14 @@ class RejectedObservation:
     marker_id: int
     reason: str
     corner_scale: float | None = None
+
+
+def _compiled():
+    """The numba kernels, imported on first use: numba and the cached kernels take about 0.8 s to
+    load in a fresh process, which collect_observations overlaps with reading the first images."""
+    from . import _kernels
+
+    return _kernels
 
 
 def marker_corners_marker(length_m: float) -> np.ndarray:
@@ -222,7 +229,7 @@ def ippe_solutions(corners_px: np.ndarray, length_m: float, K: np.ndarray) -> tu
 def corner_residual_rms_px(T_camera_marker: np.ndarray, corners_px: np.ndarray, length_m: float,
                            camera: PinholeCamera) -> float:
     """RMS (px) of the corner reprojection error of a pose against (4, 2) undistorted corners."""
-    return float(_kernels.corner_rms(np.ascontiguousarray(T_camera_marker, dtype=np.float64),
+    return float(_compiled().corner_rms(np.ascontiguousarray(T_camera_marker, dtype=np.float64),
                                      marker_corners_marker(length_m),
                                      np.ascontiguousarray(corners_px, dtype=np.float64),
                                      float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy)))
@@ -282,7 +289,7 @@ def _depth_plane(corners_px, length_m, depth_m, camera, depth_quantum_m, config)
     """Sample the depth image over the marker and fit its plane (None: too few valid samples)."""
     obj = marker_corners_marker(length_m)[:, :2].astype(np.float32)
     H = cv2.getPerspectiveTransform(obj, np.asarray(corners_px, dtype=np.float32))
-    p, information, rays, z, ok = _kernels.sample_and_fit(
+    p, information, rays, z, ok = _compiled().sample_and_fit(
         np.ascontiguousarray(H, dtype=np.float64), np.ascontiguousarray(corners_px, dtype=np.float64),
         float(length_m), float(config.depth_sample_fraction), DEPTH_GRID_MIN, int(config.depth_grid_max),
         np.ascontiguousarray(depth_m, dtype=np.float32), float(camera.fx), float(camera.fy), float(camera.cx),
@@ -311,7 +318,7 @@ def _refine(T0, corners_marker, corners_px, plane, sigma_px, camera, *, fit_scal
     else:
         sqrt_info, plane_p = np.zeros((3, 3)), np.zeros(3)
     n_params = 7 if fit_scale else 6
-    T, scale, H, ok = _kernels.refine(np.ascontiguousarray(T0, dtype=np.float64), corners_marker,
+    T, scale, H, ok = _compiled().refine(np.ascontiguousarray(T0, dtype=np.float64), corners_marker,
                                       np.ascontiguousarray(corners_px, dtype=np.float64), float(camera.fx),
                                       float(camera.fy), float(camera.cx), float(camera.cy), float(sigma_px),
                                       plane is not None, plane_p, sqrt_info, bool(fit_scale),

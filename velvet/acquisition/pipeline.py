@@ -23,7 +23,6 @@ from ..progress import track
 from ..viz import NullRecorder, Recorder
 from .config import AcquisitionConfig
 from .detection import FrameDetections, detect_markers, load_dictionary, make_detector, split_detections
-from .graph import register_with_map, solve_marker_graph
 from .markermap import MarkerMap, Registration
 from .observation import MarkerObservation, RejectedObservation, marker_corners_marker, observe_marker
 
@@ -37,9 +36,11 @@ _BAD_RGB = (230, 40, 40)
 #: Log the colour image with its detections for every n-th frame only (images dominate .rrd size).
 RERUN_IMAGE_EVERY = 5
 #: Reader threads (image decoding and detection release the GIL, so they run in parallel with each
-#: other and with the observation model) and how many frames they may work ahead (~2 MB a frame).
+#: other and with the observation model) and how many frames they may work ahead (~2 MB a frame at
+#: 640 x 480). 24 frames keep the readers busy while the main thread loads the numba kernels of the
+#: first observation (about 0.5 s in a fresh process).
 READER_THREADS = 2
-READ_AHEAD = 4
+READ_AHEAD = 24
 
 
 @dataclass(frozen=True)
@@ -169,6 +170,9 @@ def collect_observations(dataset, *, config: AcquisitionConfig = AcquisitionConf
                    want_depth=config.use_depth, want_color=recorder.enabled)
     with ThreadPoolExecutor(max_workers=READER_THREADS, thread_name_prefix="velvet-markers-read") as pool:
         pending = deque(pool.submit(read, i) for i in frames[:READ_AHEAD])
+        # gtsam, for the graph that follows, imports while the readers decode the first frames (in a
+        # fresh process that and the numba kernels' first load would otherwise delay the readers)
+        from . import graph  # noqa: F401
         upcoming = iter(frames[READ_AHEAD:])
         for _ in track(range(len(frames)), description="detecting markers", total=len(frames), unit="frame"):
             frame = pending.popleft().result()
@@ -281,6 +285,8 @@ def _check_any(obs_set: ObservationSet, dataset, spec) -> None:
 def build_marker_map(dataset, *, config: AcquisitionConfig = AcquisitionConfig(),
                      recorder: Recorder = NullRecorder()) -> Registration:
     """Marker map and every view's pose from one sequence (training or single-sequence mode)."""
+    from .graph import solve_marker_graph
+
     spec = _marker_spec(dataset)
     obs_set = collect_observations(dataset, config=config, recorder=recorder)
     _check_any(obs_set, dataset, spec)
@@ -299,6 +305,8 @@ def build_marker_map(dataset, *, config: AcquisitionConfig = AcquisitionConfig()
 def register_views(dataset, marker_map: MarkerMap, *, config: AcquisitionConfig = AcquisitionConfig(),
                    recorder: Recorder = NullRecorder()) -> Registration:
     """T_world_camera of every view of ``dataset`` that sees a marker of the fixed ``marker_map``."""
+    from .graph import register_with_map
+
     spec = _marker_spec(dataset)
     if spec.dictionary != marker_map.dictionary:
         raise AcquisitionError(f"{dataset.root / 'markers.json'}: dictionary {spec.dictionary} differs from the map's "

@@ -10,8 +10,9 @@
 from .config import MeshConfig, TrackerConfig, TSDFConfig
 from .marching import marching_tetrahedra
 from .meshing import MeshResult, extract_mesh, is_watertight
-from .volume import IntegrationStats, TSDFVolume, allocate_volume, integrate, raycast, sample_sdf, volume_memory_bytes
+from .volume import (IntegrationStats, TSDFVolume, allocate_volume, integrate, integration_pool, raycast, sample_sdf,
+                     volume_memory_bytes)
 
 __all__ = ["TSDFConfig", "TrackerConfig", "MeshConfig", "TSDFVolume", "IntegrationStats", "allocate_volume",
-           "integrate", "raycast", "sample_sdf", "volume_memory_bytes", "marching_tetrahedra", "extract_mesh",
+           "integrate", "integration_pool", "raycast", "sample_sdf", "volume_memory_bytes", "marching_tetrahedra", "extract_mesh",
            "MeshResult", "is_watertight"]

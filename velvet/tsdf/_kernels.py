@@ -30,6 +30,11 @@ BLOCK = 8
 #: at 0.6 m, so its depth range is read from 4-9 tiles; 8 px tiles widen the range at silhouettes, and a
 #: walk of every pixel's band segment (exact, tried) cost more than it saved).
 TILE = 4
+#: fastmath without 'nnan' and 'ninf' for the kernels that read depth: missing depth is 0, NaN or inf in
+#: the caller's image and the depth-tile maps start at +-inf, and the kernels rely on comparisons with
+#: those being false. With the full fastmath set LLVM may assume they never occur, which made a NaN
+#: scrub of every frame necessary (np.nan_to_num: 2 ms of a 10 ms frame, measured here).
+FASTMATH_NAN_SAFE = {"nsz", "arcp", "contract", "afn", "reassoc"}
 
 
 @contextlib.contextmanager
@@ -44,24 +49,36 @@ def threads(count: int):
         numba.set_num_threads(previous)
 
 
-@njit(cache=CACHE, parallel=PARALLEL, fastmath=True, nogil=True)
+@njit(cache=CACHE, fastmath=FASTMATH_NAN_SAFE, nogil=True)
 def depth_tiles(depth, depth_min, depth_max, tile, tmin, tmax, ty0, ty1):
     """Fill rows [ty0, ty1) of the (th, tw) maps ``tmin`` / ``tmax`` with the min and max valid depth per
-    tile of ``tile`` x ``tile`` pixels (inf / -inf when none)."""
+    tile of ``tile`` x ``tile`` pixels (inf / -inf when none).
+
+    Two passes per row of tiles: a running min / max down the columns, elementwise over each image row
+    and branch-free so that LLVM vectorises it, then the min / max over each tile's columns (0.42 ms
+    against 1.0 ms for a walk of each tile, 640 x 480, measured here).
+    """
     h, w = depth.shape
     tw = tmin.shape[1]
-    for ty in prange(ty0, ty1):
+    inf = np.float32(np.inf)
+    column_min = np.empty(w, np.float32)
+    column_max = np.empty(w, np.float32)
+    for ty in range(ty0, ty1):
+        column_min[:] = inf
+        column_max[:] = -inf
+        for v in range(ty * tile, min(h, (ty + 1) * tile)):
+            row = depth[v]
+            for u in range(w):
+                d = row[u]
+                valid = (d >= depth_min) & (d <= depth_max)  # false for NaN: no data
+                column_min[u] = min(column_min[u], d if valid else inf)
+                column_max[u] = max(column_max[u], d if valid else -inf)
         for tx in range(tw):
-            lo = np.float32(np.inf)
-            hi = np.float32(-np.inf)
-            for v in range(ty * tile, min(h, (ty + 1) * tile)):
-                for u in range(tx * tile, min(w, (tx + 1) * tile)):
-                    d = depth[v, u]
-                    if d >= depth_min and d <= depth_max:
-                        if d < lo:
-                            lo = d
-                        if d > hi:
-                            hi = d
+            lo = inf
+            hi = -inf
+            for u in range(tx * tile, min(w, (tx + 1) * tile)):
+                lo = min(lo, column_min[u])
+                hi = max(hi, column_max[u])
             tmin[ty, tx] = lo
             tmax[ty, tx] = hi
 
@@ -122,7 +139,7 @@ def box_in_band(lo0, lo1, lo2, hi0, hi1, hi2, R, t, fx, fy, cx, cy, width, heigh
     return zmin <= dhi + trunc_neg and zmax >= dlo - trunc_pos
 
 
-@njit(cache=CACHE, parallel=PARALLEL, fastmath=True, nogil=True)
+@njit(cache=CACHE, parallel=PARALLEL, fastmath=FASTMATH_NAN_SAFE, nogil=True)
 def active_blocks(dims, origin, voxel_size, R, t, fx, fy, cx, cy, width, height, tmin, tmax, tile,
                   trunc_pos, trunc_neg, block, flags, bi0, bi1):
     """Set flags[bi, bj, bk] (a (nbx, nby, nbz) uint8 array) for the blocks with bi0 <= bi < bi1 whose
@@ -149,7 +166,7 @@ def active_blocks(dims, origin, voxel_size, R, t, fx, fy, cx, cy, width, height,
                     flags[bi, bj, bk] = 0
 
 
-@njit(cache=CACHE, parallel=PARALLEL, fastmath=True, nogil=True)
+@njit(cache=CACHE, parallel=PARALLEL, fastmath=FASTMATH_NAN_SAFE, nogil=True)
 def integrate_blocks(sdf, weight, color, use_color, blocks, origin, voxel_size, R, t, fx, fy, cx, cy,
                      depth, image, depth_min, depth_max, trunc_pos, trunc_neg, max_weight, inverse_square,
                      block, tmin, tmax, tile, subdivide):

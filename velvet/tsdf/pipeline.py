@@ -25,7 +25,7 @@ from ..viz import NullRecorder, Recorder
 from .config import TSDFConfig
 from .marching import marching_tetrahedra
 from .tracker import TrackingResult, refine_pose
-from .volume import TSDFVolume, integrate
+from .volume import TSDFVolume, integrate, integration_pool
 
 log = logging.getLogger(__name__)
 
@@ -108,45 +108,46 @@ def fuse_views(dataset, views: Sequence[tuple[int, np.ndarray]], volume: TSDFVol
     skipped: dict[int, str] = {}
     t_read = t_track = t_integrate = 0.0
     fused = 0
-    for index, T_world_camera in track(views, description="fusing views", total=len(views), unit="view"):
-        t0 = time.perf_counter()
-        frame = dataset[index]
-        t1 = time.perf_counter()
-        t_read += t1 - t0
-        fraction = valid_depth_fraction(frame.depth_m, config)
-        if fraction < _MIN_VALID_DEPTH_FRACTION:
-            skipped[int(index)] = (f"no valid depth ({100 * fraction:.2f}% of pixels within "
-                                   f"{config.depth_min_m}-{config.depth_max_m} m)")
-            log.warning("view %d skipped: %s", index, skipped[int(index)])
-            continue
-        T = np.asarray(T_world_camera, dtype=np.float64)
-        if track_on and fused >= _TRACK_AFTER_VIEWS:
-            result = refine_pose(volume, frame.depth_m, camera, T, config=config.tracker,
-                                 depth_range_m=(config.depth_min_m, config.depth_max_m))
-            tracking[int(index)] = result
-            T = result.T_world_camera
-            if result.flagged:
-                log.warning("view %d: large tracker correction %.1f mm / %.2f deg (%s)", index,
-                            1000 * result.translation_m, np.rad2deg(result.rotation_rad),
-                            "applied" if result.accepted else "not applied: " + result.reason)
-        t2 = time.perf_counter()
-        t_track += t2 - t1
-        stats = integrate(volume, frame.depth_m, camera, T, config=config, color=frame.color)
-        t_integrate += time.perf_counter() - t2
-        poses[int(index)] = T
-        if stats.voxels_updated == 0:
-            log.info("view %d: no voxel of the box in its truncation band", index)
-        fused += 1
-        if recorder.enabled:
-            recorder.set_frame(int(index))
-            recorder.transform(f"world/cameras/{index}", T)
-            if int(index) in tracking:
-                recorder.scalar("tsdf/tracker/correction_mm", 1000 * tracking[int(index)].translation_m)
-            if fused % _RERUN_SURFACE_EVERY == 0:  # the raw surface (no clean-up: cheap)
-                partial = marching_tetrahedra(volume.sdf, weight=volume.weight, voxel_size=volume.voxel_size_m,
-                                              origin=volume.origin_volume)
-                if not partial.is_empty:
-                    recorder.mesh("world/tsdf/surface", *_world_mesh(partial, volume))
+    with integration_pool(config) as pool:  # one set of helper threads for every view
+        for index, T_world_camera in track(views, description="fusing views", total=len(views), unit="view"):
+            t0 = time.perf_counter()
+            frame = dataset[index]
+            t1 = time.perf_counter()
+            t_read += t1 - t0
+            fraction = valid_depth_fraction(frame.depth_m, config)
+            if fraction < _MIN_VALID_DEPTH_FRACTION:
+                skipped[int(index)] = (f"no valid depth ({100 * fraction:.2f}% of pixels within "
+                                       f"{config.depth_min_m}-{config.depth_max_m} m)")
+                log.warning("view %d skipped: %s", index, skipped[int(index)])
+                continue
+            T = np.asarray(T_world_camera, dtype=np.float64)
+            if track_on and fused >= _TRACK_AFTER_VIEWS:
+                result = refine_pose(volume, frame.depth_m, camera, T, config=config.tracker,
+                                     depth_range_m=(config.depth_min_m, config.depth_max_m))
+                tracking[int(index)] = result
+                T = result.T_world_camera
+                if result.flagged:
+                    log.warning("view %d: large tracker correction %.1f mm / %.2f deg (%s)", index,
+                                1000 * result.translation_m, np.rad2deg(result.rotation_rad),
+                                "applied" if result.accepted else "not applied: " + result.reason)
+            t2 = time.perf_counter()
+            t_track += t2 - t1
+            stats = integrate(volume, frame.depth_m, camera, T, config=config, color=frame.color, pool=pool)
+            t_integrate += time.perf_counter() - t2
+            poses[int(index)] = T
+            if stats.voxels_updated == 0:
+                log.info("view %d: no voxel of the box in its truncation band", index)
+            fused += 1
+            if recorder.enabled:
+                recorder.set_frame(int(index))
+                recorder.transform(f"world/cameras/{index}", T)
+                if int(index) in tracking:
+                    recorder.scalar("tsdf/tracker/correction_mm", 1000 * tracking[int(index)].translation_m)
+                if fused % _RERUN_SURFACE_EVERY == 0:  # the raw surface (no clean-up: cheap)
+                    partial = marching_tetrahedra(volume.sdf, weight=volume.weight, voxel_size=volume.voxel_size_m,
+                                                  origin=volume.origin_volume)
+                    if not partial.is_empty:
+                        recorder.mesh("world/tsdf/surface", *_world_mesh(partial, volume))
     if not poses:
         raise ReconstructionError(
             f"{dataset.root}: none of the {len(views)} registered view(s) could be fused "

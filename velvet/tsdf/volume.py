@@ -33,7 +33,7 @@ from .config import TSDFConfig
 
 log = logging.getLogger(__name__)
 
-__all__ = ["TSDFVolume", "IntegrationStats", "allocate_volume", "volume_memory_bytes", "integrate",
+__all__ = ["TSDFVolume", "IntegrationStats", "allocate_volume", "volume_memory_bytes", "integrate", "integration_pool",
            "sample_sdf", "raycast"]
 
 #: Bytes per voxel: float32 SDF + float32 weight (+ 3 uint8 colour).
@@ -147,21 +147,51 @@ def allocate_volume(box_min_volume: np.ndarray, box_max_volume: np.ndarray, *, c
     )
 
 
+def integration_pool(config: TSDFConfig = TSDFConfig()):
+    """Helper threads for a sequence of :func:`integrate` calls (a context manager).
+
+    Passing it as ``pool=`` saves starting threads for every frame (about 0.2 ms of a 6 ms frame,
+    measured here); without threads to spare (``integration_threads`` 1, or one CPU) it gives None.
+    """
+    if config.integration_threads == 1:
+        return contextlib.nullcontext()
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cpus = os.cpu_count() or 1
+    helpers = (config.integration_threads or cpus) - 1
+    if helpers < 1:
+        return contextlib.nullcontext()
+    return ThreadPoolExecutor(max_workers=helpers, thread_name_prefix="velvet-tsdf")
+
+
 def integrate(volume: TSDFVolume, depth_m: np.ndarray, camera: PinholeCamera, T_world_camera: np.ndarray, *,
-              config: TSDFConfig = TSDFConfig(), color: np.ndarray | None = None) -> IntegrationStats:
-    """Fuse one depth image (H, W) float32 metres (0 / NaN = none) seen from ``T_world_camera`` into ``volume``.
+              config: TSDFConfig = TSDFConfig(), color: np.ndarray | None = None,
+              pool: ThreadPoolExecutor | None = None) -> IntegrationStats:
+    """Fuse one depth image (H, W) float32 metres (0, NaN, inf or negative = none) seen from ``T_world_camera``
+    into ``volume``.
 
     ``color`` (H, W, 3) uint8 RGB registered to the depth is averaged into the volume's colour when both
-    exist. Updates ``volume.sdf``, ``volume.weight`` (and ``volume.color``) in place.
+    exist. Updates ``volume.sdf``, ``volume.weight`` (and ``volume.color``) in place. ``pool`` (from
+    :func:`integration_pool`) lends the helper threads; without it each call starts its own.
     """
-    depth = np.ascontiguousarray(np.nan_to_num(np.asarray(depth_m, dtype=np.float32), nan=0.0))
+    depth = np.ascontiguousarray(depth_m, dtype=np.float32)  # NaN / inf / <= 0: no data, the kernels skip them
     if depth.shape != camera.shape:
         raise ReconstructionError(f"depth image of shape {depth.shape} does not match the camera's {camera.shape}")
     with _kernels.threads(config.threads):
-        return _integrate(volume, depth, camera, T_world_camera, config=config, color=color)
+        workers = integration_workers(config.integration_threads)
+        if workers == 1:
+            return _integrate(volume, depth, camera, T_world_camera, config=config, color=color, pool=None,
+                              workers=1)
+        if pool is not None:
+            return _integrate(volume, depth, camera, T_world_camera, config=config, color=color, pool=pool,
+                              workers=workers)
+        with ThreadPoolExecutor(max_workers=workers - 1) as own_pool:
+            return _integrate(volume, depth, camera, T_world_camera, config=config, color=color, pool=own_pool,
+                              workers=workers)
 
 
-def _integrate(volume, depth, camera, T_world_camera, *, config, color):
+def _integrate(volume, depth, camera, T_world_camera, *, config, color, pool, workers):
     T_camera_volume = geometry.invert(T_world_camera) @ volume.T_world_volume
     R = np.ascontiguousarray(T_camera_volume[:3, :3])
     t = np.ascontiguousarray(T_camera_volume[:3, 3])
@@ -201,16 +231,14 @@ def _integrate(volume, depth, camera, T_world_camera, *, config, color):
             volume.truncation_m, volume.truncation_neg_m, config.max_weight, config.weight_mode == "inverse_square",
             _kernels.BLOCK, tmin, tmax, tile, True))
 
-    workers = integration_workers(config.integration_threads)
-    with ThreadPoolExecutor(max_workers=workers - 1) if workers > 1 else contextlib.nullcontext() as pool:
-        _run_chunks(pool, workers - 1, tiles, _ranges(shape_tiles[0], workers))
-        _run_chunks(pool, workers - 1, cull, _ranges(flags.shape[0], workers))
-        blocks = np.argwhere(flags).astype(np.int64)
-        updated = 0
-        if len(blocks):
-            pieces = (np.array_split(blocks, _CHUNKS_PER_THREAD * workers)
-                      if len(blocks) >= _MIN_BLOCKS_PER_THREAD * workers else [blocks])
-            updated = _run_chunks(pool, workers - 1, fuse, pieces)
+    _run_chunks(pool, workers - 1, tiles, _ranges(shape_tiles[0], workers))
+    _run_chunks(pool, workers - 1, cull, _ranges(flags.shape[0], workers))
+    blocks = np.argwhere(flags).astype(np.int64)
+    updated = 0
+    if len(blocks):
+        pieces = (np.array_split(blocks, _CHUNKS_PER_THREAD * workers)
+                  if len(blocks) >= _MIN_BLOCKS_PER_THREAD * workers else [blocks])
+        updated = _run_chunks(pool, workers - 1, fuse, pieces)
     return IntegrationStats(blocks_active=len(blocks), blocks_total=int(flags.size), voxels_updated=updated)
 
 
