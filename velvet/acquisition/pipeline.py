@@ -36,11 +36,19 @@ _BAD_RGB = (230, 40, 40)
 #: Log the colour image with its detections for every n-th frame only (images dominate .rrd size).
 RERUN_IMAGE_EVERY = 5
 #: Reader threads (image decoding and detection release the GIL, so they run in parallel with each
-#: other and with the observation model) and how many frames they may work ahead (~2 MB a frame at
-#: 640 x 480). 24 frames keep the readers busy while the main thread loads the numba kernels of the
-#: first observation (about 0.5 s in a fresh process).
+#: other and with the observation model) and how far they may work ahead: as many frames as fit in
+#: READ_AHEAD_BYTES of decoded images (52 depth frames at 640 x 480), at least READ_AHEAD_MIN. In a
+#: fresh process the main thread spends about 0.9 s loading numba and the compiled kernels at the
+#: first observation; a deep read-ahead keeps the readers busy meanwhile (24 frames let them idle).
 READER_THREADS = 2
-READ_AHEAD = 24
+READ_AHEAD_BYTES = 64 * 2**20
+READ_AHEAD_MIN = 4
+
+
+def _read_ahead(camera: PinholeCamera, *, want_color: bool) -> int:
+    """Frames the readers may decode ahead of the observation model (see READ_AHEAD_BYTES)."""
+    frame_bytes = camera.width * camera.height * (4 + (3 if want_color else 0))  # float32 depth (+ RGB)
+    return max(READ_AHEAD_MIN, READ_AHEAD_BYTES // frame_bytes)
 
 
 @dataclass(frozen=True)
@@ -155,7 +163,7 @@ def collect_observations(dataset, *, config: AcquisitionConfig = AcquisitionConf
 
     Depth is read only for frames with detections (and only when ``config.use_depth``). Reading and
     detection (OpenCV, which releases the GIL) run on ``READER_THREADS`` reader threads up to
-    ``READ_AHEAD`` frames ahead of the observation model (Python and numba), so they overlap on a
+    ``_read_ahead`` frames ahead of the observation model (Python and numba), so they overlap on a
     multi-core machine; frames are consumed in order and the result does not depend on it.
     """
     spec = _marker_spec(dataset)
@@ -169,11 +177,12 @@ def collect_observations(dataset, *, config: AcquisitionConfig = AcquisitionConf
     read = partial(_read_and_detect, dataset, detectors=_Detectors(partial(make_detector, dictionary, config=config)), spec=spec,
                    want_depth=config.use_depth, want_color=recorder.enabled)
     with ThreadPoolExecutor(max_workers=READER_THREADS, thread_name_prefix="velvet-markers-read") as pool:
-        pending = deque(pool.submit(read, i) for i in frames[:READ_AHEAD])
+        read_ahead = _read_ahead(camera, want_color=recorder.enabled)
+        pending = deque(pool.submit(read, i) for i in frames[:read_ahead])
         # gtsam, for the graph that follows, imports while the readers decode the first frames (in a
         # fresh process that and the numba kernels' first load would otherwise delay the readers)
         from . import graph  # noqa: F401
-        upcoming = iter(frames[READ_AHEAD:])
+        upcoming = iter(frames[read_ahead:])
         for _ in track(range(len(frames)), description="detecting markers", total=len(frames), unit="frame"):
             frame = pending.popleft().result()
             following = next(upcoming, None)
