@@ -154,3 +154,26 @@ def test_remove_small_components_keeps_the_object():
     assert len(cleaned.faces) < len(mesh.faces)
     assert is_watertight(cleaned)
     assert np.all(np.linalg.norm(cleaned.vertices - (n - 1) / 2.0, axis=1) < 15.0)
+
+
+def test_decimation_keeps_a_sphere_closed_on_its_surface_with_its_colours():
+    n, r = 60, 20.0
+    g = _grid(n)
+    sdf = np.sqrt((g**2).sum(0)) - r
+    dense = marching_tetrahedra(sdf, weight=np.ones_like(sdf))
+    centre = (n - 1) / 2
+    colors = np.where(dense.vertices[:, 2:3] > centre, [[255, 0, 0]], [[0, 0, 255]]).astype(np.uint8)
+    dense = Mesh(dense.vertices, dense.faces, colors)
+    small = decimate(dense, target_faces=3000)
+    assert 2500 <= len(small.faces) <= 3000
+    assert len(np.unique(small.faces)) == len(small.vertices), "no unreferenced vertex"
+    _check_closed(small, euler=2)
+    # 15x fewer faces; the vertices stay on the sphere (a small fraction of a voxel)
+    radial = np.abs(np.linalg.norm(small.vertices - centre, axis=1) - r)
+    assert radial.max() < 0.1
+    # colours follow the vertices (averaged where collapses merge them): red on top, blue below
+    top = small.vertices[:, 2] > centre + 2
+    bottom = small.vertices[:, 2] < centre - 2
+    assert np.all(small.vertex_colors[top, 0] > small.vertex_colors[top, 2])
+    assert np.all(small.vertex_colors[bottom, 2] > small.vertex_colors[bottom, 0])
+    assert decimate(dense, target_faces=0) is dense and decimate(small, target_faces=10**6) is small
