@@ -155,11 +155,7 @@ def integration_pool(config: TSDFConfig = TSDFConfig()):
     """
     if config.integration_threads == 1:
         return contextlib.nullcontext()
-    try:
-        cpus = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        cpus = os.cpu_count() or 1
-    helpers = (config.integration_threads or cpus) - 1
+    helpers = (config.integration_threads or _usable_cpus()) - 1
     if helpers < 1:
         return contextlib.nullcontext()
     return ThreadPoolExecutor(max_workers=helpers, thread_name_prefix="velvet-tsdf")
@@ -272,15 +268,20 @@ def _run_chunks(pool, helper_threads, job, chunks) -> int:
     return total + sum(f.result() for f in helpers)
 
 
+def _usable_cpus() -> int:
+    """CPUs this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
 def integration_workers(requested: int) -> int:
     """Threads for :func:`integrate`: ``requested``, or with 0 the CPUs this process may use that other
     processes leave idle (the 1-minute load average, counting this process as one), at least 1."""
     if requested > 0:
         return requested
-    try:
-        cpus = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        cpus = os.cpu_count() or 1
+    cpus = _usable_cpus()
     try:
         others = max(0.0, os.getloadavg()[0] - _OWN_LOAD)
     except OSError:  # load average unavailable
