@@ -274,3 +274,17 @@ def test_rotation_conversions_are_batched_and_exact_on_analytic_cases():
     assert np.linalg.norm(geometry.matrix_to_rotvec(half_turn)) == pytest.approx(np.pi, abs=1e-12)
     with pytest.raises(ValueError, match="quat_xyzw"):
         geometry.quat_xyzw_to_matrix(np.zeros(4))
+
+
+def test_log_se3_and_skew_are_batched():
+    rng = np.random.default_rng(0)
+    twists = np.concatenate([rng.normal(scale=1.0, size=(5, 3)), rng.normal(size=(5, 3))], axis=1)
+    twists[0, :3] = 0.0  # the small-angle branch inside a batch
+    stack = np.stack([geometry.exp_se3(x) for x in twists])
+    logs = geometry.log_se3(stack)
+    assert logs.shape == (5, 6)
+    for k in range(5):
+        np.testing.assert_allclose(logs[k], geometry.log_se3(stack[k]), atol=1e-12)
+    np.testing.assert_allclose(logs, twists, atol=1e-9)
+    W = geometry.skew(twists[:, 3:])
+    np.testing.assert_allclose(W @ twists[:, :3, None], np.cross(twists[:, 3:], twists[:, :3])[..., None], atol=1e-12)

@@ -116,10 +116,7 @@ def rotvec_to_matrix(rotvec: np.ndarray) -> np.ndarray:
     """(…, 3, 3) rotation matrices of (…, 3) rotation vectors (axis * angle, rad): Rodrigues."""
     w = np.asarray(rotvec, dtype=np.float64)
     theta = np.linalg.norm(w, axis=-1)[..., None, None]
-    W = np.zeros(w.shape[:-1] + (3, 3))
-    W[..., 0, 1], W[..., 0, 2] = -w[..., 2], w[..., 1]
-    W[..., 1, 0], W[..., 1, 2] = w[..., 2], -w[..., 0]
-    W[..., 2, 0], W[..., 2, 1] = -w[..., 1], w[..., 0]
+    W = skew(w)
     small = theta < 1e-6
     safe = np.where(small, 1.0, theta)
     # Below 1e-6 rad the Taylor terms beyond these are under 1e-13: exact in float64.
@@ -263,9 +260,13 @@ def interpolate(T_start: np.ndarray, T_end: np.ndarray, fraction: float | np.nda
 
 
 def skew(v: np.ndarray) -> np.ndarray:
-    """(3, 3) cross-product matrix [v]x, so that skew(a) @ b == cross(a, b)."""
-    x, y, z = np.asarray(v, dtype=np.float64)
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    """(…, 3, 3) cross-product matrices [v]x of (…, 3) vectors, so that skew(a) @ b == cross(a, b)."""
+    v = np.asarray(v, dtype=np.float64)
+    W = np.zeros(v.shape[:-1] + (3, 3))
+    W[..., 0, 1], W[..., 0, 2] = -v[..., 2], v[..., 1]
+    W[..., 1, 0], W[..., 1, 2] = v[..., 2], -v[..., 0]
+    W[..., 2, 0], W[..., 2, 1] = -v[..., 1], v[..., 0]
+    return W
 
 
 def exp_se3(twist: np.ndarray) -> np.ndarray:
@@ -290,16 +291,16 @@ def exp_se3(twist: np.ndarray) -> np.ndarray:
 
 
 def log_se3(T: np.ndarray) -> np.ndarray:
-    """Logarithm of a transform as a (6,) twist (omega, v); inverse of :func:`exp_se3`."""
+    """Logarithm of a (…, 4, 4) transform as a (…, 6) twist (omega, v); inverse of :func:`exp_se3`."""
     omega = to_rotvec(T)
-    theta = np.linalg.norm(omega)
+    theta = np.linalg.norm(omega, axis=-1)[..., None, None]
     W = skew(omega)
-    if theta < 1e-10:
-        V_inv = np.eye(3) - 0.5 * W
-    else:
-        half = theta / 2.0
-        V_inv = np.eye(3) - 0.5 * W + (1.0 - half / np.tan(half)) / theta**2 * (W @ W)
-    return np.concatenate([omega, V_inv @ translation_of(T)])
+    small = theta < 1e-10
+    safe = np.where(small, 1.0, theta)
+    # (1 - (theta/2) cot(theta/2)) / theta^2 -> 1/12 as theta -> 0
+    coef = np.where(small, 1.0 / 12.0, (1.0 - (safe / 2.0) / np.tan(safe / 2.0)) / safe**2)
+    V_inv = np.eye(3) - 0.5 * W + coef * (W @ W)
+    return np.concatenate([omega, np.einsum("...ij,...j->...i", V_inv, translation_of(T))], axis=-1)
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0), *,

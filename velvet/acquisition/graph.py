@@ -95,21 +95,6 @@ def medoid_pose(poses: Sequence[np.ndarray]) -> np.ndarray:
     return P[int(np.argmin((dt + MEDOID_METRES_PER_RADIAN * dr).sum(axis=1)))]
 
 
-def _batch_log_se3(T: np.ndarray) -> np.ndarray:
-    """(K, 6) twists (omega, v) of a (K, 4, 4) stack; the batched form of geometry.log_se3."""
-    omega = geometry.matrix_to_rotvec(T[:, :3, :3])
-    theta = np.linalg.norm(omega, axis=1)
-    W = np.zeros((len(T), 3, 3))
-    W[:, 0, 1], W[:, 0, 2] = -omega[:, 2], omega[:, 1]
-    W[:, 1, 0], W[:, 1, 2] = omega[:, 2], -omega[:, 0]
-    W[:, 2, 0], W[:, 2, 1] = -omega[:, 1], omega[:, 0]
-    half = theta / 2.0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        coef = np.where(theta < 1e-10, 1.0 / 12.0, (1.0 - half / np.tan(half)) / theta**2)
-    V_inv = np.eye(3)[None] - 0.5 * W + coef[:, None, None] * (W @ W)
-    return np.concatenate([omega, np.einsum("kij,kj->ki", V_inv, T[:, :3, 3])], axis=1)
-
-
 def batch_residuals(observations: Sequence[MarkerObservation], T_world_camera: np.ndarray, T_world_marker: np.ndarray,
                     *, extra_covariance: np.ndarray | None = None, camera: PinholeCamera | None = None) -> dict:
     """How far each observation is from solved poses, for K observations at once.
@@ -128,7 +113,7 @@ def batch_residuals(observations: Sequence[MarkerObservation], T_world_camera: n
                 "reprojection_sq_px2": np.zeros((0, 4))}
     measured = np.stack([o.T_camera_marker for o in observations])
     predicted = geometry.invert(T_world_camera) @ T_world_marker
-    error = _batch_log_se3(geometry.invert(measured) @ predicted)
+    error = geometry.log_se3(geometry.invert(measured) @ predicted)
     cov = np.stack([o.covariance for o in observations])
     if extra_covariance is not None:
         cov = cov + extra_covariance

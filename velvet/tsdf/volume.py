@@ -176,15 +176,12 @@ def integrate(volume: TSDFVolume, depth_m: np.ndarray, camera: PinholeCamera, T_
         raise ReconstructionError(f"depth image of shape {depth.shape} does not match the camera's {camera.shape}")
     with _kernels.threads(config.threads):
         workers = integration_workers(config.integration_threads)
-        if workers == 1:
-            return _integrate(volume, depth, camera, T_world_camera, config=config, color=color, pool=None,
-                              workers=1)
-        if pool is not None:
-            return _integrate(volume, depth, camera, T_world_camera, config=config, color=color, pool=pool,
-                              workers=workers)
-        with ThreadPoolExecutor(max_workers=workers - 1) as own_pool:
-            return _integrate(volume, depth, camera, T_world_camera, config=config, color=color, pool=own_pool,
-                              workers=workers)
+        if workers > 1 and pool is None:
+            with ThreadPoolExecutor(max_workers=workers - 1) as own_pool:
+                return _integrate(volume, depth, camera, T_world_camera, config=config, color=color,
+                                  pool=own_pool, workers=workers)
+        return _integrate(volume, depth, camera, T_world_camera, config=config, color=color,
+                          pool=pool if workers > 1 else None, workers=workers)
 
 
 def _integrate(volume, depth, camera, T_world_camera, *, config, color, pool, workers):
