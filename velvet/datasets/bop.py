@@ -25,8 +25,11 @@ destination and renamed into place, so an error never leaves half a scene.
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import logging
+import math
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,7 +41,7 @@ import numpy as np
 from .. import geometry
 from ..camera import PinholeCamera, RGBDFrame
 from ..errors import DatasetError
-from ..fileio import atomic_write_json
+from ..fileio import atomic_write_json, atomic_write_text
 from ..mesh import Mesh
 from ..progress import track
 from .recorded import (DEPTH_PLAUSIBLE_RANGE_M, DatasetWriter, publish_folder, read_color_image, stage_folder,
@@ -62,6 +65,11 @@ __all__ = [
     "read_bop_camera",
     "gt_info_from_masks",
     "convert_bop_scene",
+    "BopResult",
+    "BOP_RESULTS_HEADER",
+    "write_bop_results",
+    "read_bop_results",
+    "UNKNOWN_TIME_S",
 ]
 
 #: Depth unit the writer stores by default: 0.1 mm per stored unit (as BOP's YCB-V and T-LESS do):
@@ -703,6 +711,157 @@ class BopScene:
 def read_bop_scene(scene_dir: str | Path) -> BopScene:
     """Open and validate a BOP scene (reads JSON files only; pixels are loaded on demand)."""
     return BopScene(scene_dir)
+
+
+# ------------------------------------------------------------------------------------------- results CSV
+
+#: Columns of a BOP results file (BOP challenge format, one estimate per line).
+BOP_RESULTS_HEADER = ("scene_id", "im_id", "obj_id", "score", "R", "t", "time")
+#: A result's rotation is accepted as orthonormal (det +1) within this: the 9 values are printed with
+#: 9 significant digits, and estimators that re-orthonormalise loosely still pass.
+_RESULT_ROTATION_ATOL = 1e-4
+#: BOP's value of ``time`` when the run time of an image was not measured.
+UNKNOWN_TIME_S = -1.0
+
+
+@dataclass(frozen=True, eq=False)
+class BopResult:
+    """One pose estimate of a BOP results file (a line of the CSV), in SI units.
+
+    Attributes:
+        scene_id: BOP scene id (the scene folder's number).
+        im_id: image id within the scene.
+        obj_id: BOP object id of the estimate.
+        score: confidence, higher is better (used to rank estimates of the same object in an image).
+        R: (3, 3) float64 rotation of T_camera_object (model frame -> camera frame).
+        t_m: (3,) float64 translation of T_camera_object, metres (millimetres in the file).
+        time_s: seconds spent on the whole image (the same for every estimate of an image, as BOP
+            requires), or -1 when not measured.
+    """
+
+    scene_id: int
+    im_id: int
+    obj_id: int
+    score: float
+    R: np.ndarray
+    t_m: np.ndarray
+    time_s: float = UNKNOWN_TIME_S
+
+    @property
+    def T_camera_object(self) -> np.ndarray:
+        """(4, 4) float64 pose of the model in the camera frame, metres."""
+        return geometry.make_transform(self.R, self.t_m)
+
+    @classmethod
+    def from_pose(cls, scene_id: int, im_id: int, obj_id: int, score: float, T_camera_object: np.ndarray,
+                  time_s: float = UNKNOWN_TIME_S) -> "BopResult":
+        """A result from a (4, 4) T_camera_object in metres."""
+        T = np.asarray(T_camera_object, dtype=np.float64)
+        return cls(int(scene_id), int(im_id), int(obj_id), float(score), T[:3, :3].copy(), T[:3, 3].copy(),
+                   float(time_s))
+
+
+def _check_result(row: BopResult, source: str) -> None:
+    for name in ("scene_id", "im_id", "obj_id"):
+        value = getattr(row, name)
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+            raise DatasetError(f"{source}: {name} must be a non-negative integer, got {value!r}")
+    if row.obj_id < 1:
+        raise DatasetError(f"{source}: obj_id must be >= 1 (BOP object ids start at 1), got {row.obj_id}")
+    if not math.isfinite(float(row.score)):
+        raise DatasetError(f"{source}: score must be a finite number, got {row.score!r}")
+    time_s = float(row.time_s)
+    if not math.isfinite(time_s) or (time_s < 0 and time_s != UNKNOWN_TIME_S):
+        raise DatasetError(f"{source}: time must be seconds >= 0 or -1 (unknown), got {row.time_s!r}")
+    R = np.asarray(row.R, dtype=np.float64)
+    t = np.asarray(row.t_m, dtype=np.float64)
+    if R.shape != (3, 3) or t.shape != (3,):
+        raise DatasetError(f"{source}: R must be (3, 3) and t (3,), got {R.shape} and {t.shape}")
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+        raise DatasetError(f"{source}: R and t must be finite, got R={R.tolist()} t={t.tolist()}")
+    if not geometry.is_transform(geometry.make_transform(R, t), atol=_RESULT_ROTATION_ATOL):
+        raise DatasetError(f"{source}: R is not a rotation (orthonormal, det +1): {R.tolist()}; is it column-major "
+                           "or scaled?")
+
+
+def write_bop_results(path: str | Path, rows: Iterable[BopResult]) -> Path:
+    """Write pose estimates as a BOP results CSV (atomically); returns the path.
+
+    Format (BOP challenge): header ``scene_id,im_id,obj_id,score,R,t,time``, then one line per
+    estimate with R as 9 space-separated row-major values, t as 3 space-separated millimetres and
+    time in seconds (-1 = not measured). Raises DatasetError naming the offending row.
+    """
+    path = Path(path)
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(BOP_RESULTS_HEADER)
+    for index, row in enumerate(rows):
+        if not isinstance(row, BopResult):
+            raise DatasetError(f"{path}: row {index} is a {type(row).__name__}, expected a BopResult")
+        _check_result(row, f"{path}: row {index}")
+        R = np.asarray(row.R, dtype=np.float64).reshape(9)
+        t_mm = np.asarray(row.t_m, dtype=np.float64).reshape(3) * MM_PER_M
+        writer.writerow([int(row.scene_id), int(row.im_id), int(row.obj_id), repr(float(row.score)),
+                         " ".join(f"{v:.9g}" for v in R), " ".join(f"{v:.6f}" for v in t_mm),
+                         repr(float(row.time_s))])
+    return atomic_write_text(path, buffer.getvalue())
+
+
+def read_bop_results(path: str | Path) -> list[BopResult]:
+    """Read a BOP results CSV (see :func:`write_bop_results`) into BopResults in metres, file order.
+
+    Columns may come in any order (matched by the header); blank lines are skipped. Raises
+    DatasetError naming the file and line of anything malformed.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: results file not found") from None
+    except (OSError, UnicodeDecodeError) as error:
+        raise DatasetError(f"{path}: cannot be read as text ({error})") from None
+    reader = csv.reader(io.StringIO(text))
+    header = None
+    out: list[BopResult] = []
+    for line_no, fields in enumerate(reader, start=1):
+        if not fields or all(not f.strip() for f in fields):
+            continue
+        if header is None:
+            names = [f.strip() for f in fields]
+            missing = [c for c in BOP_RESULTS_HEADER if c not in names]
+            if missing:
+                raise DatasetError(f"{path}:{line_no}: header {','.join(names)!r} lacks {', '.join(missing)}; a BOP "
+                                   f"results file starts with {','.join(BOP_RESULTS_HEADER)}")
+            header = {name: names.index(name) for name in BOP_RESULTS_HEADER}
+            continue
+        source = f"{path}:{reader.line_num}"
+        if len(fields) < len(header):
+            raise DatasetError(f"{source}: {len(fields)} fields, expected {len(BOP_RESULTS_HEADER)} "
+                               f"({','.join(BOP_RESULTS_HEADER)})")
+        value = {name: fields[i].strip() for name, i in header.items()}
+        try:
+            ids = [int(value[name]) for name in ("scene_id", "im_id", "obj_id")]
+        except ValueError:
+            raise DatasetError(f"{source}: scene_id, im_id and obj_id must be integers, got "
+                               f"{value['scene_id']!r}, {value['im_id']!r}, {value['obj_id']!r}") from None
+        try:
+            score, time_s = float(value["score"]), float(value["time"])
+        except ValueError:
+            raise DatasetError(f"{source}: score and time must be numbers, got {value['score']!r} and "
+                               f"{value['time']!r}") from None
+        try:
+            R = np.array([float(v) for v in value["R"].split()], dtype=np.float64)
+            t_mm = np.array([float(v) for v in value["t"].split()], dtype=np.float64)
+        except ValueError:
+            raise DatasetError(f"{source}: R and t must be space-separated numbers") from None
+        if R.size != 9 or t_mm.size != 3:
+            raise DatasetError(f"{source}: R needs 9 values (row-major) and t 3 (mm), got {R.size} and {t_mm.size}")
+        row = BopResult(ids[0], ids[1], ids[2], score, R.reshape(3, 3), t_mm / MM_PER_M, time_s)
+        _check_result(row, source)
+        out.append(row)
+    if header is None:
+        raise DatasetError(f"{path}: empty; a BOP results file starts with the header {','.join(BOP_RESULTS_HEADER)}")
+    return out
 
 
 # --------------------------------------------------------------------------------------------- converting
