@@ -10,7 +10,7 @@ Python API (see each function's docstring)::
     objects.object_names() -> list[str];  objects.make_object(name) -> (Mesh, Texture)
 
 ``SynthConfig().ideal()`` switches the sensor model off. Rendering is an exact CPU ray-cast
-rasteriser (raster.py): depth at pixel centres in OpenCV's convention, supersampled colour.
+rasteriser (velvet.render.raster): depth at pixel centres in OpenCV's convention, supersampled colour.
 """
 
 from .generate import (SynthConfig, SynthObject, load_marker_layout, render_recording, synth_markers, synth_scan,

@@ -33,6 +33,7 @@ import numpy as np
 
 from ...errors import DatasetError
 from ...mesh import Mesh
+from ...render.scene import Texture
 
 log = logging.getLogger(__name__)
 
@@ -47,23 +48,6 @@ _ATLAS_PAD = 4
 _FACE_GRID_M = 0.005
 #: Angular steps of surfaces of revolution (about 2.8 degrees: chord error 0.1 mm at r = 0.1 m).
 _REVOLVE_STEPS = 128
-
-
-@dataclass(frozen=True, eq=False)
-class Texture:
-    """How a mesh looks: a texture image mapped by per-corner texture coordinates.
-
-    Attributes:
-        image: (H, W, 3) uint8 RGB.
-        face_uv: (F, 3, 2) float64 texel coordinates (column, row; texel centres at integers) of the
-            corners of each face of the mesh it belongs to.
-        corner_normals: (F, 3, 3) float64 unit shading normals at each face corner, object frame
-            (smooth on curved surfaces, the face normal on flat ones).
-    """
-
-    image: np.ndarray
-    face_uv: np.ndarray
-    corner_normals: np.ndarray
 
 
 _DIMENSIONS = {
