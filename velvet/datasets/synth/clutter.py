@@ -32,7 +32,7 @@ from ...fileio import atomic_write_json, to_jsonable
 from ...progress import track
 from ..bop import DEFAULT_BOP_DEPTH_SCALE_MM, BopObjectPose, BopSceneWriter, write_bop_camera, write_bop_models
 from .generate import SynthConfig, SynthObject, xtion_camera
-from .objects import object_names
+from .objects import object_names, object_symmetries
 from .scene import Surface, build_scene, make_marker_layout, make_table_surfaces, render, render_labels
 from .sensor import apply_color_model, sensor_depth
 
@@ -173,7 +173,12 @@ def synth_clutter(out: str | Path, *, config: ClutterConfig = ClutterConfig(), s
     staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
         write_bop_camera(staging, camera, depth_scale_mm=config.depth_scale_mm)
-        write_bop_models(staging / "models", {i: o.mesh for i, o in zip(obj_ids, objects)})
+        # shape symmetries of the built-ins (see object_symmetries for why shape, not texture); extra
+        # mesh objects have none declared
+        symmetries = {i: object_symmetries(o.name) for i, o in zip(obj_ids, objects[:len(object_names())])}
+        write_bop_models(staging / "models", {i: o.mesh for i, o in zip(obj_ids, objects)},
+                         symmetries_continuous={i: list(s.continuous) for i, s in symmetries.items()},
+                         symmetries_discrete={i: list(s.discrete) for i, s in symmetries.items()})
         scenes = {"isolated": [], "cluttered": []}
         targets = []
         scene_id = 0

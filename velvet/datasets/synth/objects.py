@@ -37,7 +37,8 @@ from ...render.scene import Texture
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Texture", "object_names", "make_object", "object_dimensions", "load_mesh_object", "texture_label"]
+__all__ = ["Texture", "ObjectSymmetries", "object_names", "make_object", "object_dimensions", "object_symmetries",
+           "load_mesh_object", "texture_label"]
 
 #: Texel size of the object textures, metres: 0.5 mm is finer than a pixel of a 570 px focal
 #: length camera at 0.3 m (0.53 mm), so textures never look blocky at scanning distances.
@@ -78,6 +79,94 @@ def object_dimensions(name: str) -> dict:
     """The parameters (metres) object ``name`` is built from."""
     _check_name(name)
     return dict(_DIMENSIONS[name])
+
+
+@dataclass(frozen=True, eq=False)
+class ObjectSymmetries:
+    """Symmetries of an object model in BOP's form, metres, object frame.
+
+    Attributes:
+        continuous: (axis (3,) unit, offset (3,) metres) pairs: the shape is unchanged by any rotation
+            about the line through ``offset`` along ``axis``. Two or more non-parallel axes through
+            one point mean every rotation about that point (a sphere).
+        discrete: (4, 4) float64 T_object_object transforms (not the identity) that leave the shape
+            unchanged; combined with the continuous ones as BOP does (discrete, then continuous).
+    """
+
+    continuous: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...] = ()
+    discrete: tuple[np.ndarray, ...] = ()
+
+    @property
+    def is_empty(self) -> bool:
+        return not self.continuous and not self.discrete
+
+    def as_dict(self) -> dict:
+        """The form the model database stores (``ObjectRecord.symmetries``): offsets and translations in
+        metres, discrete transforms as 16 row-major values."""
+        out: dict = {}
+        if self.continuous:
+            out["symmetries_continuous"] = [{"axis": [float(v) for v in a], "offset": [float(v) for v in o]}
+                                            for a, o in self.continuous]
+        if self.discrete:
+            out["symmetries_discrete"] = [[float(v) for v in np.asarray(T, dtype=np.float64).reshape(16)]
+                                          for T in self.discrete]
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict | None, *, source: str = "symmetries") -> "ObjectSymmetries":
+        """Inverse of :meth:`as_dict` (metres); ``None`` or ``{}`` is no symmetry."""
+        if not data:
+            return cls()
+        try:
+            continuous = tuple((tuple(float(v) for v in s["axis"]), tuple(float(v) for v in s["offset"]))
+                               for s in data.get("symmetries_continuous", []))
+            discrete = tuple(np.asarray(v, dtype=np.float64).reshape(4, 4)
+                             for v in data.get("symmetries_discrete", []))
+        except (KeyError, TypeError, ValueError) as error:
+            raise DatasetError(f"{source}: malformed symmetries ({error!r}); expected symmetries_continuous "
+                               "[{axis, offset}] and symmetries_discrete [[16 numbers]]") from None
+        if any(len(a) != 3 or len(o) != 3 for a, o in continuous):
+            raise DatasetError(f"{source}: a continuous symmetry needs a 3-vector axis and offset")
+        return cls(continuous, discrete)
+
+
+def _half_turn_about(axis: int, centre: np.ndarray) -> np.ndarray:
+    """T_object_object of a 180 degree rotation about coordinate axis ``axis`` through ``centre`` (metres)."""
+    R = -np.eye(3)
+    R[axis, axis] = 1.0
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = centre - R @ centre  # keeps the centre fixed
+    return T
+
+
+def object_symmetries(name: str) -> ObjectSymmetries:
+    """The shape symmetries of built-in object ``name``, derived from the dimensions it is built from.
+
+    Choice (BOP leaves it to the dataset): these are symmetries of the *shape*. The printed labels
+    (:func:`texture_label`, a different one on every face) would break every one of them, so a
+    texture-aware estimator can tell the poses apart, but depth-only metrics (ADD-S, VSD), depth-only
+    recognisers and grasping cannot, and the issue's acceptance criteria (ADD-S, MSSD) are stated on
+    the shape. Metrics that should honour the texture simply ignore them.
+
+    - boxes: half turns about z (through the base centre) and about x and y through the box centre
+      (z = height / 2): the 4-element symmetry group of a box with three different side lengths.
+    - keg and drum: any rotation about z (solids of revolution), and the half turn about x through
+      mid height (their profiles, rims and hoops are mirror-symmetric top to bottom).
+    - ball: every rotation about its centre (0, 0, radius): continuous about x, y and z through it.
+    """
+    _check_name(name)
+    d = _DIMENSIONS[name]
+    z_axis = (0.0, 0.0, 1.0)
+    if d["shape"] == "box":
+        centre = np.array([0.0, 0.0, d["size_m"][2] / 2])
+        return ObjectSymmetries(discrete=(_half_turn_about(2, np.zeros(3)), _half_turn_about(0, centre),
+                                          _half_turn_about(1, centre)))
+    if d["shape"] in ("keg", "drum"):
+        mid = np.array([0.0, 0.0, d["height_m"] / 2])
+        return ObjectSymmetries(continuous=((z_axis, (0.0, 0.0, 0.0)),), discrete=(_half_turn_about(0, mid),))
+    centre = (0.0, 0.0, float(d["radius_m"]))
+    return ObjectSymmetries(continuous=(((1.0, 0.0, 0.0), centre), ((0.0, 1.0, 0.0), centre), (z_axis, centre)))
 
 
 def _check_name(name: str) -> None:
