@@ -5,10 +5,21 @@ What it holds (one row each, all tied to an object by a foreign key with ON DELE
 - ``objects``: unique name, the mesh as PLY bytes (:meth:`velvet.mesh.Mesh.to_ply_bytes`, float64
   vertices in the object frame, metres), diameter (m), provenance (JSON), creation time (UTC).
 - ``scans``: the dataset an object was scanned from, the scan's resolved config and its metrics (JSON).
-- ``feature_models``: recognition models (``kind`` names the model type, ``data`` is opaque bytes).
+- ``scan_views``: per scan, the camera pose ``T_object_camera`` of every fused view (the refined pose
+  the mesh was fused with), so recognition trains on exactly those poses.
+- ``feature_models``: recognition models (``kind`` names the model type, ``data`` is opaque bytes,
+  ``format_version`` the layout of those bytes).
 - ``grasps``: flavour (``pinch`` | ``envelope``), ``T_object_gripper`` (16 little-endian float64,
-  row-major), opening angle ``alpha_rad``, energy (Eq. 1) and a reference into ``planner_configs``,
-  which stores each distinct planner config once.
+  row-major), opening angle ``alpha_rad``, energy (Eq. 1), the SHA-256 of the mesh it was planned on,
+  an optional simulated outcome (JSON) and a reference into ``planner_configs``, which stores each
+  distinct planner config once.
+
+Objects also carry the SHA-256 of their PLY bytes (``mesh_sha256``: grasps planned on another mesh are
+refused) and their symmetries in BOP's form; a scan of a synthetic recording carries the transform from
+its object frame to the generator's model frame (``model_name``, ``T_model_object``; evaluation only).
+
+Versions: schema 1 (velvet 0.1) is migrated to 2 in one transaction when a file is opened for writing;
+opening a version-1 file read-only migrates it first when the file is writable, else says how.
 
 Durability: the file is in WAL mode with ``synchronous=FULL``; every write is one ``BEGIN IMMEDIATE``
 transaction, so a process killed at any point leaves the previous committed state, and readers keep
@@ -30,6 +41,7 @@ Usage::
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
 import math
@@ -56,7 +68,11 @@ __all__ = [
     "FeatureModelRecord",
     "GraspRecord",
     "RemovedObject",
+    "ScanView",
+    "ModelAlignment",
     "InvalidRecordError",
+    "mesh_sha256",
+    "validate_symmetries",
     "FLAVOURS",
     "SCHEMA_VERSION",
     "APPLICATION_ID",
@@ -70,7 +86,7 @@ APPLICATION_ID = int.from_bytes(b"VLVT", "big")
 #: Value of ``meta.application`` (a second, human-readable marker next to the application id).
 APPLICATION_NAME = "velvet-model-database"
 #: Layout version written by this velvet; a file with a higher version is refused (never guessed at).
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 #: How long a writer waits for another process's write transaction to end before giving up (s).
 #: Our writes (a scan, a few hundred grasps) take well under a second; waiting longer would only hide
 #: a stuck or long-running writer from the user, who is told to retry.
@@ -107,7 +123,9 @@ CREATE TABLE objects (
     n_faces     INTEGER NOT NULL,
     diameter_m  REAL NOT NULL,
     provenance  TEXT NOT NULL,
-    created     TEXT NOT NULL
+    created     TEXT NOT NULL,
+    mesh_sha256 TEXT,
+    symmetries  TEXT NOT NULL DEFAULT '{{}}'
 );
 CREATE TABLE scans (
     id          INTEGER PRIMARY KEY,
@@ -116,7 +134,15 @@ CREATE TABLE scans (
     config      TEXT NOT NULL,
     metrics     TEXT NOT NULL,
     provenance  TEXT NOT NULL,
-    created     TEXT NOT NULL
+    created     TEXT NOT NULL,
+    model_name  TEXT,
+    T_model_object BLOB CHECK (T_model_object IS NULL OR length(T_model_object) = {TRANSFORM_BLOB_BYTES})
+);
+CREATE TABLE scan_views (
+    scan_id         INTEGER NOT NULL REFERENCES scans(id) ON DELETE CASCADE,
+    frame_index     INTEGER NOT NULL,
+    T_object_camera BLOB NOT NULL CHECK (length(T_object_camera) = {TRANSFORM_BLOB_BYTES}),
+    PRIMARY KEY (scan_id, frame_index)
 );
 CREATE INDEX scans_object ON scans(object_id);
 CREATE TABLE feature_models (
@@ -125,7 +151,8 @@ CREATE TABLE feature_models (
     kind        TEXT NOT NULL,
     data        BLOB NOT NULL,
     config      TEXT NOT NULL,
-    created     TEXT NOT NULL
+    created     TEXT NOT NULL,
+    format_version INTEGER NOT NULL DEFAULT 0
 );
 CREATE INDEX feature_models_object ON feature_models(object_id, kind);
 CREATE TABLE planner_configs (
@@ -140,10 +167,40 @@ CREATE TABLE grasps (
     alpha_rad         REAL NOT NULL,
     energy            REAL NOT NULL,
     planner_config_id INTEGER NOT NULL REFERENCES planner_configs(id),
-    created           TEXT NOT NULL
+    created           TEXT NOT NULL,
+    mesh_sha256       TEXT,
+    outcome           TEXT
 );
 CREATE INDEX grasps_object ON grasps(object_id, flavour);
 """
+
+
+#: Schema changes from each version to the next, run in one transaction by :meth:`ModelDatabase._migrate`.
+#: Version 2: training-view poses, symmetries, model alignment of synthetic scans, feature-model format
+#: versions, grasps bound to the mesh they were planned on (hashes of existing meshes are filled in by
+#: the migration; existing grasps are bound to the mesh they were stored with) and simulated outcomes.
+_MIGRATIONS = {
+    2: [
+        "ALTER TABLE objects ADD COLUMN mesh_sha256 TEXT",
+        "ALTER TABLE objects ADD COLUMN symmetries TEXT NOT NULL DEFAULT '{}'",
+        "ALTER TABLE scans ADD COLUMN model_name TEXT",
+        f"ALTER TABLE scans ADD COLUMN T_model_object BLOB CHECK (T_model_object IS NULL OR "
+        f"length(T_model_object) = {TRANSFORM_BLOB_BYTES})",
+        f"""CREATE TABLE scan_views (
+            scan_id         INTEGER NOT NULL REFERENCES scans(id) ON DELETE CASCADE,
+            frame_index     INTEGER NOT NULL,
+            T_object_camera BLOB NOT NULL CHECK (length(T_object_camera) = {TRANSFORM_BLOB_BYTES}),
+            PRIMARY KEY (scan_id, frame_index))""",
+        "ALTER TABLE feature_models ADD COLUMN format_version INTEGER NOT NULL DEFAULT 0",
+        "ALTER TABLE grasps ADD COLUMN mesh_sha256 TEXT",
+        "ALTER TABLE grasps ADD COLUMN outcome TEXT",
+    ],
+}
+
+
+def mesh_sha256(ply_bytes: bytes) -> str:
+    """Hex SHA-256 of a mesh's stored PLY bytes: the identity a plan is bound to."""
+    return hashlib.sha256(bytes(ply_bytes)).hexdigest()
 
 
 class InvalidRecordError(DatabaseError, ValueError):
@@ -166,6 +223,8 @@ class GraspRecord:
         id: database row id (None until stored).
         planner_config_id: row id of the planner config that produced it (None until stored);
             :meth:`ModelDatabase.planner_configs` maps ids to configs.
+        mesh_sha256: SHA-256 of the mesh the grasp was planned on (None until stored).
+        outcome: the simulated closing-and-lift outcome (JSON object), or None if never verified.
     """
 
     flavour: str
@@ -174,6 +233,8 @@ class GraspRecord:
     energy: float
     id: int | None = None
     planner_config_id: int | None = None
+    mesh_sha256: str | None = None
+    outcome: dict | None = None
 
     def __post_init__(self) -> None:
         if self.flavour not in FLAVOURS:
@@ -208,6 +269,8 @@ class ObjectRecord:
         provenance: where the model came from (JSON object as stored).
         created: UTC time the object was stored, ISO 8601.
         id: database row id.
+        mesh_sha256: SHA-256 of the stored PLY bytes (:func:`mesh_sha256`); grasps are bound to it.
+        symmetries: BOP-form symmetries in the object frame (:func:`validate_symmetries`), ``{}`` if none.
     """
 
     name: str
@@ -216,6 +279,8 @@ class ObjectRecord:
     provenance: dict
     created: str
     id: int | None = None
+    mesh_sha256: str = ""
+    symmetries: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -258,7 +323,8 @@ class ScanRecord:
 
 @dataclass(frozen=True, eq=False)
 class FeatureModelRecord:
-    """A stored recognition model: ``kind`` names the model type, ``data`` its serialised bytes."""
+    """A stored recognition model: ``kind`` names the model type, ``data`` its serialised bytes in layout
+    ``format_version`` (0 = written before versions were stored)."""
 
     id: int
     name: str
@@ -266,6 +332,34 @@ class FeatureModelRecord:
     data: bytes
     config: dict
     created: str
+    format_version: int = 0
+
+
+@dataclass(frozen=True, eq=False)
+class ScanView:
+    """One view fused into a scan.
+
+    Attributes:
+        frame_index: the frame of the scan's dataset (:attr:`ScanRecord.dataset`).
+        T_object_camera: (4, 4) the camera in the object frame, as fused (refined by the tracker where
+            accepted), metres.
+    """
+
+    frame_index: int
+    T_object_camera: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class ModelAlignment:
+    """Where a scanned object frame lies in the frame of the model a synthetic recording was made from.
+
+    Attributes:
+        model_name: the generator's object (e.g. ``"keg"``: velvet.datasets.synth.objects).
+        T_model_object: (4, 4) the scanned object frame in the generator's model frame, metres.
+    """
+
+    model_name: str
+    T_model_object: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -319,6 +413,61 @@ def _validate_mesh(mesh: Any, name: str) -> Mesh:
         raise InvalidRecordError(
             f"mesh of {name!r} has {bad} vertices with NaN or infinite coordinates; clean it first")
     return mesh
+
+
+def _transform_arg(T: Any, *, what: str) -> np.ndarray:
+    array = np.array(T, dtype=np.float64, copy=True) if T is not None else None
+    if array is None or array.shape != (4, 4) or not is_transform(array):
+        shape = None if array is None else array.shape
+        raise InvalidRecordError(f"{what} must be a rigid (4, 4) transform, got shape {shape}")
+    return array
+
+
+def validate_symmetries(symmetries: Any, *, what: str = "symmetries") -> dict:
+    """Check BOP-form symmetries and return them as a plain dict.
+
+    Form (object frame, metres)::
+
+        {"symmetries_continuous": [{"axis": [x, y, z], "offset": [x, y, z]}, ...],
+         "symmetries_discrete": [[16 floats: a row-major rigid 4x4], ...]}
+
+    Either key may be missing; ``{}`` means no symmetry. Axes are normalised.
+    """
+    if not isinstance(symmetries, Mapping):
+        raise InvalidRecordError(f"{what} must be a JSON object with symmetries_continuous/_discrete, "
+                                 f"got {type(symmetries).__name__}")
+    unknown = set(symmetries) - {"symmetries_continuous", "symmetries_discrete"}
+    if unknown:
+        raise InvalidRecordError(f"{what}: unknown key(s) {', '.join(sorted(map(str, unknown)))}; "
+                                 "use symmetries_continuous and symmetries_discrete (BOP's models_info form)")
+    out: dict = {}
+    continuous = []
+    for i, entry in enumerate(symmetries.get("symmetries_continuous", []) or []):
+        try:
+            axis = np.asarray(entry["axis"], dtype=float).reshape(3)
+            offset = np.asarray(entry.get("offset", [0.0, 0.0, 0.0]), dtype=float).reshape(3)
+        except (KeyError, TypeError, ValueError, AttributeError):
+            raise InvalidRecordError(f"{what}: symmetries_continuous[{i}] needs 'axis' (3 numbers) and an optional "
+                                     f"'offset' (3 numbers, metres), got {entry!r}") from None
+        norm = float(np.linalg.norm(axis))
+        if not (np.all(np.isfinite(axis)) and np.all(np.isfinite(offset)) and norm > 0):
+            raise InvalidRecordError(f"{what}: symmetries_continuous[{i}] axis must be finite and non-zero, "
+                                     f"got {axis.tolist()}")
+        continuous.append({"axis": (axis / norm).tolist(), "offset": offset.tolist()})
+    discrete = []
+    for i, entry in enumerate(symmetries.get("symmetries_discrete", []) or []):
+        try:
+            T = np.asarray(entry, dtype=float).reshape(4, 4)
+        except (TypeError, ValueError):
+            raise InvalidRecordError(f"{what}: symmetries_discrete[{i}] must be 16 numbers (row-major 4x4)") from None
+        if not is_transform(T):
+            raise InvalidRecordError(f"{what}: symmetries_discrete[{i}] is not a rigid transform")
+        discrete.append(T.reshape(-1).tolist())
+    if continuous:
+        out["symmetries_continuous"] = continuous
+    if discrete:
+        out["symmetries_discrete"] = discrete
+    return out
 
 
 def _to_json(value: Any, *, what: str) -> str:
@@ -524,9 +673,41 @@ class ModelDatabase:
                 f"reads up to version {SCHEMA_VERSION}); upgrade velvet (pip install -U velvet-grasp)"
             )
         if version < SCHEMA_VERSION:
-            raise DatabaseError(f"{self.path}: schema version {version} is older than {SCHEMA_VERSION} and has no "
-                                "migration; re-create the database with this velvet")
+            self._migrate(int(version))
+            version = SCHEMA_VERSION
         self.schema_version = int(version)
+
+    def _migrate(self, version: int) -> None:
+        """Bring a file of schema ``version`` up to :data:`SCHEMA_VERSION` in one transaction.
+
+        A read-only open migrates through a short-lived writable connection (the file must be writable);
+        a crash mid-way leaves the old version, migrated again next time.
+        """
+        if self.readonly:
+            import os
+
+            if not os.access(self.path, os.W_OK) or not os.access(self.path.parent, os.W_OK):
+                raise DatabaseError(
+                    f"{self.path}: schema version {version} was written by an older velvet and must be upgraded to "
+                    f"{SCHEMA_VERSION} once, which needs write access to the file and its folder; copy it somewhere "
+                    "writable, or run any writing velvet command on it (e.g. `velvet db list`) where it is writable")
+            writer = ModelDatabase.open(self.path, create=False, readonly=False, busy_timeout_s=self.busy_timeout_s)
+            writer.close()
+            return
+        with self._write(f"upgrade it from schema version {version} to {SCHEMA_VERSION}") as conn:
+            current = conn.execute("SELECT max(version) FROM schema_version").fetchone()[0]
+            for target in range(current + 1, SCHEMA_VERSION + 1):
+                for statement in _MIGRATIONS[target]:
+                    conn.execute(statement)
+                if target == 2:
+                    rows = conn.execute("SELECT id, mesh_ply FROM objects").fetchall()
+                    conn.executemany("UPDATE objects SET mesh_sha256 = ? WHERE id = ?",
+                                     [(mesh_sha256(ply), object_id) for object_id, ply in rows])
+                    conn.execute("UPDATE grasps SET mesh_sha256 = "
+                                 "(SELECT o.mesh_sha256 FROM objects o WHERE o.id = grasps.object_id)")
+                conn.execute("INSERT INTO schema_version (version, applied, velvet_version) VALUES (?, ?, ?)",
+                             (target, _now(), __version__))
+                log.info("upgraded model database %s to schema version %d", self.path, target)
 
     # --------------------------------------------------------------------------------- transactions
 
@@ -617,7 +798,7 @@ class ModelDatabase:
     # ------------------------------------------------------------------------------------------ writes
 
     def _insert_object(self, conn: sqlite3.Connection, name: str, mesh: Mesh, provenance_json: str,
-                       *, replace: bool) -> int:
+                       *, replace: bool, symmetries: dict | None = None) -> int:
         existing = conn.execute("SELECT id FROM objects WHERE name = ?", (name,)).fetchone()
         if existing is not None:
             if not replace:
@@ -628,15 +809,17 @@ class ModelDatabase:
             removed = self._delete_object(conn, existing[0], name)
             log.info("replacing %s in %s (dropping %d scans, %d feature models, %d grasps)",
                      name, self.path, removed.n_scans, removed.n_feature_models, removed.n_grasps)
+        ply = mesh.to_ply_bytes()
         cursor = conn.execute(
-            "INSERT INTO objects (name, mesh_ply, n_vertices, n_faces, diameter_m, provenance, created) "
-            "VALUES (?, ?, ?, ?, ?, ?, ?)",
-            (name, mesh.to_ply_bytes(), len(mesh.vertices), len(mesh.faces), mesh.diameter(), provenance_json,
-             _now()),
+            "INSERT INTO objects (name, mesh_ply, n_vertices, n_faces, diameter_m, provenance, created, mesh_sha256, "
+            "symmetries) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (name, ply, len(mesh.vertices), len(mesh.faces), mesh.diameter(), provenance_json, _now(),
+             mesh_sha256(ply), json.dumps(symmetries or {})),
         )
         return int(cursor.lastrowid)
 
-    def add_object(self, name: str, mesh: Mesh, *, provenance: Mapping, replace: bool = False) -> int:
+    def add_object(self, name: str, mesh: Mesh, *, provenance: Mapping, replace: bool = False,
+                   symmetries: Mapping | None = None) -> int:
         """Store an object model; returns its id.
 
         Args:
@@ -645,22 +828,30 @@ class ModelDatabase:
             provenance: JSON-able dict saying where the model came from.
             replace: replace an existing object of that name (its scans, feature models and grasps
                 go with it, since they refer to the old mesh); otherwise a duplicate name is an error.
+            symmetries: BOP-form symmetries in the object frame (:func:`validate_symmetries`).
         """
         name = validate_name(name)
         mesh = _validate_mesh(mesh, name)
         provenance_json = _to_json(provenance, what=f"provenance of {name!r}")
+        sym = validate_symmetries(symmetries or {}, what=f"symmetries of {name!r}")
         with self._write(f"add object {name!r}") as conn:
-            return self._insert_object(conn, name, mesh, provenance_json, replace=replace)
+            return self._insert_object(conn, name, mesh, provenance_json, replace=replace, symmetries=sym)
 
     def store_scan(self, name: str, mesh: Mesh, *, dataset: str, config: Mapping, metrics: Mapping,
-                   provenance: Mapping, replace: bool = False) -> int:
+                   provenance: Mapping, replace: bool = False,
+                   view_poses: Mapping[int, np.ndarray] | None = None,
+                   model_alignment: ModelAlignment | None = None,
+                   symmetries: Mapping | None = None) -> int:
         """Store a scanned object and its scan row in one transaction; returns the scan id.
 
         Args:
-            name, mesh, provenance, replace: as in :meth:`add_object`.
+            name, mesh, provenance, replace, symmetries: as in :meth:`add_object`.
             dataset: the dataset the object was scanned from (path or identifier).
             config: the scan's resolved config (JSON-able dict or dataclass).
             metrics: the scan's measured metrics (JSON-able dict).
+            view_poses: frame index -> (4, 4) ``T_object_camera`` of every fused view, as fused.
+            model_alignment: for synthetic recordings, the object frame in the generator's model frame
+                (evaluation only; never used by the pipeline).
         """
         name = validate_name(name)
         mesh = _validate_mesh(mesh, name)
@@ -669,16 +860,56 @@ class ModelDatabase:
         provenance_json = _to_json(provenance, what=f"provenance of {name!r}")
         config_json = _to_json(config, what=f"scan config of {name!r}")
         metrics_json = _to_json(metrics, what=f"scan metrics of {name!r}")
+        sym = validate_symmetries(symmetries or {}, what=f"symmetries of {name!r}")
+        views = []
+        for index, T in sorted((view_poses or {}).items()):
+            if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or index < 0:
+                raise InvalidRecordError(f"scan view of {name!r}: frame index must be an integer >= 0, got {index!r}")
+            views.append((int(index), _transform_to_blob(_transform_arg(T, what=f"T_object_camera of view {index}"))))
+        alignment = (None, None)
+        if model_alignment is not None:
+            model_name = validate_name(model_alignment.model_name, what="model name of the alignment")
+            alignment = (model_name, _transform_to_blob(_transform_arg(model_alignment.T_model_object,
+                                                                       what="T_model_object")))
         with self._write(f"store the scan of {name!r}") as conn:
-            object_id = self._insert_object(conn, name, mesh, provenance_json, replace=replace)
+            object_id = self._insert_object(conn, name, mesh, provenance_json, replace=replace, symmetries=sym)
             cursor = conn.execute(
-                "INSERT INTO scans (object_id, dataset, config, metrics, provenance, created) "
-                "VALUES (?, ?, ?, ?, ?, ?)",
-                (object_id, str(dataset), config_json, metrics_json, provenance_json, _now()),
+                "INSERT INTO scans (object_id, dataset, config, metrics, provenance, created, model_name, "
+                "T_model_object) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (object_id, str(dataset), config_json, metrics_json, provenance_json, _now(), *alignment),
             )
-            return int(cursor.lastrowid)
+            scan_id = int(cursor.lastrowid)
+            conn.executemany("INSERT INTO scan_views (scan_id, frame_index, T_object_camera) VALUES (?, ?, ?)",
+                             [(scan_id, index, blob) for index, blob in views])
+            return scan_id
 
-    def add_feature_model(self, name: str, *, kind: str, data: bytes, config: Mapping, replace: bool = True) -> int:
+    def set_symmetries(self, name: str, symmetries: Mapping) -> None:
+        """Set the BOP-form symmetries of object ``name`` (object frame; ``{}`` clears them)."""
+        name = validate_name(name)
+        sym = validate_symmetries(symmetries, what=f"symmetries of {name!r}")
+        with self._write(f"set the symmetries of {name!r}") as conn:
+            object_id = self._object_id(conn, name)
+            conn.execute("UPDATE objects SET symmetries = ? WHERE id = ?", (json.dumps(sym), object_id))
+
+    def set_grasp_outcomes(self, name: str, outcomes: Mapping[int, Mapping]) -> None:
+        """Store simulated outcomes (JSON objects) of grasps of ``name`` by grasp id, in one transaction.
+
+        An id that is not a grasp of ``name`` aborts the whole update.
+        """
+        name = validate_name(name)
+        rows = [(_to_json(outcome, what=f"outcome of grasp {grasp_id}"), int(grasp_id))
+                for grasp_id, outcome in outcomes.items()]
+        with self._write(f"store {len(rows)} grasp outcomes of {name!r}") as conn:
+            object_id = self._object_id(conn, name)
+            for outcome_json, grasp_id in rows:
+                cursor = conn.execute("UPDATE grasps SET outcome = ? WHERE id = ? AND object_id = ?",
+                                      (outcome_json, grasp_id, object_id))
+                if cursor.rowcount != 1:
+                    raise InvalidRecordError(f"{self.path}: grasp id {grasp_id} is not a grasp of {name!r}; "
+                                             "nothing was stored (re-read the grasps with `velvet db show`)")
+
+    def add_feature_model(self, name: str, *, kind: str, data: bytes, config: Mapping, replace: bool = True,
+                          format_version: int = 0) -> int:
         """Store a recognition model of object ``name``; returns its id.
 
         Args:
@@ -687,7 +918,10 @@ class ModelDatabase:
             config: the training config (JSON-able).
             replace: drop the object's existing models of the same ``kind`` in the same transaction
                 (re-training replaces); with False, models accumulate.
+            format_version: layout version of ``data`` (readers refuse versions they do not know).
         """
+        if isinstance(format_version, bool) or not isinstance(format_version, (int, np.integer)) or format_version < 0:
+            raise InvalidRecordError(f"feature model format_version must be an integer >= 0, got {format_version!r}")
         name = validate_name(name)
         kind = validate_name(kind, what="feature model kind")
         if not isinstance(data, (bytes, bytearray, memoryview)):
@@ -698,13 +932,15 @@ class ModelDatabase:
             if replace:
                 conn.execute("DELETE FROM feature_models WHERE object_id = ? AND kind = ?", (object_id, kind))
             cursor = conn.execute(
-                "INSERT INTO feature_models (object_id, kind, data, config, created) VALUES (?, ?, ?, ?, ?)",
-                (object_id, kind, bytes(data), config_json, _now()),
+                "INSERT INTO feature_models (object_id, kind, data, config, created, format_version) "
+                "VALUES (?, ?, ?, ?, ?, ?)",
+                (object_id, kind, bytes(data), config_json, _now(), int(format_version)),
             )
             return int(cursor.lastrowid)
 
     def add_grasps(self, name: str, grasps: Sequence[GraspRecord], *, planner_config: Mapping,
-                   replace: bool = True, flavours: Iterable[str] | None = None) -> list[int]:
+                   replace: bool = True, flavours: Iterable[str] | None = None,
+                   mesh_sha256: str | None = None) -> list[int]:
         """Store grasps of object ``name`` planned with ``planner_config``; returns their ids in order.
 
         Args:
@@ -715,6 +951,9 @@ class ModelDatabase:
                 same transaction, so readers see the old set or the new one, never a mix.
             flavours: flavours to replace (default: the flavours present in ``grasps``); pass both to
                 clear a flavour for which the planner found nothing.
+            mesh_sha256: the :attr:`ObjectRecord.mesh_sha256` of the mesh the grasps were planned on. If the
+                object's mesh has changed since (e.g. ``velvet scan --replace`` ran meanwhile), nothing is
+                stored and DatabaseError says so. None binds the grasps to the current mesh unchecked.
         """
         name = validate_name(name)
         grasps = list(grasps)
@@ -728,6 +967,12 @@ class ModelDatabase:
         config_json = _to_json(planner_config, what=f"planner config of {name!r}")
         with self._write(f"add {len(grasps)} grasps to {name!r}") as conn:
             object_id = self._object_id(conn, name)
+            current_sha = conn.execute("SELECT mesh_sha256 FROM objects WHERE id = ?", (object_id,)).fetchone()[0]
+            if mesh_sha256 is not None and mesh_sha256 != current_sha:
+                raise DatabaseError(
+                    f"{self.path}: the mesh of {name!r} changed while its grasps were planned (planned on mesh "
+                    f"{str(mesh_sha256)[:12]}, stored mesh is now {str(current_sha)[:12]}, e.g. after "
+                    "`velvet scan --replace`); nothing was stored — plan again on the new mesh")
             if replace and replaced:
                 conn.execute(
                     f"DELETE FROM grasps WHERE object_id = ? AND flavour IN ({', '.join('?' * len(replaced))})",
@@ -740,9 +985,10 @@ class ModelDatabase:
             for grasp in grasps:
                 cursor = conn.execute(
                     "INSERT INTO grasps (object_id, flavour, T_object_gripper, alpha_rad, energy, planner_config_id, "
-                    "created) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                    "created, mesh_sha256, outcome) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
                     (object_id, grasp.flavour, _transform_to_blob(grasp.T_object_gripper), grasp.alpha_rad,
-                     grasp.energy, config_id, now),
+                     grasp.energy, config_id, now, current_sha,
+                     None if grasp.outcome is None else _to_json(grasp.outcome, what="grasp outcome")),
                 )
                 ids.append(int(cursor.lastrowid))
             self._collect_planner_configs(conn)
@@ -817,16 +1063,46 @@ class ModelDatabase:
         """The stored object ``name`` (unknown name: DatabaseError listing the names there)."""
         with self._read() as conn:
             object_id = self._object_id(conn, name)
-            mesh_ply, diameter_m, provenance, created = conn.execute(
-                "SELECT mesh_ply, diameter_m, provenance, created FROM objects WHERE id = ?", (object_id,)
+            mesh_ply, diameter_m, provenance, created, sha, symmetries = conn.execute(
+                "SELECT mesh_ply, diameter_m, provenance, created, mesh_sha256, symmetries FROM objects WHERE id = ?",
+                (object_id,)
             ).fetchone()
         try:
             mesh = Mesh.from_ply_bytes(mesh_ply)
         except Exception as error:  # trimesh raises many types on a bad file
             raise DatabaseError(f"{self.path}: the mesh of {name!r} cannot be decoded ({error}); the entry is "
                                 f"damaged — re-scan the object or remove it") from None
-        return ObjectRecord(name=name, mesh=mesh, diameter_m=float(diameter_m), provenance=json.loads(provenance),
-                            created=created, id=object_id)
+        return ObjectRecord(name=name, mesh=mesh, diameter_m=float(diameter_m),
+                            provenance=self._json_field(provenance, name, "provenance"), created=created,
+                            id=object_id, mesh_sha256=sha or mesh_sha256(mesh_ply),
+                            symmetries=self._json_field(symmetries, name, "symmetries"))
+
+    def _json_field(self, text: str | None, name: str, field_name: str):
+        """A stored JSON field, or DatabaseError naming the object and field when it is damaged."""
+        if text is None:
+            return None
+        try:
+            return json.loads(text)
+        except (TypeError, ValueError) as error:
+            raise DatabaseError(f"{self.path}: the stored {field_name} of {name!r} is damaged ({error}); "
+                                "restore the database from a backup or re-create the entry") from None
+
+    def scan_views(self, name: str) -> list[ScanView]:
+        """The fused views of the latest scan of ``name`` (frame order); [] if the scan stored none."""
+        with self._read() as conn:
+            object_id = self._object_id(conn, name)
+            rows = conn.execute(
+                "SELECT v.frame_index, v.T_object_camera FROM scan_views v WHERE v.scan_id = "
+                "(SELECT max(id) FROM scans WHERE object_id = ?) ORDER BY v.frame_index", (object_id,)).fetchall()
+        return [ScanView(frame_index=int(r[0]), T_object_camera=_transform_from_blob(r[1])) for r in rows]
+
+    def model_alignment(self, name: str) -> ModelAlignment | None:
+        """The latest scan's alignment to the generator's model frame (synthetic scans), else None."""
+        with self._read() as conn:
+            object_id = self._object_id(conn, name)
+            row = conn.execute("SELECT model_name, T_model_object FROM scans WHERE object_id = ? "
+                               "AND T_model_object IS NOT NULL ORDER BY id DESC LIMIT 1", (object_id,)).fetchone()
+        return None if row is None else ModelAlignment(row[0], _transform_from_blob(row[1]))
 
     def scans(self, name: str) -> list[ScanRecord]:
         """The scans of object ``name``, oldest first."""
@@ -836,26 +1112,28 @@ class ModelDatabase:
                 "SELECT id, dataset, config, metrics, provenance, created FROM scans WHERE object_id = ? ORDER BY id",
                 (object_id,),
             ).fetchall()
-        return [ScanRecord(id=r[0], name=name, dataset=r[1], config=json.loads(r[2]), metrics=json.loads(r[3]),
-                           provenance=json.loads(r[4]), created=r[5]) for r in rows]
+        return [ScanRecord(id=r[0], name=name, dataset=r[1], config=self._json_field(r[2], name, "scan config"),
+                           metrics=self._json_field(r[3], name, "scan metrics"),
+                           provenance=self._json_field(r[4], name, "scan provenance"), created=r[5]) for r in rows]
 
     def feature_models(self, name: str, *, kind: str | None = None) -> list[FeatureModelRecord]:
         """The feature models of object ``name`` (optionally of one ``kind``), oldest first."""
-        query = "SELECT id, kind, data, config, created FROM feature_models WHERE object_id = ?"
+        query = "SELECT id, kind, data, config, created, format_version FROM feature_models WHERE object_id = ?"
         with self._read() as conn:
             object_id = self._object_id(conn, name)
             if kind is None:
                 rows = conn.execute(query + " ORDER BY id", (object_id,)).fetchall()
             else:
                 rows = conn.execute(query + " AND kind = ? ORDER BY id", (object_id, kind)).fetchall()
-        return [FeatureModelRecord(id=r[0], name=name, kind=r[1], data=bytes(r[2]), config=json.loads(r[3]),
-                                   created=r[4]) for r in rows]
+        return [FeatureModelRecord(id=r[0], name=name, kind=r[1], data=bytes(r[2]),
+                                   config=self._json_field(r[3], name, "feature model config"), created=r[4],
+                                   format_version=int(r[5])) for r in rows]
 
     def grasps(self, name: str, *, flavour: str | None = None) -> list[GraspRecord]:
         """The grasps of object ``name`` (optionally of one flavour), in the order they were stored."""
         if flavour is not None and flavour not in FLAVOURS:
             raise InvalidRecordError(f"grasp flavour {flavour!r} is not one of {', '.join(FLAVOURS)}")
-        query = ("SELECT id, flavour, T_object_gripper, alpha_rad, energy, planner_config_id "
+        query = ("SELECT id, flavour, T_object_gripper, alpha_rad, energy, planner_config_id, mesh_sha256, outcome "
                  "FROM grasps WHERE object_id = ?")
         with self._read() as conn:
             object_id = self._object_id(conn, name)
@@ -864,7 +1142,8 @@ class ModelDatabase:
             else:
                 rows = conn.execute(query + " AND flavour = ? ORDER BY id", (object_id, flavour)).fetchall()
         return [GraspRecord(flavour=r[1], T_object_gripper=_transform_from_blob(r[2]), alpha_rad=r[3], energy=r[4],
-                            id=r[0], planner_config_id=r[5]) for r in rows]
+                            id=r[0], planner_config_id=r[5], mesh_sha256=r[6],
+                            outcome=self._json_field(r[7], name, f"outcome of grasp {r[0]}")) for r in rows]
 
     def grasp_counts(self, name: str) -> dict[str, int]:
         """Number of stored grasps of object ``name`` per flavour (every flavour present)."""
@@ -879,4 +1158,5 @@ class ModelDatabase:
         with self._read() as conn:
             rows = conn.execute("SELECT id, config FROM planner_configs ORDER BY id").fetchall()
         wanted = None if ids is None else set(ids)
-        return {r[0]: json.loads(r[1]) for r in rows if wanted is None or r[0] in wanted}
+        return {r[0]: self._json_field(r[1], f"planner config {r[0]}", "planner config")
+                for r in rows if wanted is None or r[0] in wanted}
