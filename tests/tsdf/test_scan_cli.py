@@ -77,6 +77,38 @@ def test_scan_stores_a_mesh_on_the_true_surface(recording, scanned):
     assert np.percentile(d, 95) < P95_M
 
 
+#: Fused view poses: ideal depth and exact markers register each view to ~1 mm / 0.2 deg of the truth.
+VIEW_POSITION_M = 0.003
+VIEW_ANGLE_DEG = 0.5
+
+
+def test_scan_stores_its_fused_view_poses_and_the_model_alignment(recording, scanned):
+    db, _, report = scanned
+    with ModelDatabase.open(db, readonly=True) as handle:
+        record = handle.get_object("box")
+        views = handle.scan_views("box")
+        alignment = handle.model_alignment("box")
+    assert [v.frame_index for v in views] == list(range(VIEWS))
+    gt_dir = recording / "box" / "groundtruth"
+    T_gt_model = np.loadtxt(gt_dir / "T_world_object.txt")
+    from velvet.datasets.recorded import read_tum_trajectory
+
+    _, T_gt_camera = read_tum_trajectory(gt_dir / "trajectory.txt")
+    assert alignment is not None and alignment.model_name == "box_tall"
+    for view in views:
+        # the stored T_object_camera, carried into the generator's model frame, is the true camera pose
+        T_model_camera = alignment.T_model_object @ view.T_object_camera
+        T_true = np.linalg.inv(T_gt_model) @ T_gt_camera[view.frame_index]
+        assert np.linalg.norm(T_model_camera[:3, 3] - T_true[:3, 3]) < VIEW_POSITION_M
+        cos = (np.trace(T_model_camera[:3, :3].T @ T_true[:3, :3]) - 1) / 2
+        assert np.degrees(np.arccos(np.clip(cos, -1, 1))) < VIEW_ANGLE_DEG
+    # the scanned mesh through the alignment lies on the generator's model
+    truth = Mesh.load(gt_dir / "object.ply")
+    d, _ = cKDTree(_surface_points(truth, 200_000, np.random.default_rng(1))).query(
+        record.mesh.transformed(alignment.T_model_object).vertices)
+    assert np.median(d) < MEDIAN_M
+
+
 def test_a_name_already_stored_is_refused(recording, scanned, capsys):
     db, _, _ = scanned
     assert main(["scan", str(recording / "box"), "--name", "box", "--db", str(db), "-q"]) == 2

@@ -49,6 +49,11 @@ class ScanResult:
     meshing: MeshResult
     timings_s: dict = field(default_factory=dict)
 
+    def view_poses_object(self) -> dict[int, np.ndarray]:
+        """Frame index -> (4, 4) T_object_camera of every fused view, as fused (what training must use)."""
+        T_object_world = geometry.invert(self.T_world_object)
+        return {int(i): T_object_world @ T for i, T in sorted(self.fusion.T_world_camera.items())}
+
     def metrics(self) -> dict:
         """JSON-able figures of the scan."""
         m = self.mesh
