@@ -1,0 +1,236 @@
+"""Configuration of the recognition stage: one frozen dataclass per component, documented defaults."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from ..errors import ConfigError
+
+__all__ = ["DETECTORS", "FeatureConfig", "DepthNoiseConfig", "TrainingConfig", "SegmentationConfig",
+           "MatchingConfig", "HypothesisConfig", "RefinementConfig", "VerificationConfig", "RecognitionConfig"]
+
+#: Local feature detectors: SIFT (default, most distinctive) and ORB (the fast option; AKAZE is gone from OpenCV 5).
+DETECTORS = ("sift", "orb")
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """Keypoints and descriptors (OpenCV).
+
+    Attributes:
+        detector: ``"sift"`` or ``"orb"``.
+        max_features: keypoints kept per image (strongest first); 0 = all (SIFT only).
+        sift_contrast_threshold: SIFT's DoG contrast threshold (OpenCV default 0.04); lower finds more
+            keypoints on the low-contrast printed textures of table-top objects.
+        orb_fast_threshold: FAST threshold of ORB (OpenCV default 20).
+    """
+
+    detector: str = "sift"
+    max_features: int = 1500
+    sift_contrast_threshold: float = 0.03
+    orb_fast_threshold: int = 12
+
+    def __post_init__(self) -> None:
+        if self.detector not in DETECTORS:
+            raise ConfigError(f"feature detector {self.detector!r} is not one of {', '.join(DETECTORS)}")
+        if self.max_features < 0:
+            raise ConfigError(f"max_features must be >= 0, got {self.max_features}")
+
+
+@dataclass(frozen=True)
+class DepthNoiseConfig:
+    """Depth noise model of a structured-light camera (Kinect v1 / Xtion class).
+
+    sigma_z(z) = base + quad (z - ref)^2 (Nguyen, Izadi, Lovell 2012; the synthetic sensor uses the same
+    law), lateral sigma = lateral_px * z / f.
+
+    Attributes:
+        axial_base_m, axial_quad_m, axial_ref_m: axial standard deviation law, metres.
+        lateral_px: lateral standard deviation of a keypoint position, pixels.
+    """
+
+    axial_base_m: float = 0.0012
+    axial_quad_m: float = 0.0019
+    axial_ref_m: float = 0.4
+    lateral_px: float = 1.0
+
+    def axial_sigma_m(self, z_m):
+        return self.axial_base_m + self.axial_quad_m * (z_m - self.axial_ref_m) ** 2
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    """Building a feature graph from registered views of an object.
+
+    Attributes:
+        features: keypoint detector and its options.
+        noise: depth noise model (node covariances).
+        object_depth_tolerance_m: a pixel belongs to the object when its measured depth is within this of
+            the stored mesh rendered at the view pose (registration error + noise of a fused scan).
+        merge_radius_m: features of two views closer than this (object frame) may be one node...
+        merge_max_descriptor_distance: ...when their descriptors are this close (SIFT: L2 distance of
+            unit-length descriptors; true matches are typically below 0.5)...
+        merge_max_hamming_bits: ...or, for ORB, this many of the 256 bits differ.
+        max_descriptors_per_node: descriptors kept per node (from different views: viewpoint changes).
+        edge_radius_m: nodes at most this far apart (and seen together in a view) get a graph edge.
+        max_nodes: keep at most this many nodes (the most often seen first).
+        mesh_views: views rendered for ``--from-mesh`` training (on a sphere around the object).
+        mesh_view_distance_m: camera distance of those views, metres.
+        mesh_view_elevations_deg: elevations of the rings of rendered views, degrees above the base plane.
+    """
+
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
+    object_depth_tolerance_m: float = 0.01
+    merge_radius_m: float = 0.006
+    merge_max_descriptor_distance: float = 0.6
+    merge_max_hamming_bits: int = 64
+    max_descriptors_per_node: int = 6
+    edge_radius_m: float = 0.12
+    max_nodes: int = 4000
+    mesh_views: int = 24
+    mesh_view_distance_m: float = 0.7
+    mesh_view_elevations_deg: tuple[float, ...] = (15.0, 40.0, 65.0)
+
+    def __post_init__(self) -> None:
+        for name in ("object_depth_tolerance_m", "merge_radius_m", "edge_radius_m", "mesh_view_distance_m"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"TrainingConfig.{name} must be positive, got {getattr(self, name)}")
+        if self.max_descriptors_per_node < 1 or self.max_nodes < 1 or self.mesh_views < 1:
+            raise ConfigError("TrainingConfig: max_descriptors_per_node, max_nodes and mesh_views must be >= 1")
+
+
+@dataclass(frozen=True)
+class SegmentationConfig:
+    """Over-segmentation into surface patches (connected components of a depth/normal edge map).
+
+    Attributes:
+        downsample: work on every n-th pixel (4: 160x120 for a 640x480 frame; patches of objects at
+            table-top distances still span tens of cells).
+        depth_jump_rel: neighbours whose depths differ by more than this fraction of the depth (plus
+            :attr:`depth_jump_m`) are separated (depth discontinuity).
+        depth_jump_m: absolute part of that threshold, metres (noise floor).
+        normal_angle_deg: neighbours whose normals differ by more than this are separated (crease).
+        min_patch_cells: components smaller than this many cells are not patches (edge fringes).
+        max_patch_cells: larger components are cut into tiles of about this many cells, so a patch stays
+            local (a table top is not one patch).
+    """
+
+    downsample: int = 4
+    depth_jump_rel: float = 0.02
+    depth_jump_m: float = 0.004
+    normal_angle_deg: float = 30.0
+    min_patch_cells: int = 6
+    max_patch_cells: int = 600
+
+    def __post_init__(self) -> None:
+        if self.downsample < 1 or self.min_patch_cells < 1 or self.max_patch_cells < self.min_patch_cells:
+            raise ConfigError("SegmentationConfig: downsample >= 1 and 1 <= min_patch_cells <= max_patch_cells")
+
+
+@dataclass(frozen=True)
+class MatchingConfig:
+    """Scene features against the models' descriptors (FLANN kd-trees for SIFT, LSH for ORB).
+
+    Attributes:
+        ratio: Lowe's ratio test against the nearest descriptor of another node.
+        neighbours: nearest descriptors fetched per query (several can belong to one node).
+        flann_checks: leaves FLANN visits per query (speed/accuracy trade-off).
+    """
+
+    ratio: float = 0.85
+    neighbours: int = 4
+    flann_checks: int = 48
+
+
+@dataclass(frozen=True)
+class HypothesisConfig:
+    """Pose hypotheses from pairwise-consistent matches of a patch and its neighbours.
+
+    Attributes:
+        distance_tolerance_m: two matches are consistent when their scene and model distances agree
+            within this plus 3 sigma of the points' noise.
+        neighbour_rings: patches this many adjacency steps away join a patch's match group.
+        min_clique: matches needed for a hypothesis (3 fix a pose; 4 make a chance clique unlikely).
+        max_hypotheses: hypotheses refined and verified per frame (largest cliques first).
+        inlier_distance_m: a match is an inlier of a pose when its scene point is this close to the
+            transformed node.
+        max_groups: match groups examined per model and frame (largest first).
+        require_graph_edge: consistent pairs must also be edges of the feature graph (seen together
+            in a training view, near each other on the surface).
+    """
+
+    distance_tolerance_m: float = 0.006
+    neighbour_rings: int = 2
+    min_clique: int = 4
+    max_hypotheses: int = 24
+    inlier_distance_m: float = 0.012
+    max_groups: int = 30
+    require_graph_edge: bool = True
+
+
+@dataclass(frozen=True)
+class RefinementConfig:
+    """Point-to-plane ICP (open3d) of the scene's depth points to the model surface.
+
+    Attributes:
+        enabled: run ICP (off: the clique's pose as it is).
+        max_correspondence_m: coarse and fine correspondence distances, metres.
+        iterations: ICP iterations per stage.
+        model_points: surface samples of the model used as ICP target.
+        surface_band_m: scene points (verification grid) within this of the model rendered at the hypothesis
+            are ICP's input: only the surface the model explains, not the table or neighbours.
+        min_points: fewer input points than this: no ICP.
+    """
+
+    enabled: bool = True
+    max_correspondence_m: tuple[float, ...] = (0.015, 0.006)
+    iterations: int = 15
+    model_points: int = 3000
+    surface_band_m: float = 0.02
+    min_points: int = 30
+
+
+@dataclass(frozen=True)
+class VerificationConfig:
+    """Back-projection check of a hypothesis with the rasteriser.
+
+    Attributes:
+        downsample: render and compare at every n-th pixel.
+        depth_tolerance_m: model and measured depth agree within this plus 2 sigma of the noise model.
+        min_visible_cells: the model must cover at least this many compared cells.
+        min_inlier_fraction: agreeing cells / cells with a measurement, at least (occluders excluded).
+        max_free_space_fraction: cells where the measurement lies behind the model (it would hide what
+            the camera saw) / cells with a measurement, at most.
+        min_visible_fraction: cells where the model is seen (agree) / cells where it projects, at least
+            (a hypothesis hidden almost entirely behind other surfaces is not trusted).
+        min_feature_inliers: pose-consistent feature matches needed.
+        color_tolerance: chromaticity difference (r, g of r+g+b normalised) counted as agreement.
+        min_score: detections scoring below this are dropped.
+        nms_iou: detections whose visible silhouettes overlap more than this (intersection over union)
+            compete; the lower score goes.
+    """
+
+    downsample: int = 4
+    depth_tolerance_m: float = 0.012
+    min_visible_cells: int = 40
+    min_inlier_fraction: float = 0.6
+    max_free_space_fraction: float = 0.2
+    min_visible_fraction: float = 0.25
+    min_feature_inliers: int = 5
+    color_tolerance: float = 0.06
+    min_score: float = 0.3
+    nms_iou: float = 0.3
+
+
+@dataclass(frozen=True)
+class RecognitionConfig:
+    """The whole per-frame recognition pipeline."""
+
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
+    segmentation: SegmentationConfig = field(default_factory=SegmentationConfig)
+    matching: MatchingConfig = field(default_factory=MatchingConfig)
+    hypotheses: HypothesisConfig = field(default_factory=HypothesisConfig)
+    refinement: RefinementConfig = field(default_factory=RefinementConfig)
+    verification: VerificationConfig = field(default_factory=VerificationConfig)

@@ -1,0 +1,186 @@
+"""``recognize(frame, models)``: one RGB-D frame -> verified object detections (after Vaskevicius et al. 2012)."""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Sequence
+
+import numpy as np
+
+from .. import geometry
+from ..camera import RGBDFrame
+from ..viz import NullRecorder, Recorder
+from .config import RecognitionConfig
+from .features import detect_features, lift_keypoints, point_covariances
+from .hypotheses import Matches, generate_hypotheses, match_features
+from .library import ModelLibrary, ObjectModel
+from .model import RecognitionError
+from .results import Detection, Evidence, RecognitionResult
+from .segmentation import Segmentation, segment_patches
+from .verification import accepted, grid_camera, refine_pose, score_of, suppress_duplicates, verify_pose
+
+log = logging.getLogger(__name__)
+
+__all__ = ["recognize", "check_frame"]
+
+#: A frame needs depth on at least this fraction of its pixels (a colour-only image cannot be recognised in 3-D).
+_MIN_DEPTH_FRACTION = 0.01
+
+
+def check_frame(frame: RGBDFrame, *, source: str = "frame") -> None:
+    """Raise RecognitionError when the frame has no usable depth."""
+    depth = np.asarray(frame.depth_m)
+    if depth.shape != frame.camera.shape or frame.color.shape[:2] != depth.shape:
+        raise RecognitionError(f"{source}: colour {frame.color.shape[:2]}, depth {depth.shape} and camera "
+                               f"{frame.camera.shape} sizes differ; depth must be registered to colour")
+    valid = np.isfinite(depth) & (depth > 0)
+    if valid.mean() < _MIN_DEPTH_FRACTION:
+        raise RecognitionError(f"{source}: has depth on {100 * valid.mean():.2f} % of its pixels; recognition "
+                               "needs a registered depth image (give a scene with depth/)")
+
+
+def _segmentation_image(segmentation: Segmentation) -> np.ndarray:
+    rng = np.random.default_rng(0)
+    palette = rng.integers(40, 255, (max(segmentation.n_patches, 1), 3), dtype=np.uint8)
+    image = np.zeros(segmentation.labels.shape + (3,), np.uint8)
+    inside = segmentation.labels >= 0
+    image[inside] = palette[segmentation.labels[inside]]
+    return image
+
+
+def recognize(frame: RGBDFrame, models: ModelLibrary | Sequence[ObjectModel], *,
+              config: RecognitionConfig = RecognitionConfig(), recorder: Recorder = NullRecorder()
+              ) -> RecognitionResult:
+    """Detect the ``models`` in one RGB-D frame.
+
+    Stages: depth/normal-aware over-segmentation into patches; keypoints (the models' detector) lifted
+    with the depth; matching to all models' nodes (ratio test); pose hypotheses from pairwise-consistent
+    cliques of each patch's and its neighbours' matches; point-to-plane ICP on the depth; verification by
+    rendering the model at the pose (depth agreement, free space, colour); non-maximum suppression across
+    hypotheses and objects. Pass a prebuilt :class:`ModelLibrary` when calling per frame (the descriptor
+    index is built once). A frame where nothing is found gives an empty result.
+
+    Raises RecognitionError when the frame has no depth or no models are given.
+    """
+    timings: dict[str, float] = {}
+    t_start = time.perf_counter()
+    library = models if isinstance(models, ModelLibrary) else ModelLibrary.build(models, config=config.matching)
+    check_frame(frame, source=f"frame {frame.index}")
+    camera = frame.camera
+    step = config.verification.downsample
+    if config.segmentation.downsample != step:
+        log.debug("segmentation grid %d, verification grid %d", config.segmentation.downsample, step)
+
+    t = time.perf_counter()
+    segmentation = segment_patches(frame.depth_m, camera, config=config.segmentation)
+    timings["segmentation"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    feature_config = config.features if config.features.detector == library.detector else \
+        type(config.features)(**{**config.features.__dict__, "detector": library.detector})
+    depth_mask = np.isfinite(frame.depth_m) & (frame.depth_m > 0)
+    keypoints = detect_features(frame.color, config=feature_config, mask=depth_mask)
+    points, valid = lift_keypoints(keypoints.uv, frame.depth_m, camera)
+    keypoints, points = keypoints.subset(valid), points[valid]
+    timings["features"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    query, obj, node, distance = match_features(keypoints.descriptors, library, config=config.matching)
+    match_points = points[query]
+    sigma = np.sqrt(np.trace(point_covariances(match_points, camera, config.noise), axis1=1, axis2=2) / 3.0) \
+        if len(query) else np.zeros(0)
+    matches = Matches(query, obj, node, distance, match_points, sigma, segmentation.label_at(keypoints.uv[query]))
+    timings["matching"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    hypotheses, hypothesis_counts = generate_hypotheses(matches, library, segmentation.adjacency,
+                                                        config=config.hypotheses)
+    timings["hypotheses"] = time.perf_counter() - t
+
+    grid_points = segmentation.points_camera if segmentation.downsample == step else None
+    if grid_points is None:
+        from .segmentation import downsampled_points
+
+        grid_points = downsampled_points(frame.depth_m, camera, step)
+    grid_color = frame.color[::step, ::step]
+    camera_grid = grid_camera(camera, step)
+
+    t_refine = 0.0
+    t_verify = 0.0
+    candidates = []
+    for hypothesis in hypotheses:
+        model = library.objects[hypothesis.obj]
+        node_points = model.features.points_object[matches.node[hypothesis.inliers]]
+        observed = matches.points_camera[hypothesis.inliers]
+
+        def evaluate(T):
+            verification = verify_pose(model, T, grid_points, grid_color, camera_grid, config=config.verification,
+                                       noise=config.noise, near_m=config.refinement.surface_band_m)
+            moved = geometry.transform_points(T, node_points)
+            inliers = int(np.sum(np.linalg.norm(moved - observed, axis=1) < config.hypotheses.inlier_distance_m))
+            return verification, inliers, score_of(verification, inliers)
+
+        t = time.perf_counter()
+        best = evaluate(hypothesis.T_camera_object) + (hypothesis.T_camera_object, None, None)
+        t_verify += time.perf_counter() - t
+        t = time.perf_counter()
+        T, fitness, rmse = refine_pose(model, hypothesis.T_camera_object, grid_points[best[0].near],
+                                       config=config.refinement)
+        t_refine += time.perf_counter() - t
+        if fitness is not None:
+            t = time.perf_counter()
+            refined = evaluate(T) + (T, fitness, rmse)
+            t_verify += time.perf_counter() - t
+            if refined[2] >= best[2]:  # ICP may slide along a symmetry or onto a neighbour: keep what verifies
+                best = refined
+        verification, feature_inliers, score, T, fitness, rmse = best
+        evidence = Evidence(feature_inliers=feature_inliers, clique_size=len(hypothesis.clique),
+                            depth_inlier_fraction=verification.inlier_fraction,
+                            free_space_fraction=verification.free_fraction,
+                            visible_fraction=verification.visible_fraction,
+                            occluded_fraction=verification.occluded_fraction, visible_cells=verification.agree,
+                            color_agreement=verification.color_agreement, icp_fitness=fitness, icp_rmse_m=rmse)
+        log.debug("hypothesis %s: score %.3f %s", model.name, score, evidence)
+        if accepted(verification, feature_inliers, score, config.verification):
+            candidates.append((score, hypothesis.obj, T, verification.mask, evidence))
+    t = time.perf_counter()
+    kept = suppress_duplicates(candidates, library.objects, iou=config.verification.nms_iou)
+    t_verify += time.perf_counter() - t
+    timings["refinement"] = t_refine
+    timings["verification"] = t_verify
+    detections = tuple(Detection(library.objects[obj].name, score, T, evidence, mask)
+                       for score, obj, T, mask, evidence in kept)
+    timings["total"] = time.perf_counter() - t_start
+    counts = {"patches": segmentation.n_patches, "features": len(keypoints), "matches": len(matches),
+              "groups": hypothesis_counts["groups"], "hypotheses": len(hypotheses), "verified": len(candidates),
+              "detections": len(detections)}
+    if recorder.enabled:
+        _log(recorder, frame, library, segmentation, keypoints.uv, matches, hypotheses, detections)
+    return RecognitionResult(detections, timings, counts, frame.index)
+
+
+def _log(recorder: Recorder, frame: RGBDFrame, library: ModelLibrary, segmentation: Segmentation, uv, matches,
+         hypotheses, detections) -> None:
+    T_world_camera = frame.T_world_camera if frame.T_world_camera is not None else np.eye(4)
+    recorder.set_frame(frame.index)
+    recorder.camera("world/cameras/scene", frame.camera, T_world_camera, color=frame.color, depth_m=frame.depth_m)
+    recorder.image("scene/patches", _segmentation_image(segmentation))
+    if len(matches):
+        colors = np.array([[255, 80, 80], [80, 255, 80], [80, 80, 255], [255, 255, 0], [255, 0, 255],
+                           [0, 255, 255]], np.uint8)[matches.obj % 6]
+        recorder.points2d("world/cameras/scene/image/matches", uv[matches.feature], colors=colors,
+                          labels=[library.objects[k].name for k in matches.obj])
+    recorder.text("scene/hypotheses", "; ".join(
+        f"{library.objects[h.obj].name}: clique {len(h.clique)}, inliers {len(h.inliers)}" for h in hypotheses))
+    overlay = frame.color.copy()
+    for detection in detections:
+        mask = np.repeat(np.repeat(detection.mask, segmentation.downsample, 0), segmentation.downsample, 1)
+        mask = mask[: overlay.shape[0], : overlay.shape[1]]
+        overlay[mask] = (0.5 * overlay[mask] + [0, 127, 0]).astype(np.uint8)
+        model = next(o for o in library.objects if o.name == detection.name)
+        T_world_object = T_world_camera @ detection.T_camera_object
+        recorder.mesh(f"world/objects/{detection.name}", *(lambda m: (m.vertices, m.faces))(
+            model.mesh.transformed(T_world_object)), vertex_colors=model.mesh.vertex_colors)
+        recorder.text(f"scene/detections/{detection.name}", f"score {detection.score:.3f}")
+    recorder.image("scene/detections", overlay)
