@@ -5,7 +5,8 @@ Modules:
     gripper    VelvetFingersModel (VF2-derived dimensions, each a documented field), forward kinematics,
                preset contact sets of Fig. 2, collision boxes and their surface samples, urdf_text
                (the simulation's URDF from the same model: prismatic belt link per phalanx).
-    objects    mesh repair (trimesh) or refusal, open3d RaycastingScene closest points/occupancy,
+    objects    mesh repair (trimesh) or refusal, open3d RaycastingScene closest points, occupancy by
+               the generalised winding number (winding),
                a signed-distance grid (exact values up to 3 cm out) for fast legality tests and
                the annealing's closest points (p - sdf grad/|grad|).
     energy     Eq. 1, vectorised over contacts and states; s = 3 mm (why: energy.py's docstring and
@@ -19,8 +20,8 @@ Modules:
 Legality is decided twice: during annealing against the distance grid at box-surface samples
 (5 mm on the fingers, 1 cm on the palm, 3 cm groups and 1 cm sub-groups far from the object
 skipped), and for every returned grasp by an exact check (object vertices inside the boxes, object
-edges through them, box edges through the surface, box-surface samples inside the mesh by ray
-parity, box corners below the table), both with a 2 mm penetration tolerance. The energy likewise:
+edges through them, box edges through the surface, box-surface samples inside the mesh by its
+winding number, box corners below the table), both with a 2 mm penetration tolerance. The energy likewise:
 the grid's during annealing, open3d's exact value for every returned grasp (kept only if <= E_max).
 """
 

@@ -1,9 +1,14 @@
 """The object side of planning: mesh repair, closest points, a signed-distance grid, principal axes.
 
 :func:`prepare_object` checks and repairs a mesh (trimesh) and builds an :class:`ObjectGeometry`:
-open3d's RaycastingScene for exact closest points (the energy) and occupancy, and a signed-distance
-grid (occupancy + Euclidean distance transform) for the fast legality tests of annealing. All
+open3d's RaycastingScene for exact closest points (the energy) and unsigned distances, the mesh's
+generalised winding number (velvet.grasping.winding) for inside/outside, and a signed-distance grid
+(occupancy + Euclidean distance transform) for the fast legality tests of annealing. All
 coordinates are metres in the object frame.
+
+Inside/outside never comes from open3d's ``compute_occupancy`` / ``compute_signed_distance``: they
+decide by the parity of one ray, which flips when the ray grazes an edge or a vertex (on the
+synthetic keg a grid point 46 mm outside came out inside; tests/grasping/test_winding.py).
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import numpy as np
 from ..errors import PlanningError
 from ..mesh import Mesh
 from ._kernels import grid_closest_points, trilinear
+from .winding import INSIDE_THRESHOLD, WindingTree, build_winding_tree, winding_numbers
 
 __all__ = ["ObjectGeometryConfig", "ObjectGeometry", "repair_mesh", "prepare_object", "min_width_m"]
 
@@ -173,6 +179,7 @@ class ObjectGeometry:
     sdf_values: np.ndarray
     nthreads: int = 0
     _scene: object = field(default=None, repr=False)
+    _winding: WindingTree | None = field(default=None, repr=False)
     closest_point_queries: int = 0
     _edges: object = field(default=None, repr=False)
     _max_edge: object = field(default=None, repr=False)
@@ -186,21 +193,25 @@ class ObjectGeometry:
         result = self._scene.compute_closest_points(o3d.core.Tensor(points), nthreads=self.nthreads)
         return result["points"].numpy().astype(np.float64)
 
-    def occupancy(self, points: np.ndarray) -> np.ndarray:
-        """(N,) bool: query points inside the object (exact, ray parity of the watertight mesh)."""
-        import open3d as o3d
+    def winding_numbers(self, points: np.ndarray) -> np.ndarray:
+        """(N,) generalised winding numbers of (N, 3) points: about 1 inside, 0 outside."""
+        if self._winding is None:
+            self._winding = build_winding_tree(self.mesh.vertices, self.mesh.faces)
+        return winding_numbers(self._winding, points, nthreads=self.nthreads)
 
-        points = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
-        result = self._scene.compute_occupancy(o3d.core.Tensor(points), nthreads=self.nthreads)
-        return result.numpy().astype(bool)
+    def occupancy(self, points: np.ndarray) -> np.ndarray:
+        """(N,) bool: query points inside the object (winding number >= 0.5; exact for a closed mesh)."""
+        return self.winding_numbers(points) >= INSIDE_THRESHOLD
 
     def signed_distance(self, points: np.ndarray) -> np.ndarray:
-        """(N,) exact signed distance (m, negative inside) from open3d (slow: for checks, not loops)."""
+        """(N,) exact signed distance (m, negative inside): open3d's unsigned distance, the winding
+        number's sign (slow: for checks, not loops)."""
         import open3d as o3d
 
-        points = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
-        result = self._scene.compute_signed_distance(o3d.core.Tensor(points), nthreads=self.nthreads)
-        return result.numpy().astype(np.float64)
+        points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        distance = self._scene.compute_distance(o3d.core.Tensor(points.astype(np.float32)), nthreads=self.nthreads)
+        distance = distance.numpy().astype(np.float64)
+        return np.where(self.occupancy(points), -distance, distance)
 
     def grid_distance(self, points: np.ndarray) -> np.ndarray:
         """(...,) signed distance (m) from the grid, trilinear; far outside beyond the grid."""
@@ -298,9 +309,11 @@ def prepare_object(mesh: Mesh, *, name: str = "object",
         voxel = float((np.prod(extent) / config.sdf_max_voxels) ** (1.0 / 3.0)) * 1.05
     counts = (np.ceil(extent / voxel) + 1).astype(int)
     axes_xyz = [lo[i] + voxel * np.arange(counts[i]) for i in range(3)]
-    grid = np.stack(np.meshgrid(*axes_xyz, indexing="ij"), axis=-1).astype(np.float32)
-    inside = scene.compute_occupancy(o3d.core.Tensor(grid.reshape(-1, 3)), nthreads=nthreads)
-    inside = inside.numpy().reshape(tuple(counts)).astype(bool)
+    grid = np.stack(np.meshgrid(*axes_xyz, indexing="ij"), axis=-1)
+    tree = build_winding_tree(repaired.vertices, repaired.faces)
+    inside = winding_numbers(tree, grid.reshape(-1, 3), nthreads=nthreads) >= INSIDE_THRESHOLD
+    inside = inside.reshape(tuple(counts))
+    grid = grid.astype(np.float32)
     if not inside.any():
         raise PlanningError(f"object {name!r}: no {voxel * 1000:.1f} mm voxel lies inside the mesh; the object "
                             "is thinner than the planner's distance grid (set a smaller sdf_voxel_m)")
@@ -319,4 +332,4 @@ def prepare_object(mesh: Mesh, *, name: str = "object",
                           principal_axes=axes, centroid=centroid, support_z_m=support,
                           min_width_m=min_width_m(repaired.vertices), sdf_origin=lo.astype(np.float64),
                           sdf_voxel_m=float(voxel), sdf_values=np.ascontiguousarray(sdf, dtype=np.float64),
-                          nthreads=nthreads, _scene=scene)
+                          nthreads=nthreads, _scene=scene, _winding=tree)

@@ -438,7 +438,7 @@ def grasp_collides(geometry: ObjectGeometry, model: VelvetFingersModel, T_object
 
     Each collision box, shrunk by ``tolerance_m``, must hold no object vertex, be crossed by no
     object edge (slab test) and none of its edges may cross the object's surface (open3d ray
-    casts), have no surface sample (``spacing_m`` apart) inside the object (open3d occupancy), and no
+    casts), have no surface sample (``spacing_m`` apart) inside the object (winding number), and no
     corner below the table. For a watertight object that is exact: two intersecting surfaces have an
     edge of one crossing the other, and containment either way shows as a vertex inside the box or
     a box sample inside the object. A box whose centre is farther outside the object than its
