@@ -1,0 +1,491 @@
+"""Collision checking of arm configurations and joint-space motion planning (OMPL RRT-Connect).
+
+Collision checking (:class:`CollisionChecker`) runs in two stages per configuration:
+  1. self-collision on bounding shapes in numpy: the arm links' capsules (exact) and one bounding
+     sphere per gripper link, positioned by the DH forward kinematics; every pair of links separated
+     by at least two moving joints is tested (pairs across one joint cannot meet, or only where the
+     joint's own housing makes them touch by design, as in pybullet's and MoveIt's adjacency rule).
+     Pairs of capsules decide here; a pair whose bounding distance is inside the margin but that
+     involves a non-capsule shape (a gripper box, the base or flange cylinder) goes to
+  2. pybullet ``getClosestPoints`` on the explicit client, for those pairs and for the robot against
+     every obstacle body (table, objects, bin) with the obstacle margin. pybullet's query has no side
+     effect on the simulation; the arm's joints are restored after planning.
+The gripper keeps the joint state it had when the checker was built (the planner moves the arm, not
+the fingers); build a new checker after opening or closing it.
+
+Motion planning (:func:`plan_motion`) uses OMPL's RRT-Connect in the 7-D joint space within the
+limits, the checker as OMPL's state validity checker with a fine edge resolution, OMPL's path
+simplifier, and then re-checks the returned path densely (every joint moves at most
+``recheck_step_rad`` between checked states); a simplified path that fails the re-check falls back to
+the unsimplified one, which is re-checked the same way. OMPL's random seed is set before each plan,
+so a plan is deterministic for a seed (OMPL 2.0.1 keeps one process-wide seed generator: seeding it
+again restarts the same sequence, see ``_seed_ompl``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..grasping.gripper import belt_boxes, collision_boxes
+from .arm import (ARM_LINK_NAMES, BASE_LINK_NAME, GRIPPER_LINK_NAME, N_JOINTS, LoadedArm, arm_capsules,
+                  preserved_arm_state)
+from .kinematics import IKConfig, IKResult, dh_frames, grasp_twins, solve_ik
+
+__all__ = [
+    "CollisionConfig",
+    "Collision",
+    "CollisionChecker",
+    "MotionConfig",
+    "MotionPlan",
+    "densify_path",
+    "plan_motion",
+    "plan_to_pose",
+    "segment_distances",
+]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class CollisionConfig:
+    """Clearances kept by the collision checker.
+
+    Attributes:
+        obstacle_margin_m: least distance between any robot link (base excepted: it stands on its
+            support) and an obstacle body. 1 cm: covers the arm's approximate link shapes and the
+            object meshes' reconstruction error (millimetres) with room to spare.
+        self_margin_m: least distance between two robot links at least two joints apart. 5 mm: the
+            capsules already enclose the real links.
+    """
+
+    obstacle_margin_m: float = 0.01
+    self_margin_m: float = 0.005
+
+    def __post_init__(self) -> None:
+        if self.obstacle_margin_m < 0 or self.self_margin_m < 0:
+            raise ConfigError("CollisionConfig: margins must be >= 0")
+
+
+@dataclass(frozen=True)
+class Collision:
+    """Why a configuration is invalid.
+
+    Attributes:
+        kind: ``"self"`` (two robot links) or ``"obstacle"`` (a robot link and a world body).
+        link: the robot link's URDF name.
+        other: the other robot link's name, or ``"body <id>"`` for an obstacle.
+        distance_m: their distance (negative: penetration), below the applicable margin.
+    """
+
+    kind: str
+    link: str
+    other: str
+    distance_m: float
+
+
+def segment_distances(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
+    """(N,) distances between N pairs of segments [p0, p1] and [q0, q1] ((N, 3) each; a segment may be
+    a point). Closest points of two segments by clamped parameters (Ericson, Real-Time Collision
+    Detection, 5.1.9), vectorised."""
+    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
+    a = np.einsum("ij,ij->i", d1, d1)
+    e = np.einsum("ij,ij->i", d2, d2)
+    f = np.einsum("ij,ij->i", d2, r)
+    c = np.einsum("ij,ij->i", d1, r)
+    b = np.einsum("ij,ij->i", d1, d2)
+    tiny = 1e-12
+    a_safe, e_safe = np.where(a > tiny, a, 1.0), np.where(e > tiny, e, 1.0)
+    denom = a * e - b * b
+    # General case: s from the infinite lines (0 when parallel), then t, then re-clamp s.
+    s = np.where(denom > tiny * np.maximum(a * e, tiny), np.clip((b * f - c * e) / np.where(denom > 0, denom, 1.0),
+                                                                   0.0, 1.0), 0.0)
+    t = (b * s + f) / e_safe
+    s = np.where(t < 0.0, np.clip(-c / a_safe, 0.0, 1.0), np.where(t > 1.0, np.clip((b - c) / a_safe, 0.0, 1.0), s))
+    t = np.clip(t, 0.0, 1.0)
+    # Degenerate segments (points).
+    point_p, point_q = a <= tiny, e <= tiny
+    s = np.where(point_p, 0.0, np.where(point_q, np.clip(-c / a_safe, 0.0, 1.0), s))
+    t = np.where(point_q, 0.0, np.where(point_p, np.clip(f / e_safe, 0.0, 1.0), t))
+    closest = (p0 + s[:, None] * d1) - (q0 + t[:, None] * d2)
+    return np.linalg.norm(closest, axis=1)
+
+
+class CollisionChecker:
+    """Validity of arm configurations against themselves and the world (see the module docstring).
+
+    Args:
+        arm: the robot in its pybullet client.
+        obstacles: pybullet body ids of the world (table, objects, bin, walls).
+        config: margins.
+        gripper_may_touch: obstacle bodies the gripper links may touch (the object being grasped, at
+            the grasp pose); the arm links are still checked against them.
+
+    Attributes:
+        checks: number of configurations checked so far.
+    """
+
+    def __init__(self, arm: LoadedArm, *, obstacles: Sequence[int] = (), config: CollisionConfig | None = None,
+                 gripper_may_touch: Sequence[int] = ()) -> None:
+        import pybullet as p
+
+        self.arm = arm
+        self.config = config or CollisionConfig()
+        self.obstacles = tuple(int(b) for b in obstacles)
+        self.gripper_may_touch = frozenset(int(b) for b in gripper_may_touch)
+        self.checks = 0
+        cfg = arm.config
+        # Shapes: (name, moving joints before the link, frame key, start, end, radius, exact).
+        # frame key: arm link index 0..7 (0 = base) or "palm" for the gripper's links.
+        shapes = []
+        for capsule in arm_capsules(cfg):
+            order = 0 if capsule.link == BASE_LINK_NAME else ARM_LINK_NAMES.index(capsule.link) + 1
+            shapes.append((capsule.link, order, order, np.array(capsule.start_link), np.array(capsule.end_link),
+                           capsule.radius_m, not capsule.cylinder))
+        # Gripper links: a bounding sphere of each box, placed with the gripper's current joint state.
+        T_world_palm = arm.link_pose(GRIPPER_LINK_NAME)
+        boxes = {b.link: b for b in collision_boxes(cfg.gripper, include_belts=False) + belt_boxes(cfg.gripper)}
+        self._gripper_links = frozenset(name for name in boxes)
+        for name, box in boxes.items():
+            T_palm_link = np.linalg.inv(T_world_palm) @ arm.link_pose(name)
+            centre = T_palm_link[:3, :3] @ np.array(box.center_link) + T_palm_link[:3, 3]
+            shapes.append((name, N_JOINTS, "palm", centre, centre, float(np.linalg.norm(box.half_extents)), False))
+        self._names = [s[0] for s in shapes]
+        self._pybullet_link = [arm.link_index[name] for name in self._names]
+        self._gripper_link_indices = frozenset(arm.link_index[n] for n in self._gripper_links)
+        self._frame_key = [s[2] for s in shapes]
+        self._start = np.array([s[3] for s in shapes])
+        self._end = np.array([s[4] for s in shapes])
+        radius = np.array([s[5] for s in shapes])
+        exact = np.array([s[6] for s in shapes])
+        order = np.array([s[1] for s in shapes])
+        a, b = np.triu_indices(len(shapes), k=1)
+        keep = np.abs(order[a] - order[b]) >= 2
+        self._pair_a, self._pair_b = a[keep], b[keep]
+        self._pair_radii = radius[self._pair_a] + radius[self._pair_b]
+        self._pair_exact = exact[self._pair_a] & exact[self._pair_b]
+        self._arm_rows = np.array([k != "palm" for k in self._frame_key])
+        self._arm_frame = np.array([k if k != "palm" else 0 for k in self._frame_key])
+        self._p = p
+
+    # -- geometry --------------------------------------------------------------------------------
+    def _segments_base(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(S, 3) start and end points of every shape in the base frame at q."""
+        cfg = self.arm.config
+        frames = dh_frames(cfg, q)  # (8, 4, 4): DH frames 0..7
+        c, s = np.cos(q), np.sin(q)
+        Rz = np.zeros((N_JOINTS, 4, 4))
+        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1] = c, -s, s, c
+        Rz[:, 2, 2] = Rz[:, 3, 3] = 1.0
+        links = np.empty((N_JOINTS + 2, 4, 4))
+        links[0] = np.eye(4)                          # base
+        links[1:N_JOINTS + 1] = frames[:N_JOINTS] @ Rz  # URDF link i = DH frame i-1 turned by q_i
+        links[N_JOINTS + 1] = frames[N_JOINTS] @ cfg.T_flange_gripper  # palm
+        index = np.where(self._arm_rows, self._arm_frame, N_JOINTS + 1)
+        R, t = links[index, :3, :3], links[index, :3, 3]
+        start = np.einsum("nij,nj->ni", R, self._start) + t
+        end = np.einsum("nij,nj->ni", R, self._end) + t
+        return start, end
+
+    def _self_distances(self, q: np.ndarray) -> np.ndarray:
+        start, end = self._segments_base(q)
+        a, b = self._pair_a, self._pair_b
+        return segment_distances(start[a], end[a], start[b], end[b]) - self._pair_radii
+
+    # -- queries ---------------------------------------------------------------------------------
+    def first_collision(self, q: np.ndarray) -> Collision | None:
+        """The first collision found at joint angles ``q`` (7,) rad, or None if q is valid.
+
+        Joint limits are not checked here (the planner samples within them).
+        """
+        q = np.asarray(q, dtype=np.float64)
+        self.checks += 1
+        p, arm, margin = self._p, self.arm, self.config.self_margin_m
+        bound = self._self_distances(q)
+        near = bound < margin
+        hit = np.flatnonzero(near & self._pair_exact)
+        if len(hit):
+            k = hit[0]
+            return Collision("self", self._names[self._pair_a[k]], self._names[self._pair_b[k]], float(bound[k]))
+        arm.set_joints(q)
+        for k in np.flatnonzero(near & ~self._pair_exact):
+            a, b = self._pair_a[k], self._pair_b[k]
+            points = p.getClosestPoints(arm.body, arm.body, margin, linkIndexA=self._pybullet_link[a],
+                                        linkIndexB=self._pybullet_link[b], physicsClientId=arm.client)
+            if points:
+                return Collision("self", self._names[a], self._names[b], float(min(pt[8] for pt in points)))
+        margin = self.config.obstacle_margin_m
+        for body in self.obstacles:
+            may_touch = body in self.gripper_may_touch
+            for pt in p.getClosestPoints(arm.body, body, margin, physicsClientId=arm.client):
+                link = pt[3]
+                if link == -1 or (may_touch and link in self._gripper_link_indices):
+                    continue
+                name = next(n for n, i in arm.link_index.items() if i == link)
+                return Collision("obstacle", name, f"body {body}", float(pt[8]))
+        return None
+
+    def is_valid(self, q: np.ndarray) -> bool:
+        """True if ``q`` (7,) rad keeps every margin."""
+        return self.first_collision(q) is None
+
+    def first_collision_on_path(self, path: np.ndarray, *, max_step_rad: float) -> tuple[int, Collision] | None:
+        """Check the (K, 7) piecewise-linear joint path with every joint moving at most
+        ``max_step_rad`` between checked configurations; the first (segment index, collision) or None."""
+        path = np.asarray(path, dtype=np.float64)
+        for k in range(len(path) - 1):
+            for q in densify_path(path[k:k + 2], max_step_rad=max_step_rad)[(0 if k == 0 else 1):]:
+                hit = self.first_collision(q)
+                if hit is not None:
+                    return k, hit
+        return None
+
+
+def densify_path(path: np.ndarray, *, max_step_rad: float) -> np.ndarray:
+    """(M, 7) the (K, 7) path with configurations inserted so that no joint moves more than
+    ``max_step_rad`` between consecutive ones (the waypoints are kept)."""
+    path = np.asarray(path, dtype=np.float64)
+    if max_step_rad <= 0:
+        raise ConfigError(f"densify_path: max_step_rad must be positive, got {max_step_rad}")
+    out = [path[:1]]
+    for a, b in zip(path[:-1], path[1:]):
+        n = max(1, int(math.ceil(np.abs(b - a).max() / max_step_rad)))
+        f = np.arange(1, n + 1)[:, None] / n
+        out.append(a + f * (b - a))
+    return np.concatenate(out)
+
+
+# ---------------------------------------------------------------------------------------- planning
+
+
+@dataclass(frozen=True)
+class MotionConfig:
+    """Joint-space planning with OMPL's RRT-Connect.
+
+    Attributes:
+        time_limit_s: planning time budget (RRT-Connect stops at its first solution).
+        edge_step_rad: OMPL's motion-check resolution as a joint-space (Euclidean) distance between
+            checked states; bounds every joint's step too. 0.02 rad (1.1 deg): with 1 cm margins a
+            link 1 m from the joint moves 2 cm between checks at most, and the re-check below catches
+            what falls between.
+        range_rad: RRT-Connect's extension length (0: OMPL's default, 20 % of the space's extent).
+        simplify: run OMPL's path simplifier (shortcutting, vertex reduction, smoothing) without a
+            time limit, so that it is deterministic.
+        recheck_step_rad: dense re-check of the returned path: largest single-joint change between
+            checked states (0.5 deg, finer than the planner's own edge checks).
+        ik: inverse kinematics settings for :func:`plan_to_pose`.
+    """
+
+    time_limit_s: float = 5.0
+    edge_step_rad: float = 0.02
+    range_rad: float = 0.0
+    simplify: bool = True
+    recheck_step_rad: float = math.radians(0.5)
+    ik: IKConfig = IKConfig()
+
+    def __post_init__(self) -> None:
+        if self.time_limit_s <= 0 or self.edge_step_rad <= 0 or self.recheck_step_rad <= 0 or self.range_rad < 0:
+            raise ConfigError("MotionConfig: time_limit_s, edge_step_rad and recheck_step_rad must be > 0, "
+                              "range_rad >= 0")
+
+
+@dataclass(frozen=True, eq=False)
+class MotionPlan:
+    """Outcome of :func:`plan_motion` / :func:`plan_to_pose`.
+
+    Attributes:
+        success: ``path`` is collision-free on the dense re-check, from start to goal.
+        reason: ``"ok"``, ``"no_ik"`` (no joint solution for the goal pose), ``"start_in_collision"``,
+            ``"goal_in_collision"`` (the goal configuration, or every IK solution found, is in
+            collision), ``"no_path"`` (none within the time limit), ``"recheck_failed"`` (the planner's
+            path collided on the dense re-check, simplified and raw alike).
+        path: (K, 7) joint waypoints, rad (start first, goal last), or None; move linearly between them.
+        q_goal: (7,) the goal configuration (from IK for :func:`plan_to_pose`) or None.
+        path_length_rad: joint-space (Euclidean) length of ``path``; raw_path_length_rad: of the
+            planner's path before simplification.
+        planning_time_s / simplify_time_s / recheck_time_s / ik_time_s: wall times of the stages.
+        checks: collision checks made (planner, simplifier, re-check).
+        collision: the offending collision for the ``*_in_collision`` / ``recheck_failed`` reasons.
+        ik: the IK result for :func:`plan_to_pose`.
+        message: one line for people.
+    """
+
+    success: bool
+    reason: str
+    path: np.ndarray | None
+    q_goal: np.ndarray | None
+    path_length_rad: float
+    raw_path_length_rad: float
+    planning_time_s: float
+    simplify_time_s: float
+    recheck_time_s: float
+    ik_time_s: float
+    checks: int
+    collision: Collision | None
+    ik: IKResult | None
+    message: str
+
+
+def _path_length(path: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum()) if len(path) > 1 else 0.0
+
+
+def _seed_ompl(seed: int) -> None:
+    from ompl import util as ou
+
+    # OMPL derives every sampler's and simplifier's RNG from one process-wide seed generator; seeding
+    # it before building the planner makes the plan reproducible. OMPL logs an error when it is
+    # seeded after random numbers were drawn, but restarts the generator all the same (checked in
+    # tests/execution/test_motion.py: the same seed gives the same path twice in one process).
+    ou.setLogLevel(ou.LOG_NONE)
+    ou.RNG.setSeed(int(seed) + 1)  # OMPL treats seed 0 as "pick one from the clock"
+
+
+def _failed(reason: str, message: str, *, start: float, checks: int, collision: Collision | None = None,
+            q_goal: np.ndarray | None = None, ik: IKResult | None = None, planning_time_s: float = 0.0) -> MotionPlan:
+    log.info("motion plan failed (%s): %s", reason, message)
+    return MotionPlan(False, reason, None, q_goal, math.nan, math.nan, planning_time_s, 0.0, 0.0,
+                      0.0 if ik is None else ik.time_s, checks, collision, ik, message)
+
+
+def plan_motion(checker: CollisionChecker, q_start: np.ndarray, q_goal: np.ndarray, *, seed: int,
+                config: MotionConfig | None = None) -> MotionPlan:
+    """A collision-free joint path from ``q_start`` to ``q_goal`` ((7,) rad each) by RRT-Connect.
+
+    The arm's joint state in the pybullet client is restored afterwards.
+    """
+    from ompl import base as ob
+    from ompl import geometric as og
+
+    config = config or MotionConfig()
+    start_time = time.perf_counter()
+    arm = checker.arm
+    lower, upper = arm.config.lower, arm.config.upper
+    q_start = np.asarray(q_start, dtype=np.float64).reshape(N_JOINTS)
+    q_goal = np.asarray(q_goal, dtype=np.float64).reshape(N_JOINTS)
+    checks0 = checker.checks
+    for name, q in (("start", q_start), ("goal", q_goal)):
+        if np.any(q < lower - 1e-9) or np.any(q > upper + 1e-9):
+            raise ConfigError(f"plan_motion: the {name} configuration {np.round(q, 4).tolist()} is outside the "
+                              f"joint limits; clip it or solve IK again")
+    with preserved_arm_state(arm):
+        hit = checker.first_collision(q_start)
+        if hit is not None:
+            return _failed("start_in_collision", f"the start configuration collides ({hit.link} with {hit.other})",
+                           start=start_time, checks=checker.checks - checks0, collision=hit, q_goal=q_goal)
+        hit = checker.first_collision(q_goal)
+        if hit is not None:
+            return _failed("goal_in_collision", f"the goal configuration collides ({hit.link} with {hit.other})",
+                           start=start_time, checks=checker.checks - checks0, collision=hit, q_goal=q_goal)
+
+        _seed_ompl(seed)
+        space = ob.RealVectorStateSpace(N_JOINTS)
+        bounds = ob.RealVectorBounds(N_JOINTS)
+        for i in range(N_JOINTS):
+            bounds.setLow(i, float(lower[i]))
+            bounds.setHigh(i, float(upper[i]))
+        space.setBounds(bounds)
+        setup = og.SimpleSetup(space)
+        buffer = np.empty(N_JOINTS)
+
+        def valid(state) -> bool:
+            for i in range(N_JOINTS):
+                buffer[i] = state[i]
+            return checker.first_collision(buffer) is None
+
+        setup.setStateValidityChecker(valid)
+        info = setup.getSpaceInformation()
+        info.setStateValidityCheckingResolution(config.edge_step_rad / space.getMaximumExtent())
+        planner = og.RRTConnect(info)
+        if config.range_rad > 0:
+            planner.setRange(config.range_rad)
+        setup.setPlanner(planner)
+        start_state, goal_state = space.allocState(), space.allocState()
+        for i in range(N_JOINTS):
+            start_state[i], goal_state[i] = float(q_start[i]), float(q_goal[i])
+        setup.setStartAndGoalStates(start_state, goal_state)
+        t0 = time.perf_counter()
+        status = setup.solve(config.time_limit_s)
+        planning_time = time.perf_counter() - t0
+        if not setup.haveExactSolutionPath():
+            return _failed("no_path", f"RRT-Connect found no path within {config.time_limit_s:g} s ({status})",
+                           start=start_time, checks=checker.checks - checks0, q_goal=q_goal,
+                           planning_time_s=planning_time)
+
+        def states(path) -> np.ndarray:
+            return np.array([[path.getState(k)[i] for i in range(N_JOINTS)] for k in range(path.getStateCount())])
+
+        raw = states(setup.getSolutionPath())
+        simplify_time = 0.0
+        candidates = [raw]
+        if config.simplify:
+            t0 = time.perf_counter()
+            setup.simplifySolution()
+            simplify_time = time.perf_counter() - t0
+            candidates.insert(0, states(setup.getSolutionPath()))
+        t0 = time.perf_counter()
+        for path in candidates:
+            path[0], path[-1] = q_start, q_goal  # exact end points (OMPL stores them in double anyway)
+            hit = checker.first_collision_on_path(path, max_step_rad=config.recheck_step_rad)
+            if hit is None:
+                recheck_time = time.perf_counter() - t0
+                return MotionPlan(True, "ok", path, q_goal, _path_length(path), _path_length(raw), planning_time,
+                                  simplify_time, recheck_time, 0.0, checker.checks - checks0, None, None,
+                                  f"{len(path)} waypoints, {_path_length(path):.2f} rad in {planning_time:.3f} s")
+            log.warning("motion plan: path of %d waypoints collides on the dense re-check at segment %d (%s with %s)",
+                        len(path), hit[0], hit[1].link, hit[1].other)
+        recheck_time = time.perf_counter() - t0
+    return MotionPlan(False, "recheck_failed", None, q_goal, math.nan, _path_length(raw), planning_time, simplify_time,
+                      recheck_time, 0.0, checker.checks - checks0, hit[1], None,
+                      f"the planned path collides on the dense re-check ({hit[1].link} with {hit[1].other})")
+
+
+def plan_to_pose(checker: CollisionChecker, q_start: np.ndarray, T_world_gripper: np.ndarray, *,
+                 rng: np.random.Generator, seed: int, config: MotionConfig | None = None,
+                 try_twin: bool = True) -> MotionPlan:
+    """IK for the gripper pose ``T_world_gripper`` (collision-free solutions only, the twin under the
+    gripper's half-turn symmetry too, the one with the smaller wrist rotation first), then
+    :func:`plan_motion` from ``q_start`` to it."""
+    config = config or MotionConfig()
+    arm = checker.arm
+    q_start = np.asarray(q_start, dtype=np.float64)
+    from .kinematics import fk_gripper
+
+    R_world_current = arm.T_world_base[:3, :3] @ fk_gripper(arm.config, q_start)[:3, :3]
+    targets = grasp_twins(T_world_gripper, R_world_current) if try_twin else np.asarray(T_world_gripper)[None]
+    start = time.perf_counter()
+    results = []
+    with preserved_arm_state(arm):
+        for target in targets:
+            result = solve_ik(arm, target, rng=rng, config=config.ik, q_seed=q_start, is_valid=checker.is_valid)
+            results.append(result)
+            if result.success:
+                break
+    ik_time = time.perf_counter() - start
+    best = next((r for r in results if r.success), None)
+    if best is None:
+        invalid = [r for r in results if r.reason == "invalid"]
+        if invalid:
+            hit = checker.first_collision(invalid[0].q)
+            plan = _failed("goal_in_collision", "every IK solution found for the pose is in collision: "
+                           + invalid[0].message, start=start, checks=0, collision=hit, ik=invalid[0])
+        else:
+            plan = _failed("no_ik", "no joint solution for the pose: " + results[0].message, start=start, checks=0,
+                           ik=results[0])
+        return _with_ik_time(plan, ik_time)
+    plan = plan_motion(checker, q_start, best.q, seed=seed, config=config)
+    return MotionPlan(plan.success, plan.reason, plan.path, best.q, plan.path_length_rad, plan.raw_path_length_rad,
+                      plan.planning_time_s, plan.simplify_time_s, plan.recheck_time_s, ik_time, plan.checks,
+                      plan.collision, best, plan.message)
+
+
+def _with_ik_time(plan: MotionPlan, ik_time: float) -> MotionPlan:
+    from dataclasses import replace
+
+    return replace(plan, ik_time_s=ik_time)
