@@ -11,6 +11,12 @@ Depth (in this order):
      (Nguyen et al. 2012 fitted sigma_z on quantised sensor output, so quantisation belongs to it);
   4. disparity quantisation: z = f b / d with d in steps of ``disparity_step_px``;
   5. no data outside [min_range_m, max_range_m].
+Optional real-sensor errors (off by default, so default recordings are unchanged): a depth scale bias
+and offset (z' = scale z + offset, applied before quantisation; real Xtion/Kinect depth is routinely
+off by 0.5-2 % and a few mm) and spatially correlated axial noise (white noise smoothed by a Gaussian
+of ``correlated_noise_length_px``, renormalised to unit per-pixel variance, times
+``correlated_noise_sigma_factor`` sigma_z(z); block matching over ~7x7 px windows correlates
+neighbouring pixels of a structured-light sensor).
 Colour: exposure gain per frame, Gaussian blur (defocus/motion), additive noise, 8-bit rounding.
 
 Randomness comes only from the ``rng`` passed in.
@@ -26,7 +32,7 @@ import numpy as np
 
 from ...camera import PinholeCamera
 
-__all__ = ["SensorConfig", "axial_sigma_m", "apply_depth_model", "apply_color_model", "disparity_step_m",
+__all__ = ["SensorConfig", "axial_sigma_m", "correlated_unit_noise", "apply_depth_model", "apply_color_model", "disparity_step_m",
            "T_camera_projector", "projector_camera", "projector_shadow", "sensor_depth"]
 
 
@@ -55,6 +61,12 @@ class SensorConfig:
         color_noise_sigma: additive colour noise, 8-bit levels.
         blur_sigma_px: (min, max) Gaussian blur sigma drawn per frame, pixels.
         exposure_gain: (min, max) multiplicative exposure change drawn per frame (log-uniform).
+        depth_scale_bias: multiplicative depth error (1.0 = none; 1.01 = 1 % too far).
+        depth_offset_m: additive depth error, metres (0 = none).
+        correlated_noise_sigma_factor: per-pixel standard deviation of the spatially correlated axial
+            noise as a multiple of sigma_z(z) (0 = none; 3 = three times the per-pixel level).
+        correlated_noise_length_px: standard deviation of the Gaussian that correlates that noise,
+            pixels (2 px: correlation area 4 pi 2^2 ~ 50 px, about a 7x7 block-matching window).
     """
 
     enabled: bool = True
@@ -78,6 +90,10 @@ class SensorConfig:
     color_noise_sigma: float = 2.0
     blur_sigma_px: tuple[float, float] = (0.3, 0.8)
     exposure_gain: tuple[float, float] = (0.85, 1.15)
+    depth_scale_bias: float = 1.0
+    depth_offset_m: float = 0.0
+    correlated_noise_sigma_factor: float = 0.0
+    correlated_noise_length_px: float = 2.0
 
 
 def axial_sigma_m(z_m: np.ndarray, config: SensorConfig = SensorConfig()) -> np.ndarray:
@@ -164,6 +180,18 @@ def projector_shadow(depth_m: np.ndarray, projector_depth_m: np.ndarray, camera:
     return shadow
 
 
+def correlated_unit_noise(shape: tuple[int, int], length_px: float, rng: np.random.Generator) -> np.ndarray:
+    """(H, W) float64 Gaussian noise with unit per-pixel variance, correlated by a Gaussian kernel of
+    standard deviation ``length_px`` pixels (white noise smoothed, then renormalised)."""
+    white = rng.normal(0.0, 1.0, shape)
+    if length_px <= 0:
+        return white
+    smooth = cv2.GaussianBlur(white, (0, 0), sigmaX=float(length_px), sigmaY=float(length_px),
+                              borderType=cv2.BORDER_REFLECT)
+    # variance of white noise smoothed by a unit-sum Gaussian of sigma s: 1 / (4 pi s^2) away from borders
+    return smooth * np.sqrt(4.0 * np.pi * float(length_px) ** 2)
+
+
 def apply_depth_model(depth_m: np.ndarray, normals_camera: np.ndarray, camera: PinholeCamera, *,
                       config: SensorConfig, rng: np.random.Generator, depth_unit_m: float = 0.001,
                       projector_depth_m: np.ndarray | None = None,
@@ -211,6 +239,10 @@ def apply_depth_model(depth_m: np.ndarray, normals_camera: np.ndarray, camera: P
     q = disparity_step_m(z, camera.fx, config)
     sigma_add = np.sqrt(np.maximum(sigma ** 2 - q ** 2 / 12.0 - depth_unit_m ** 2 / 12.0, 0.0))
     z = z + rng.normal(0.0, 1.0, z.size) * sigma_add
+    if config.correlated_noise_sigma_factor > 0:  # drawn only when on: default recordings keep their stream
+        field = correlated_unit_noise((h, w), config.correlated_noise_length_px, rng)
+        z = z + field[valid] * config.correlated_noise_sigma_factor * sigma
+    z = config.depth_scale_bias * z + config.depth_offset_m
     # 4. disparity quantisation
     fb = camera.fx * config.baseline_m
     disparity = fb / np.maximum(z, 1e-6)
