@@ -7,13 +7,17 @@ status 2; a traceback means a bug.
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import logging
+import os
+import signal
 import sys
 from pathlib import Path
 
 from . import __version__
 from .errors import VelvetError
+from .fileio import describe_os_error
 from .viz import open_recorder
 
 from .commands import COMMANDS
@@ -65,6 +69,37 @@ def _configure_logging(verbose: int, quiet: bool) -> None:
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
 
 
+#: Exit statuses of a command stopped by a signal (the shell convention 128 + signal number).
+EXIT_INTERRUPTED = 128 + signal.SIGINT
+EXIT_TERMINATED = 128 + signal.SIGTERM
+#: Exit status after the reader of our output went away (`velvet db list | head`): 128 + SIGPIPE.
+EXIT_BROKEN_PIPE = 128 + signal.SIGPIPE
+
+
+#: OSErrors that come from the user's environment (disk, permissions, paths), not from a bug: one line, exit 2.
+ENVIRONMENT_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM,
+                                errno.ENAMETOOLONG, errno.ENOTDIR, errno.EISDIR, errno.EFBIG})
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so that the same clean-up as for Ctrl-C runs (transactions
+    roll back, worker processes are stopped, temporary files removed)."""
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated()
+
+
+def _silence_stdout() -> None:
+    """After a broken pipe: point stdout at /dev/null so that flushing at exit raises nothing."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     command = _chosen_command(argv)
@@ -74,19 +109,52 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0
     _configure_logging(args.verbose, args.quiet)
+    previous_sigterm = None
+    if threading_is_main():
+        previous_sigterm = signal.signal(signal.SIGTERM, _raise_terminated)
     recorder = None
     try:
         recorder = open_recorder(args.rerun, spawn=args.rerun_spawn)
-        return int(args.func(args, recorder) or 0)
+        code = int(args.func(args, recorder) or 0)
+        sys.stdout.flush()  # a closed pipe shows up here, inside the handlers below
+        return code
     except VelvetError as error:
         print(f"velvet {args.command}: error: {error}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        _silence_stdout()
+        return EXIT_BROKEN_PIPE
+    except Terminated:
+        print(f"velvet {args.command}: terminated", file=sys.stderr)
+        return EXIT_TERMINATED
     except KeyboardInterrupt:
         print(f"velvet {args.command}: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
+    except MemoryError:
+        print(f"velvet {args.command}: error: out of memory; make the job smaller (e.g. a coarser --voxel-size or "
+              "a smaller --box) or run it on a machine with more memory", file=sys.stderr)
+        return 2
+    except OSError as error:
+        if error.errno not in ENVIRONMENT_ERRNOS:
+            raise
+        # The environment, not a bug: a full disk, a read-only folder, a path through a file.
+        print(f"velvet {args.command}: error: {describe_os_error(error)}", file=sys.stderr)
+        return 2
     finally:
         if recorder is not None:
-            recorder.close()
+            try:
+                recorder.close()
+            except Exception as error:  # a recording that cannot be flushed must not hide the result
+                logging.getLogger(__name__).warning("the rerun recording could not be closed: %s", error)
+        if previous_sigterm is not None:
+            signal.signal(signal.SIGTERM, previous_sigterm)
+
+
+def threading_is_main() -> bool:
+    """Signal handlers can only be installed from the main thread (main() may run in a test thread)."""
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
 
 
 if __name__ == "__main__":

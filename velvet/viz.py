@@ -7,7 +7,8 @@ does nothing, so code paths are identical with and without a viewer. The CLI cre
 Entity paths mirror the frames (DESIGN.md): ``world/markers/<id>``, ``world/cameras/<view>``
 (transform) with ``.../image`` (Pinhole + colour + depth), ``world/tsdf/mesh``,
 ``world/objects/<name>``, ``world/grasps/<object>/<i>``, ``scene/detections/<name>``, ``sim/...``.
-Timelines: ``frame`` and ``iteration``.
+Timelines: ``frame``, ``iteration`` and ``sim_time`` (seconds of simulated time, for execution).
+Plots (time series) go under one root, ``plots/<stage>/...``.
 
 rerun-sdk is pinned: a .rrd file opens only in a viewer of the same (or next) version.
 """
@@ -39,6 +40,9 @@ class Recorder:
 
     def set_iteration(self, iteration: int) -> None:
         """Set the ``iteration`` timeline (optimiser / annealing steps) for subsequent logs."""
+
+    def set_sim_time(self, seconds: float) -> None:
+        """Set the ``sim_time`` timeline (simulated seconds) for subsequent logs."""
 
     def transform(self, path: str, T_parent_child: np.ndarray, *, static: bool = False) -> None:
         """Log the pose of entity ``path`` in its parent's frame."""
@@ -137,6 +141,9 @@ class RerunRecorder(Recorder):
     def set_iteration(self, iteration: int) -> None:
         self._stream.set_time("iteration", sequence=int(iteration))
 
+    def set_sim_time(self, seconds: float) -> None:
+        self._stream.set_time("sim_time", duration=float(seconds))
+
     def transform(self, path: str, T_parent_child: np.ndarray, *, static: bool = False) -> None:
         T = np.asarray(T_parent_child, dtype=np.float64)
         self._stream.log(path, self._rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]), static=static)
@@ -207,8 +214,38 @@ class RerunRecorder(Recorder):
         self._stream.disconnect()
 
 
+def _has_display() -> bool:
+    """Whether a viewer window could open: on Linux/BSD an X11 or Wayland display must be set."""
+    import os
+    import sys
+
+    if sys.platform in ("darwin", "win32"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
 def open_recorder(save_path: str | Path | None = None, *, spawn: bool = False) -> Recorder:
-    """A RerunRecorder when a file or a viewer is asked for, else a NullRecorder."""
+    """A RerunRecorder when a file or a viewer is asked for, else a NullRecorder.
+
+    Raises ConfigError (before any work) when ``save_path`` cannot be written or a viewer cannot be
+    started (no display, no viewer executable).
+    """
+    from .errors import ConfigError
+    from .fileio import check_output_path
+
     if save_path is None and not spawn:
         return NullRecorder()
-    return RerunRecorder(save_path=save_path, spawn=spawn)
+    if save_path is not None:
+        check_output_path(save_path, what="--rerun")
+        Path(save_path).parent.mkdir(parents=True, exist_ok=True)
+    if spawn and not _has_display():
+        raise ConfigError("--rerun-spawn: no display to open a viewer on (DISPLAY and WAYLAND_DISPLAY are unset); "
+                          "save a recording with --rerun FILE.rrd instead and open it with `rerun FILE.rrd` where "
+                          "there is a screen")
+    try:
+        return RerunRecorder(save_path=save_path, spawn=spawn)
+    except RuntimeError as error:  # rerun reports a missing viewer or an unwritable file this way
+        first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        what = "--rerun-spawn" if spawn else f"--rerun {save_path}"
+        raise ConfigError(f"{what}: rerun cannot start ({first_line}); use --rerun FILE.rrd, or install the viewer "
+                          "(pip install rerun-sdk of the pinned version)") from None

@@ -10,9 +10,10 @@ import numpy as np
 
 from ..db import DEFAULT_BUSY_TIMEOUT_S, FLAVOURS, GraspRecord, ModelDatabase, ObjectRecord
 from ..errors import DatabaseError
-from ..fileio import atomic_write_bytes, atomic_write_json
+from ..fileio import StagedOutputs, json_bytes
 from ..viz import Recorder
 from . import COMMANDS
+from ._checks import check_outputs, print_json
 
 #: Mesh export formats by file extension (PLY keeps float64 vertices exactly; GLB stores float32).
 MESH_FORMATS = {".ply": "ply", ".obj": "obj", ".glb": "glb"}
@@ -61,6 +62,8 @@ def register(subparsers, parents) -> None:
     export_parser.add_argument("--grasps", type=Path, metavar="FILE.json", help="grasps output (JSON)")
     export_parser.add_argument("--flavour", "--flavor", choices=FLAVOURS, default=None,
                                help="export only grasps of this flavour (default: all)")
+    export_parser.add_argument("--json", action="store_true",
+                               help="print a one-line JSON summary of what was written on stdout")
     export_parser.set_defaults(func=run_export)
 
     remove_parser = db_commands.add_parser(
@@ -212,25 +215,36 @@ def run_export(args: argparse.Namespace, recorder: Recorder) -> int:
                             f"use one of {', '.join(MESH_FORMATS)}")
     if args.grasps is not None and args.grasps.suffix.lower() != ".json":
         raise DatabaseError(f"{args.grasps}: grasps are exported as JSON; name the file *.json")
+    check_outputs({"--mesh": args.mesh, "--grasps": args.grasps}, db=args.db)
     with _open_for_reading(args.db) as db:
         record = db.get_object(args.name)
         grasps = db.grasps(args.name, flavour=args.flavour) if args.grasps is not None else []
         configs = db.planner_configs({g.planner_config_id for g in grasps}) if grasps else {}
-    if args.mesh is not None:
-        atomic_write_bytes(args.mesh, mesh_file_bytes(record.mesh, args.mesh.suffix.lower()))
-        print(f"wrote {args.mesh} ({len(record.mesh.faces)} triangles)")
-    if args.grasps is not None:
-        atomic_write_json(args.grasps, {
-            "format": GRASPS_JSON_FORMAT,
-            "object": record.name,
-            "database": str(args.db),
-            "frames": "T_object_gripper maps gripper-frame points (palm centre, +y approach, +x closing) "
-                      "to the object frame, metres",
-            "planner_configs": {str(i): c for i, c in configs.items()},
-            "grasps": [{"id": g.id, "flavour": g.flavour, "T_object_gripper": g.T_object_gripper.tolist(),
-                        "alpha_rad": g.alpha_rad, "energy": g.energy, "planner_config_id": g.planner_config_id}
-                       for g in grasps],
-        })
+    written = {}
+    with StagedOutputs() as outputs:  # both files or neither
+        if args.mesh is not None:
+            outputs.add(args.mesh, mesh_file_bytes(record.mesh, args.mesh.suffix.lower()))
+            written["mesh"] = {"path": str(args.mesh), "triangles": int(len(record.mesh.faces))}
+        if args.grasps is not None:
+            outputs.add(args.grasps, json_bytes({
+                "format": GRASPS_JSON_FORMAT,
+                "object": record.name,
+                "database": str(args.db),
+                "frames": "T_object_gripper maps gripper-frame points (palm centre, +y approach, +x closing) "
+                          "to the object frame, metres",
+                "planner_configs": {str(i): c for i, c in configs.items()},
+                "grasps": [{"id": g.id, "flavour": g.flavour, "T_object_gripper": g.T_object_gripper.tolist(),
+                            "alpha_rad": g.alpha_rad, "energy": g.energy, "planner_config_id": g.planner_config_id}
+                           for g in grasps],
+            }))
+            written["grasps"] = {"path": str(args.grasps), "count": len(grasps)}
+        outputs.commit()
+    if args.json:
+        print_json({"object": record.name, "db": str(args.db), **written})
+        return 0
+    if "mesh" in written:
+        print(f"wrote {args.mesh} ({written['mesh']['triangles']} triangles)")
+    if "grasps" in written:
         print(f"wrote {args.grasps} ({len(grasps)} grasps)")
     return 0
 

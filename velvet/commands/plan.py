@@ -5,6 +5,9 @@ from __future__ import annotations
 import argparse
 import concurrent.futures as cf
 import logging
+import os
+import signal
+import threading
 import time
 import zlib
 from dataclasses import replace
@@ -12,19 +15,26 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import ConfigError, PlanningError
-from ..fileio import atomic_write_json, to_jsonable, write_config
+from ..errors import PlanningError
+from ..fileio import StagedOutputs, config_path_for, json_bytes, to_jsonable
 from ..grasping.annealing import AnnealingConfig
 from ..grasping.planner import FLAVOURS, MODES, PlannerConfig, PlanningResult, split_counts, plan_grasps
 from ..mesh import Mesh
 from ..progress import track
 from ..viz import Recorder
 from . import COMMANDS
+from ._checks import add_busy_timeout, at_least, busy_timeout, check_outputs, check_seed, print_json
 
 log = logging.getLogger(__name__)
 
 #: Version of the JSON report layout.
 REPORT_FORMAT = 1
+#: How often a pool worker checks that the process that started it is still alive, seconds: a
+#: worker whose parent was killed (kill -9, a crash) exits within this time instead of planning on
+#: for nobody and holding its memory.
+PARENT_WATCH_INTERVAL_S = 0.5
+#: After an interrupt, wait this long for terminated workers to exit before killing them, seconds.
+WORKER_EXIT_WAIT_S = 1.0
 
 
 def register(subparsers, parents) -> None:
@@ -54,6 +64,9 @@ def register(subparsers, parents) -> None:
                         help="sample at most this many surface vertices per flavour (default: all)")
     parser.add_argument("--report", type=Path, default=None, metavar="FILE.json",
                         help="JSON report (default: <DB>.plan.json next to the database)")
+    parser.add_argument("--json", action="store_true",
+                        help="print a one-line JSON summary on stdout instead of the text lines")
+    add_busy_timeout(parser)
     parser.set_defaults(func=run)
 
 
@@ -69,6 +82,19 @@ class SerialExecutor(cf.Executor):
         return future
 
 
+def _watch_parent(parent_pid: int) -> None:
+    while os.getppid() == parent_pid:
+        time.sleep(PARENT_WATCH_INTERVAL_S)
+    os._exit(1)  # the parent is gone: nobody wants this work
+
+
+def _worker_init(parent_pid: int) -> None:
+    """Pool worker set-up: Ctrl-C goes to the parent only (it stops the workers itself), and a
+    worker exits by itself when its parent disappears."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True, name="parent-watch").start()
+
+
 def make_executor(workers: int) -> cf.Executor:
     """The executor planning runs on: in-process for one worker, else a process pool. Anything with
     the concurrent.futures interface (e.g. a cluster executor) can replace it."""
@@ -76,7 +102,23 @@ def make_executor(workers: int) -> cf.Executor:
         return SerialExecutor()
     import multiprocessing
 
-    return cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+    return cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                  initializer=_worker_init, initargs=(os.getpid(),))
+
+
+def stop_executor(executor: cf.Executor) -> None:
+    """Stop an executor now: cancel queued tasks and end running worker processes (an interrupt
+    must not wait minutes for annealing chains nobody will store)."""
+    processes = list((getattr(executor, "_processes", None) or {}).values())
+    for process in processes:
+        process.terminate()
+    executor.shutdown(wait=False, cancel_futures=True)
+    deadline = time.monotonic() + WORKER_EXIT_WAIT_S
+    for process in processes:
+        process.join(max(0.0, deadline - time.monotonic()))
+        if process.is_alive():
+            process.kill()
+            process.join()
 
 
 def task_seed(seed: int, name: str, flavour: str) -> list[int]:
@@ -106,14 +148,50 @@ def merge_results(name: str, mode: str, parts: list[PlanningResult]) -> Planning
                           seconds=sum(p.seconds for p in parts))
 
 
+def _check_arguments(args: argparse.Namespace) -> None:
+    at_least(args.count, "--count", 1, "0 would plan nothing and delete the stored grasps (remove an object's "
+             "grasps with `velvet db remove` or re-plan with a positive count)")
+    at_least(args.workers, "--workers", 1)
+    at_least(args.steps, "--steps", 1)
+    at_least(args.max_vertices, "--max-vertices", 1, "0 would try no vertex and replace the stored grasps with none")
+    check_seed(args.seed)
+
+
+def _plan_all(tasks: list[tuple], workers: int, parts: dict, failures: dict) -> None:
+    """Run the (name, flavour, args) planning tasks; results into ``parts``, PlanningErrors into ``failures``.
+
+    One worker plans in this process, task by task, so the progress bar moves as tasks finish; several
+    plan in a process pool that an interrupt (Ctrl-C, SIGTERM) stops at once, workers included.
+    """
+    def record(name: str, future: cf.Future) -> None:
+        try:
+            parts[name].append(future.result())
+        except PlanningError as error:
+            failures[name] = str(error)
+            log.error("%s", error)
+
+    if workers <= 1:
+        executor = SerialExecutor()
+        for name, flavour, task_args in track(tasks, description="planning", total=len(tasks), unit="task"):
+            record(name, executor.submit(plan_task, *task_args))
+        return
+    executor = make_executor(workers)
+    try:
+        futures = {executor.submit(plan_task, *task_args): name for name, flavour, task_args in tasks}
+        for future in track(cf.as_completed(futures), description="planning", total=len(futures), unit="task"):
+            record(futures[future], future)
+    except BaseException:
+        stop_executor(executor)
+        raise
+    executor.shutdown(wait=True)
+
+
 def run(args: argparse.Namespace, recorder: Recorder) -> int:
     from ..db import ModelDatabase
     from ..grasping.visualize import log_planning_result
 
-    if args.count < 0:
-        raise ConfigError(f"--count must be >= 0, got {args.count}")
-    if args.workers < 1:
-        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+    _check_arguments(args)
+    timeout_s = busy_timeout(args)
     config = PlannerConfig(grasps_per_flavour=args.count, max_vertices=args.max_vertices,
                            annealing=replace(AnnealingConfig(), steps=args.steps))
     report_path = args.report or args.db.with_name(args.db.name + ".plan.json")
@@ -122,54 +200,61 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
         names = db.object_names() if args.all else list(dict.fromkeys(args.objects))
         if not names:
             raise PlanningError(f"{args.db}: the database holds no objects; add some with `velvet scan`")
-        meshes = {name: db.get_object(name).mesh for name in names}  # unknown name -> DatabaseError
-    counts = split_counts(args.flavour, args.count)
+        records = {name: db.get_object(name) for name in names}  # unknown name -> DatabaseError
+    meshes = {name: record.mesh for name, record in records.items()}
+    # each plan is bound to the mesh it was computed on: a `scan --replace` meanwhile makes the store refuse
+    mesh_shas = {name: record.mesh_sha256 for name, record in records.items()}
+    # every output checked before minutes of planning (and never the database itself)
+    check_outputs({"--report": report_path}, db=args.db, with_config=True)
+    # a flavour that gets no grasp to plan (mixed with --count 1) keeps its stored grasps
+    counts = {flavour: n for flavour, n in split_counts(args.flavour, args.count).items() if n > 0}
     nthreads = 1 if args.workers > 1 else 0
     parts: dict[str, list[PlanningResult]] = {name: [] for name in names}
     failures: dict[str, str] = {}
-    with make_executor(args.workers) as executor:
-        futures = {}
-        for name in names:
-            for flavour, n in counts.items():
-                future = executor.submit(plan_task, name, meshes[name], flavour, n, config,
-                                         task_seed(args.seed, name, flavour), nthreads)
-                futures[future] = (name, flavour)
-        for future in track(cf.as_completed(futures), description="planning", total=len(futures), unit="task"):
-            name, flavour = futures[future]
-            try:
-                parts[name].append(future.result())
-            except PlanningError as error:
-                failures[name] = str(error)
-                log.error("%s", error)
+    tasks = [(name, flavour, (name, meshes[name], flavour, n, config, task_seed(args.seed, name, flavour), nthreads))
+             for name in names for flavour, n in counts.items()]
+    _plan_all(tasks, args.workers, parts, failures)
     results = {}
-    stored = {}
-    with ModelDatabase.open(args.db, create=False) as db:
-        for name in names:
-            if name in failures:
-                continue
-            ordered = sorted(parts[name], key=lambda r: MODES.index(next(iter(r.requested))))
-            result = merge_results(name, args.flavour, ordered)
-            results[name] = result
-            planner_config = {"config": to_jsonable(config), "mode": args.flavour, "seed": args.seed}
-            ids = db.add_grasps(name, [g.to_record() for g in result.grasps], planner_config=planner_config,
-                                replace=True, flavours=list(counts))
-            stored[name] = len(ids)
+    for name in names:
+        if name in failures:
+            continue
+        ordered = sorted(parts[name], key=lambda r: MODES.index(next(iter(r.requested))))
+        results[name] = merge_results(name, args.flavour, ordered)
+    report = {
+        "format": REPORT_FORMAT, "db": str(args.db), "mode": args.flavour, "count": args.count, "seed": args.seed,
+        "workers": args.workers, "seconds": time.perf_counter() - started,
+        "objects": {name: {**r.report(), "stored": len(r.grasps)} for name, r in results.items()},
+        "failed": failures,
+    }
+    planner_config = {"config": to_jsonable(config), "mode": args.flavour, "seed": args.seed}
+    with StagedOutputs() as outputs:
+        # written beside their targets before the database changes: a full disk stops here
+        outputs.add(report_path, json_bytes(report))
+        outputs.add(config_path_for(report_path), json_bytes({"type": type(config).__name__, "config": config}))
+        stored = {}
+        if results:
+            with ModelDatabase.open(args.db, create=False, busy_timeout_s=timeout_s) as db:
+                for name, result in results.items():
+                    ids = db.add_grasps(name, [g.to_record() for g in result.grasps], planner_config=planner_config,
+                                        replace=True, flavours=list(counts), mesh_sha256=mesh_shas[name])
+                    stored[name] = len(ids)
+        outputs.commit()
     for name, result in results.items():
         if recorder.enabled:
             log_planning_result(recorder, meshes[name], result, model=config.gripper)
+    if args.json:
+        print_json({"db": str(args.db), "report": str(report_path), "mode": args.flavour, "seed": args.seed,
+                    "objects": {name: {"stored": stored[name], "found": {f: r.count(f) for f in counts},
+                                       "seconds": round(r.seconds, 3), "reasons": list(r.reasons)}
+                                for name, r in results.items()},
+                    "failed": failures})
+        return 2 if failures else 0
+    for name, result in results.items():
         found = ", ".join(f"{result.count(f)} {f}" for f in counts)
         print(f"{name}: {found} grasps stored ({result.seconds:.1f} s)")
         for reason in result.reasons:
             print(f"  {reason}")
     for name, message in failures.items():
         print(f"{name}: not planned: {message}")
-    report = {
-        "format": REPORT_FORMAT, "db": str(args.db), "mode": args.flavour, "count": args.count, "seed": args.seed,
-        "workers": args.workers, "seconds": time.perf_counter() - started,
-        "objects": {name: {**r.report(), "stored": stored[name]} for name, r in results.items()},
-        "failed": failures,
-    }
-    atomic_write_json(report_path, report)
-    write_config(report_path, config)
     print(f"report: {report_path}")
     return 2 if failures else 0

@@ -15,12 +15,13 @@ import numpy as np
 from .. import __version__
 from ..datasets import open_dataset
 from ..errors import AcquisitionError, ConfigError, DatabaseError
-from ..fileio import atomic_write_bytes, atomic_write_json, write_config
+from ..fileio import StagedOutputs, config_path_for, json_bytes
 from ..tsdf import TSDFConfig
 from ..tsdf.config import MeshConfig, TrackerConfig
 from ..tsdf.scan import scan_object
 from ..viz import Recorder
 from . import COMMANDS
+from ._checks import add_busy_timeout, at_least, busy_timeout, check_outputs, positive_finite
 
 log = logging.getLogger(__name__)
 
@@ -56,12 +57,31 @@ def register(subparsers, parents) -> None:
                         help="decimate to about this many faces (0 = keep all)")
     parser.add_argument("--max-memory-gb", type=float, default=TSDFConfig.max_memory_bytes / 1024**3,
                         help="refuse volumes needing more memory than this")
+    add_busy_timeout(parser)
     parser.set_defaults(func=run)
 
 
+#: Voxel edges outside this range are a unit mistake (metres given in millimetres or the reverse):
+#: 0.1 mm is below any RGB-D sensor's resolution, 0.5 m cannot resolve a graspable object.
+VOXEL_SIZE_RANGE_M = (1e-4, 0.5)
+#: Reserve in the staged report for what is known only after the database write (scan id, timings), bytes.
+REPORT_RESERVE_BYTES = 512
+
+
+def check_voxel_size(value: float) -> float:
+    """``--voxel-size`` if finite and within :data:`VOXEL_SIZE_RANGE_M`, else ConfigError."""
+    positive_finite(value, "--voxel-size", unit="(metres)")
+    low, high = VOXEL_SIZE_RANGE_M
+    if not low <= value <= high:
+        raise ConfigError(f"--voxel-size {value:g} m is outside {low:g}-{high:g} m; the voxel edge is in metres "
+                          f"(e.g. 0.002 for 2 mm)")
+    return value
+
+
 def _config(args) -> TSDFConfig:
-    if not args.voxel_size > 0:
-        raise ConfigError(f"--voxel-size must be positive, got {args.voxel_size}")
+    check_voxel_size(args.voxel_size)
+    positive_finite(args.max_memory_gb, "--max-memory-gb", unit="(GiB)")
+    at_least(args.target_faces, "--target-faces", 0)
     scale = args.voxel_size / TSDFConfig.voxel_size_m
     return TSDFConfig(voxel_size_m=args.voxel_size, truncation_m=TSDFConfig.truncation_m * scale,
                       truncation_neg_m=TSDFConfig.truncation_neg_m * scale,
@@ -78,6 +98,31 @@ def _versions() -> dict:
             "python": platform.python_version()}
 
 
+def synthetic_model_alignment(dataset, *, reference_id: int, T_world_object: np.ndarray):
+    """For a synthetic recording (with groundtruth/), the scanned object frame in the generator's model frame.
+
+    Evaluation metadata only, so that detections with scanned models can be scored against the
+    generator's ground truth (scene_gt.json); the scan itself never reads groundtruth/. The map's world
+    frame is the reference marker's frame: T_model_object = inv(T_gt_model) @ T_gt_reference @ T_world_object.
+    None for real recordings or when the ground truth lacks the object or the reference marker.
+    """
+    from ..db import ModelAlignment
+
+    gt = dataset.root / "groundtruth"
+    try:
+        scene = json.loads((gt / "scene.json").read_text())
+        markers = json.loads((gt / "markers.json").read_text())["markers"]
+        T_gt_model = np.loadtxt(gt / "T_world_object.txt").reshape(4, 4)
+        T_gt_reference = np.asarray(markers[str(reference_id)]["T_world_marker"], dtype=float).reshape(4, 4)
+        model_name = str(scene["object"])
+    except (OSError, KeyError, TypeError, ValueError):
+        return None
+    T_model_object = np.linalg.inv(T_gt_model) @ T_gt_reference @ T_world_object
+    log.info("synthetic recording: scanned frame of %r is %.1f mm from the generator's model frame", model_name,
+             1000 * float(np.linalg.norm(T_model_object[:3, 3])))
+    return ModelAlignment(model_name, T_model_object)
+
+
 def run(args: argparse.Namespace, recorder: Recorder) -> int:
     from ..acquisition import AcquisitionConfig, MarkerMap, build_marker_map, register_views
     from ..db import ModelDatabase, validate_name
@@ -85,6 +130,13 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
     t_start = time.perf_counter()
     name = validate_name(args.name)
     config = _config(args)
+    timeout_s = busy_timeout(args)
+    report_path = args.report or args.db.resolve().parent / f"{name}.scan.json"
+    # all outputs checked before minutes of work, and none of them may be the database
+    check_outputs({"--mesh-out": args.mesh_out, "--report": report_path,
+                   "the config beside the report": config_path_for(report_path)}, db=args.db)
+    if args.mesh_out is not None and args.mesh_out.suffix.lower() != ".ply":
+        raise ConfigError(f"--mesh-out {args.mesh_out}: the mesh is written as PLY; give a file name ending in .ply")
     dataset = open_dataset(args.dataset)
     # refuse a duplicate name before any work (and again, atomically, when storing)
     if args.db.exists() and not args.replace:
@@ -116,22 +168,31 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
                   "T_world_object": result.T_world_object, "versions": _versions()}
     config_dict = {"tsdf": dataclasses.asdict(config), "acquisition": dataclasses.asdict(acquisition_config)}
     t_db = time.perf_counter()
-    with ModelDatabase.open(args.db, create=True) as db:
-        scan_id = db.store_scan(name, result.mesh, dataset=str(dataset.root.resolve()), config=config_dict,
-                                metrics=metrics, provenance=provenance, replace=args.replace)
-    metrics["timings_s"]["database"] = time.perf_counter() - t_db
-    metrics["timings_s"]["total"] = time.perf_counter() - t_start
-    if args.mesh_out is not None:
-        atomic_write_bytes(args.mesh_out, result.mesh.to_ply_bytes())
-    report_path = args.report or args.db.resolve().parent / f"{name}.scan.json"
-    report = {"name": name, "db": str(args.db), "scan_id": scan_id, "T_world_object": result.T_world_object,
+    report = {"name": name, "db": str(args.db), "scan_id": None, "T_world_object": result.T_world_object,
               "reference_marker_id": registration.marker_map.reference_id,
               "T_world_support": result.T_world_support, "box_min_support_m": result.box_min_support,
               "box_max_support_m": result.box_max_support, "metrics": metrics,
               "registration": registration.report, "provenance": provenance,
               "mesh_out": None if args.mesh_out is None else str(args.mesh_out)}
-    atomic_write_json(report_path, report)
-    write_config(report_path, config_dict)
+    with StagedOutputs() as outputs:
+        # every file is written beside its target before the database changes (a full disk or a
+        # read-only folder stops the scan here) and renamed into place after the commit
+        if args.mesh_out is not None:
+            outputs.add(args.mesh_out, result.mesh.to_ply_bytes())
+        outputs.add(report_path, json_bytes(report), reserve=REPORT_RESERVE_BYTES)
+        outputs.add(config_path_for(report_path), json_bytes({"type": "dict", "config": config_dict}))
+        with ModelDatabase.open(args.db, create=True, busy_timeout_s=timeout_s) as db:
+            scan_id = db.store_scan(name, result.mesh, dataset=str(dataset.root.resolve()), config=config_dict,
+                                    metrics=metrics, provenance=provenance, replace=args.replace,
+                                    view_poses=result.view_poses_object(),
+                                    model_alignment=synthetic_model_alignment(
+                                        dataset, reference_id=registration.marker_map.reference_id,
+                                        T_world_object=result.T_world_object))
+        metrics["timings_s"]["database"] = time.perf_counter() - t_db
+        metrics["timings_s"]["total"] = time.perf_counter() - t_start
+        report["scan_id"] = scan_id
+        outputs.rewrite(report_path, json_bytes(report))
+        outputs.commit()
     summary = {"name": name, "scan_id": scan_id, "faces": len(result.mesh.faces),
                "watertight": metrics["mesh"]["watertight"], "views_fused": metrics["views_fused"],
                "seconds": round(metrics["timings_s"]["total"], 2), "report": str(report_path)}

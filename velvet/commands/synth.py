@@ -8,8 +8,10 @@ from dataclasses import replace
 from pathlib import Path
 
 from ..errors import ConfigError
+from ..fileio import check_output_path
 from ..viz import Recorder
 from . import COMMANDS
+from ._checks import at_least, check_seed, positive_finite
 
 
 def _common(parser: argparse.ArgumentParser, *, views: int | None) -> None:
@@ -90,9 +92,35 @@ def _config(args):
     return config.ideal() if args.ideal else config
 
 
+def _check_output(out: Path, force: bool) -> None:
+    """The output folder, before any rendering: refused when it exists (without --force), when --force
+    would delete something velvet did not write, or when its folder cannot be written."""
+    from ..datasets.recorded import check_replaceable
+    from ..errors import DatasetError
+
+    if out.exists() and not force:
+        raise DatasetError(f"{out}: already exists; choose another --out or pass --force to replace it")
+    if force:
+        check_replaceable(out)
+    # the folder is built beside its destination and renamed into place: that folder must take files
+    check_output_path(out.with_name(out.name + ".staging"), what=f"--out {out}")
+
+
 def run(args: argparse.Namespace, recorder: Recorder) -> int:
     from ..datasets import synth
 
+    check_seed(args.seed)
+    at_least(args.supersampling, "--supersampling", 1)
+    if hasattr(args, "marker_size"):
+        for size in args.marker_size:
+            positive_finite(size, "--marker-size", unit="(metres)")
+        at_least(args.marker_count, "--markers", 0)
+        if not (args.border >= 0 and args.border < float("inf")):
+            raise ConfigError(f"--border must be a finite number >= 0 (metres), got {args.border}")
+    if args.kind == "clutter":
+        at_least(args.isolated, "--isolated", 0)
+        at_least(args.scenes, "--scenes", 0)
+    _check_output(args.out, args.force)
     config = _config(args)
     if args.kind == "markers":
         out = synth.synth_markers(args.out, config=config, seed=args.seed, markers_from=args.markers_from,

@@ -50,6 +50,7 @@ __all__ = [
     "read_depth_raw",
     "read_color_image",
     "check_depth_scale",
+    "check_replaceable",
 ]
 
 #: Median valid depth (m) of a frame outside this range means the depth unit is wrong: RGB-D
@@ -431,11 +432,87 @@ def write_tum_trajectory(path: str | Path, timestamps: np.ndarray, T_world_camer
     return atomic_write_text(path, "\n".join(lines) + "\n")
 
 
+#: What velvet writes at the top of a recording (DatasetWriter, synth) and of a BOP set (synth clutter,
+#: convert): an existing folder holding only these may be replaced with --force, anything else is kept.
+RECORDING_ENTRIES = frozenset({"camera.json", "markers.json", "color", "depth", "timestamps.txt", "poses.txt",
+                               "groundtruth", "config.json", "source.json"})
+BOP_SET_ENTRIES = frozenset({"camera.json", "models", "test", "train", "val", "test_targets_bop19.json",
+                             "scenes.json", "config.json"})
+BOP_SCENE_ENTRIES = frozenset({"scene_camera.json", "scene_gt.json", "scene_gt_info.json", "rgb", "depth", "mask",
+                               "mask_visib"})
+BOP_MODELS_ENTRIES_SUFFIXES = (".ply", ".json")
+#: Files inside a recording's image folders must be images (anything else is not ours).
+_MAX_LISTED_FOREIGN = 5
+
+
+def _foreign_entries(folder: Path) -> list[str]:
+    """Entries of ``folder`` that velvet would not have written there (empty: a folder velvet wrote)."""
+    entries = {p.name: p for p in folder.iterdir()}
+    if not entries:
+        return []
+    if "scene_camera.json" in entries:  # one BOP scene
+        allowed = BOP_SCENE_ENTRIES
+    elif "models" in entries or "scenes.json" in entries or "test" in entries:
+        allowed = BOP_SET_ENTRIES
+    elif all(p.suffix.lower() in BOP_MODELS_ENTRIES_SUFFIXES for p in entries.values()) and any(
+            p.name == "models_info.json" for p in entries.values()):
+        return []  # a BOP models/ folder
+    else:
+        allowed = RECORDING_ENTRIES
+    foreign = sorted(name for name in entries if name not in allowed)
+    for images in ("color", "depth", "rgb"):
+        sub = entries.get(images)
+        if sub is not None and sub.is_dir():
+            foreign += sorted(f"{images}/{p.name}" for p in sub.iterdir()
+                              if not (p.is_file() and p.suffix.lower() in _IMAGE_SUFFIXES))
+    if not ({"camera.json", "scene_camera.json", "scenes.json"} & set(entries)):
+        foreign.insert(0, "(no camera.json, so not a recording)")
+    foreign += [str(p.relative_to(folder)) for p in folder.rglob("*") if _is_sqlite_file(p)]
+    return foreign
+
+
+def _is_sqlite_file(path: Path) -> bool:
+    """A database anywhere in a folder about to be replaced must never go with it."""
+    if path.name.endswith(("-wal", "-shm", "-journal")):
+        return True
+    if not path.is_file() or path.is_symlink():
+        return False
+    try:
+        with open(path, "rb") as f:
+            return f.read(16) == b"SQLite format 3\x00"
+    except OSError:
+        return True  # unreadable: not ours to delete
+
+
+def check_replaceable(destination: Path) -> None:
+    """Refuse to replace (``--force``) anything but a folder velvet wrote: a recording or a BOP set.
+
+    A file, or a folder holding anything velvet does not write there (a database, notes, other
+    data), is refused with the offending entries named: replacing it would delete them.
+    """
+    destination = Path(destination)
+    if not destination.exists():
+        return
+    if not destination.is_dir():
+        raise DatasetError(f"{destination}: is a file, not a recording folder; --force replaces only folders "
+                           "velvet wrote — choose another output")
+    foreign = _foreign_entries(destination)
+    if foreign:
+        shown = ", ".join(foreign[:_MAX_LISTED_FOREIGN]) + (
+            f" and {len(foreign) - _MAX_LISTED_FOREIGN} more" if len(foreign) > _MAX_LISTED_FOREIGN else "")
+        raise DatasetError(f"{destination}: holds {shown}, which velvet did not write; --force replaces only a "
+                           "recording or BOP set velvet wrote, so nothing is deleted — choose another output or "
+                           "move those files away")
+
+
 def stage_folder(destination: Path, overwrite: bool) -> Path:
     """A new hidden staging folder beside ``destination``, where an output is built before
-    :func:`publish_folder` moves it into place; refuses an existing destination unless ``overwrite``."""
+    :func:`publish_folder` moves it into place; refuses an existing destination unless ``overwrite``,
+    and even then anything but a folder velvet wrote (:func:`check_replaceable`)."""
     if destination.exists() and not overwrite:
         raise DatasetError(f"{destination}: already exists; choose another output or pass overwrite (--force)")
+    if overwrite:
+        check_replaceable(destination)
     destination.parent.mkdir(parents=True, exist_ok=True)
     return Path(tempfile.mkdtemp(prefix=f".{destination.name}.", dir=destination.parent))
 

@@ -9,6 +9,8 @@ band. All lengths are metres, angles radians.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -168,8 +170,13 @@ class TSDFConfig:
     mesh: MeshConfig = field(default_factory=MeshConfig)
 
     def __post_init__(self) -> None:
-        if not self.voxel_size_m > 0:
-            raise ConfigError(f"TSDFConfig: voxel_size_m must be positive, got {self.voxel_size_m}")
+        if not (math.isfinite(self.voxel_size_m) and self.voxel_size_m > 0):
+            raise ConfigError(f"TSDFConfig: voxel_size_m must be a finite number > 0, got {self.voxel_size_m}")
+        if not (math.isfinite(self.truncation_m) and math.isfinite(self.truncation_neg_m)):
+            raise ConfigError(f"TSDFConfig: truncation must be finite, got +{self.truncation_m} / "
+                              f"-{self.truncation_neg_m} m")
+        if not self.max_memory_bytes > 0:
+            raise ConfigError(f"TSDFConfig: max_memory_bytes must be > 0, got {self.max_memory_bytes}")
         if not (self.truncation_m >= 2 * self.voxel_size_m and self.truncation_neg_m >= self.voxel_size_m):
             raise ConfigError(
                 f"TSDFConfig: truncation +{self.truncation_m} / -{self.truncation_neg_m} m must span at least "
