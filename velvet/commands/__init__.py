@@ -18,5 +18,8 @@ COMMANDS = {
     "synth": "synthetic RGB-D recordings with ground truth",
     "scan": "scan an object among markers into the model database",
     "fuse": "TSDF-fuse a recording that has camera poses into a mesh",
+    "train": "train feature-graph recognition models of database objects (scan views or --from-mesh)",
+    "recognize": "recognise database objects in a recorded or BOP scene (BOP results CSV + evidence JSON)",
     "plan": "plan Velvet Fingers grasps of database objects",
+    "eval": "score results against ground truth (BOP metrics, recall and precision of recognition)",
 }
