@@ -18,7 +18,8 @@ from .model import FeatureModel, RecognitionError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["TrainingView", "object_pixels", "train_feature_model", "mesh_training_poses", "render_mesh_views"]
+__all__ = ["TrainingView", "object_pixels", "train_feature_model", "mesh_training_poses", "render_mesh_views",
+           "scan_training_views", "load_textured_mesh"]
 
 #: Training views need at least this many object pixels to contribute (a sliver at the image border teaches little).
 _MIN_OBJECT_PIXELS = 200
@@ -228,3 +229,65 @@ def render_mesh_views(mesh: Mesh, texture, *, config: TrainingConfig = TrainingC
         color = np.clip(np.rint(frame.color), 0, 255).astype(np.uint8)
         views.append(TrainingView(color, frame.depth_m.astype(np.float32), camera, T_object_camera, index))
     return views
+
+
+def scan_training_views(dataset, scan_views) -> list[TrainingView]:
+    """TrainingViews of the stored scan views (``db.scan_views(name)``: frame index + T_object_camera) of
+    an open recorded ``dataset`` (the scan's ``ScanRecord.dataset``)."""
+    views = []
+    for view in scan_views:
+        frame = dataset[view.frame_index]
+        views.append(TrainingView(frame.color, frame.depth_m, frame.camera, np.asarray(view.T_object_camera),
+                                  view.frame_index))
+    return views
+
+
+def load_textured_mesh(path) -> tuple[Mesh, object, bool]:
+    """A mesh file (OBJ/PLY/glTF, metres) and a :class:`velvet.render.scene.Texture` for it, in the file's
+    own frame (glTF files are turned Z-up as in :func:`velvet.datasets.synth.load_mesh_object`).
+
+    The file's own texture is used where it has one (UV-mapped image); otherwise a printed-label texture
+    is generated (then the model recognises renders of itself, not the real object: say so to the user).
+    Returns (mesh, texture, used_file_texture).
+    """
+    from pathlib import Path
+
+    import trimesh
+
+    from ..datasets.synth.objects import load_mesh_object
+    from ..errors import DatasetError
+    from ..render.scene import Texture
+
+    path = Path(path)
+    mesh_generated, texture_generated = load_mesh_object(path)
+    try:
+        tm = trimesh.load(str(path), force="mesh")
+    except Exception as error:  # trimesh raises many types for bad files
+        raise DatasetError(f"{path}: cannot be read as a mesh ({error})") from None
+    vertices = np.asarray(tm.vertices, dtype=np.float64)
+    if path.suffix.lower() in (".gltf", ".glb"):
+        vertices = np.stack([vertices[:, 0], -vertices[:, 2], vertices[:, 1]], axis=1)
+    faces = np.asarray(tm.faces, dtype=np.int64)
+    visual = getattr(tm, "visual", None)
+    image = getattr(getattr(visual, "material", None), "image", None)
+    if image is None:
+        image = getattr(getattr(visual, "material", None), "baseColorTexture", None)
+    uv = getattr(visual, "uv", None)
+    if image is not None and uv is not None and len(uv) == len(vertices):
+        image = np.asarray(image.convert("RGB"), dtype=np.uint8)
+        h, w = image.shape[:2]
+        corner_uv = np.asarray(uv, dtype=np.float64)[faces]
+        texels = np.stack([corner_uv[..., 0] * w - 0.5, (1.0 - corner_uv[..., 1]) * h - 0.5], axis=-1) % [w, h]
+        normals = np.asarray(trimesh.Trimesh(vertices, faces, process=False).vertex_normals)[faces]
+        rows = np.clip(np.rint(texels[..., 1]).astype(int), 0, h - 1)
+        cols = np.clip(np.rint(texels[..., 0]).astype(int), 0, w - 1)
+        sums = np.zeros((len(vertices), 3))
+        np.add.at(sums, faces.reshape(-1), image[rows, cols].reshape(-1, 3).astype(np.float64))
+        counts = np.bincount(faces.reshape(-1), minlength=len(vertices))
+        colors = np.round(sums / np.maximum(counts, 1)[:, None]).astype(np.uint8)
+        return Mesh(vertices, faces, colors), Texture(image, texels, normals), True
+    # the generated texture is placed on the re-centred copy; move that copy back into the file's frame
+    lo, hi = vertices.min(0), vertices.max(0)
+    offset = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])
+    mesh = Mesh(mesh_generated.vertices + offset, mesh_generated.faces, mesh_generated.vertex_colors)
+    return mesh, texture_generated, False
