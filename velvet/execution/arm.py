@@ -383,6 +383,26 @@ class LoadedArm:
     gripper_link: int
     flange_link: int
 
+    @classmethod
+    def attach(cls, client: int, body: int, *, config: ArmConfig, T_world_base: np.ndarray) -> "LoadedArm":
+        """Wrap a body already loaded from :func:`robot_urdf_text` (e.g. by the simulation world's
+        own URDF loader, with a fixed base at ``T_world_base``): index its joints and links by name."""
+        import pybullet as p
+
+        joints, links = {}, {BASE_LINK_NAME: -1}
+        for j in range(p.getNumJoints(body, physicsClientId=client)):
+            info = p.getJointInfo(body, j, physicsClientId=client)
+            joints[info[1].decode()] = j
+            links[info[12].decode()] = j
+        missing = [n for n in (*ARM_JOINT_NAMES, FLANGE_JOINT_NAME) if n not in joints]
+        if missing or GRIPPER_LINK_NAME not in links:
+            raise ConfigError(f"LoadedArm.attach: body {body} is not the arm + gripper of robot_urdf_text "
+                              f"(missing {missing or [GRIPPER_LINK_NAME]})")
+        T = np.asarray(T_world_base, dtype=np.float64)
+        return cls(client=client, body=body, config=config, T_world_base=T,
+                   arm_joints=tuple(joints[n] for n in ARM_JOINT_NAMES), link_index=links, joint_index=joints,
+                   gripper_link=links[GRIPPER_LINK_NAME], flange_link=links[FLANGE_LINK_NAME])
+
     def set_joints(self, q: np.ndarray) -> None:
         """Teleport the arm joints to ``q`` (7,) rad (pybullet resetJointState, velocities zero)."""
         import pybullet as p
@@ -438,14 +458,7 @@ def load_robot(client: int, *, config: ArmConfig | None = None, T_world_base: np
         path.write_text(text)
         body = p.loadURDF(str(path), basePosition=T[:3, 3].tolist(), baseOrientation=to_quat_xyzw(T).tolist(),
                           useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=client)
-    joints, links = {}, {BASE_LINK_NAME: -1}
-    for j in range(p.getNumJoints(body, physicsClientId=client)):
-        info = p.getJointInfo(body, j, physicsClientId=client)
-        joints[info[1].decode()] = j
-        links[info[12].decode()] = j
-    return LoadedArm(client=client, body=body, config=config, T_world_base=T,
-                     arm_joints=tuple(joints[n] for n in ARM_JOINT_NAMES), link_index=links, joint_index=joints,
-                     gripper_link=links[GRIPPER_LINK_NAME], flange_link=links[FLANGE_LINK_NAME])
+    return LoadedArm.attach(client, body, config=config, T_world_base=T)
 
 
 @contextmanager

@@ -30,6 +30,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from ..errors import ConfigError
@@ -117,6 +118,85 @@ def segment_distances(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.nda
     return np.linalg.norm(closest, axis=1)
 
 
+@numba.njit(cache=True, nogil=True)
+def _self_distances_kernel(q, dh_d, dh_a, dh_alpha, T_flange_gripper, shape_frame, shape_start, shape_end,
+                           pair_a, pair_b, pair_radii):  # pragma: no cover - compiled
+    """The numpy path of :meth:`CollisionChecker._self_distances_reference` in one compiled loop:
+    frames of the base (0), URDF links 1..7 and the palm (8) from the DH table, shape end points in
+    the base frame, and the (P,) bounding distances (segment distance minus both radii)."""
+    n = q.shape[0]
+    frames = np.zeros((n + 2, 4, 4))
+    T = np.eye(4)
+    frames[0] = T
+    for i in range(n):
+        c, s = np.cos(q[i]), np.sin(q[i])
+        ca, sa = np.cos(dh_alpha[i]), np.sin(dh_alpha[i])
+        # URDF link i+1 = DH frame i turned by q about z.
+        L = frames[i + 1]
+        for r in range(4):
+            L[r, 0] = T[r, 0] * c + T[r, 1] * s
+            L[r, 1] = -T[r, 0] * s + T[r, 1] * c
+            L[r, 2] = T[r, 2]
+            L[r, 3] = T[r, 3]
+        # Next DH frame: L Tz(d) Tx(a) Rx(alpha).
+        N = np.empty((4, 4))
+        for r in range(4):
+            N[r, 0] = L[r, 0]
+            N[r, 1] = L[r, 1] * ca + L[r, 2] * sa
+            N[r, 2] = -L[r, 1] * sa + L[r, 2] * ca
+            N[r, 3] = L[r, 0] * dh_a[i] + L[r, 2] * dh_d[i] + L[r, 3]
+        T = N
+    P = np.zeros((4, 4))
+    for r in range(4):
+        for k in range(4):
+            acc = 0.0
+            for m in range(4):
+                acc += T[r, m] * T_flange_gripper[m, k]
+            P[r, k] = acc
+    frames[n + 1] = P
+    S = shape_frame.shape[0]
+    start = np.empty((S, 3))
+    end = np.empty((S, 3))
+    for k in range(S):
+        F = frames[shape_frame[k]]
+        for r in range(3):
+            start[k, r] = F[r, 0] * shape_start[k, 0] + F[r, 1] * shape_start[k, 1] + F[r, 2] * shape_start[k, 2] + F[r, 3]
+            end[k, r] = F[r, 0] * shape_end[k, 0] + F[r, 1] * shape_end[k, 1] + F[r, 2] * shape_end[k, 2] + F[r, 3]
+    out = np.empty(pair_a.shape[0])
+    tiny = 1e-12
+    for k in range(pair_a.shape[0]):
+        i, j = pair_a[k], pair_b[k]
+        # Scalar arithmetic only: small-vector dot products would go through BLAS calls here.
+        d1x, d1y, d1z = end[i, 0] - start[i, 0], end[i, 1] - start[i, 1], end[i, 2] - start[i, 2]
+        d2x, d2y, d2z = end[j, 0] - start[j, 0], end[j, 1] - start[j, 1], end[j, 2] - start[j, 2]
+        rx, ry, rz = start[i, 0] - start[j, 0], start[i, 1] - start[j, 1], start[i, 2] - start[j, 2]
+        a = d1x * d1x + d1y * d1y + d1z * d1z
+        e = d2x * d2x + d2y * d2y + d2z * d2z
+        f = d2x * rx + d2y * ry + d2z * rz
+        if a <= tiny and e <= tiny:
+            s_, t_ = 0.0, 0.0
+        elif a <= tiny:
+            s_, t_ = 0.0, min(max(f / e, 0.0), 1.0)
+        else:
+            c_ = d1x * rx + d1y * ry + d1z * rz
+            if e <= tiny:
+                s_, t_ = min(max(-c_ / a, 0.0), 1.0), 0.0
+            else:
+                b = d1x * d2x + d1y * d2y + d1z * d2z
+                denom = a * e - b * b
+                s_ = min(max((b * f - c_ * e) / denom, 0.0), 1.0) if denom > tiny * a * e else 0.0
+                t_ = (b * s_ + f) / e
+                if t_ < 0.0:
+                    t_, s_ = 0.0, min(max(-c_ / a, 0.0), 1.0)
+                elif t_ > 1.0:
+                    t_, s_ = 1.0, min(max((b - c_) / a, 0.0), 1.0)
+        wx = rx + s_ * d1x - t_ * d2x
+        wy = ry + s_ * d1y - t_ * d2y
+        wz = rz + s_ * d1z - t_ * d2z
+        out[k] = np.sqrt(wx * wx + wy * wy + wz * wz) - pair_radii[k]
+    return out
+
+
 class CollisionChecker:
     """Validity of arm configurations against themselves and the world (see the module docstring).
 
@@ -172,6 +252,10 @@ class CollisionChecker:
         self._pair_exact = exact[self._pair_a] & exact[self._pair_b]
         self._arm_rows = np.array([k != "palm" for k in self._frame_key])
         self._arm_frame = np.array([k if k != "palm" else 0 for k in self._frame_key])
+        self._shape_frame = np.where(self._arm_rows, self._arm_frame, N_JOINTS + 1).astype(np.int64)
+        self._dh_d, self._dh_a = np.array(cfg.dh_d_m), np.array(cfg.dh_a_m)
+        self._dh_alpha = np.array(cfg.dh_alpha_rad)
+        self._pair_a, self._pair_b = self._pair_a.astype(np.int64), self._pair_b.astype(np.int64)
         self._p = p
 
     # -- geometry --------------------------------------------------------------------------------
@@ -194,6 +278,13 @@ class CollisionChecker:
         return start, end
 
     def _self_distances(self, q: np.ndarray) -> np.ndarray:
+        """(P,) bounding distance minus margin-free radii of every checked pair at q (compiled)."""
+        return _self_distances_kernel(q, self._dh_d, self._dh_a, self._dh_alpha, self.arm.config.T_flange_gripper,
+                                      self._shape_frame, self._start, self._end, self._pair_a, self._pair_b,
+                                      self._pair_radii)
+
+    def _self_distances_reference(self, q: np.ndarray) -> np.ndarray:
+        """The same in numpy (the kernel's reference in the tests)."""
         start, end = self._segments_base(q)
         a, b = self._pair_a, self._pair_b
         return segment_distances(start[a], end[a], start[b], end[b]) - self._pair_radii
