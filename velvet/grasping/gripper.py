@@ -43,6 +43,7 @@ __all__ = [
     "box_corners",
     "samples_gripper",
     "urdf_text",
+    "urdf_body_xml",
 ]
 
 #: Lateral side of each finger's proximal joint (+1: at +x, -1: at -x) and its name in links/joints.
@@ -563,43 +564,75 @@ URDF_DISTAL_EFFORT_NM, URDF_DISTAL_VELOCITY = 2.0, 2.0
 URDF_BELT_EFFORT_N, URDF_BELT_VELOCITY = 50.0, 0.1
 
 
-def urdf_text(model: VelvetFingersModel, *, name: str = "velvet_fingers") -> str:
+def urdf_body_xml(model: VelvetFingersModel, *, prefix: str = "", parent_link: str | None = None,
+                  T_parent_gripper: np.ndarray | None = None) -> str:
+    """The gripper's ``<link>`` and ``<joint>`` elements (no ``<robot>`` wrapper), for embedding.
+
+    Every link and joint name is ``prefix`` + the names of :func:`urdf_text` (``palm``,
+    ``<finger>_proximal_joint``, ...). With ``parent_link`` a fixed joint ``<prefix>palm_mount_joint``
+    attaches the palm (the gripper frame) to that link of the enclosing robot at ``T_parent_gripper``
+    ((4, 4), metres; identity by default), e.g. an arm's flange.
+    """
+    boxes = {b.link: b for b in collision_boxes(model, include_belts=False)}
+    belts = {b.link: b for b in belt_boxes(model)}
+    distal_mass = model.finger_mass_kg * model.distal_length_m / model.finger_length_m - model.belt_mass_kg
+    proximal_mass = model.finger_mass_kg - distal_mass - 2 * model.belt_mass_kg
+    n = prefix
+    parts = [_link_xml(f"{n}palm", model.palm_mass_kg, [boxes["palm"]], "0.3 0.3 0.35 1")]
+    if parent_link is not None:
+        T = np.eye(4) if T_parent_gripper is None else np.asarray(T_parent_gripper, dtype=np.float64)
+        parts.append(_fixed_joint_xml(f"{n}palm_mount_joint", parent_link, f"{n}palm", T))
+    belt_y = model.belt_inset_m - 0.5 * model.belt_thickness_m
+    for sign in FINGER_SIGNS:
+        f = FINGER_NAMES[sign]
+        parts.append(_link_xml(f"{n}{f}_proximal", proximal_mass, [boxes[f"{f}_proximal"]], "0.6 0.6 0.65 1"))
+        parts.append(_link_xml(f"{n}{f}_distal", distal_mass, [boxes[f"{f}_distal"]], "0.6 0.6 0.65 1"))
+        for part in ("proximal", "distal"):
+            parts.append(_link_xml(f"{n}{f}_{part}_belt", model.belt_mass_kg, [belts[f"{f}_{part}_belt"]],
+                                   "0.1 0.1 0.1 1"))
+        parts.append(_joint_xml(f"{n}{f}_proximal_joint", "revolute", f"{n}palm", f"{n}{f}_proximal",
+                                model.joint_position(sign), _FINGER_BASE_RPY[sign],
+                                lower=model.alpha_min_rad, upper=model.alpha_max_rad,
+                                effort=URDF_PROXIMAL_EFFORT_NM, velocity=URDF_PROXIMAL_VELOCITY))
+        parts.append(_joint_xml(f"{n}{f}_distal_joint", "revolute", f"{n}{f}_proximal", f"{n}{f}_distal",
+                                (model.proximal_length_m, 0.0, 0.0), (0.0, 0.0, 0.0),
+                                lower=0.0, upper=model.distal_max_rad,
+                                effort=URDF_DISTAL_EFFORT_NM, velocity=URDF_DISTAL_VELOCITY))
+        for part, parent, length in (("proximal", f"{f}_proximal", model.proximal_length_m),
+                                     ("distal", f"{f}_distal", model.distal_length_m)):
+            parts.append(_joint_xml(f"{n}{f}_{part}_belt_joint", "prismatic", f"{n}{parent}", f"{n}{f}_{part}_belt",
+                                    (0.5 * length, belt_y, 0.0), (0.0, 0.0, 0.0),
+                                    lower=-model.belt_travel_m, upper=model.belt_travel_m,
+                                    effort=URDF_BELT_EFFORT_N, velocity=URDF_BELT_VELOCITY))
+    return "\n".join(parts)
+
+
+def _fixed_joint_xml(name: str, parent: str, child: str, T_parent_child: np.ndarray) -> str:
+    R = T_parent_child[:3, :3]
+    # URDF rpy: R = Rz(yaw) Ry(pitch) Rx(roll)
+    pitch = math.asin(max(-1.0, min(1.0, -R[2, 0])))
+    if abs(R[2, 0]) < 1.0 - 1e-12:
+        roll, yaw = math.atan2(R[2, 1], R[2, 2]), math.atan2(R[1, 0], R[0, 0])
+    else:  # gimbal lock: put the whole rotation about z into yaw
+        roll, yaw = 0.0, math.atan2(-R[0, 1], R[1, 1])
+    xyz_s = " ".join(f"{v:.17g}" for v in T_parent_child[:3, 3])
+    return (f'  <joint name={quoteattr(name)} type="fixed">\n'
+            f'    <parent link={quoteattr(parent)}/><child link={quoteattr(child)}/>\n'
+            f'    <origin xyz="{xyz_s}" rpy="{roll:.17g} {pitch:.17g} {yaw:.17g}"/>\n'
+            f"  </joint>")
+
+
+def urdf_text(model: VelvetFingersModel, *, name: str = "velvet_fingers", prefix: str = "") -> str:
     """URDF of the gripper built from the same model (links = :func:`link_frames`' frames).
 
     Base link ``palm`` (the gripper frame). Per finger: revolute ``<finger>_proximal_joint`` (alpha,
     axis local z), revolute ``<finger>_distal_joint`` (passive, extended at 0), and a prismatic belt
     link on each phalanx (``<finger>_<phalanx>_belt_joint`` along the phalanx), which the simulation
     drives under velocity control to emulate the conveyor belt. pybullet ignores <mimic>, so the two
-    proximal joints are independent here; the simulation couples them.
+    proximal joints are independent here; the simulation couples them (velvet.execution.gripper_sim).
+    ``prefix`` is put in front of every link and joint name (see :func:`urdf_body_xml`).
     """
-    boxes = {b.link: b for b in collision_boxes(model, include_belts=False)}
-    belts = {b.link: b for b in belt_boxes(model)}
-    distal_mass = model.finger_mass_kg * model.distal_length_m / model.finger_length_m - model.belt_mass_kg
-    proximal_mass = model.finger_mass_kg - distal_mass - 2 * model.belt_mass_kg
     parts = [f'<?xml version="1.0"?>', f"<robot name={quoteattr(name)}>",
              "  <!-- generated by velvet.grasping.gripper.urdf_text from VelvetFingersModel -->",
-             _link_xml("palm", model.palm_mass_kg, [boxes["palm"]], "0.3 0.3 0.35 1")]
-    belt_y = model.belt_inset_m - 0.5 * model.belt_thickness_m
-    for sign in FINGER_SIGNS:
-        f = FINGER_NAMES[sign]
-        parts.append(_link_xml(f"{f}_proximal", proximal_mass, [boxes[f"{f}_proximal"]], "0.6 0.6 0.65 1"))
-        parts.append(_link_xml(f"{f}_distal", distal_mass, [boxes[f"{f}_distal"]], "0.6 0.6 0.65 1"))
-        for part in ("proximal", "distal"):
-            parts.append(_link_xml(f"{f}_{part}_belt", model.belt_mass_kg, [belts[f"{f}_{part}_belt"]],
-                                   "0.1 0.1 0.1 1"))
-        parts.append(_joint_xml(f"{f}_proximal_joint", "revolute", "palm", f"{f}_proximal",
-                                model.joint_position(sign), _FINGER_BASE_RPY[sign],
-                                lower=model.alpha_min_rad, upper=model.alpha_max_rad,
-                                effort=URDF_PROXIMAL_EFFORT_NM, velocity=URDF_PROXIMAL_VELOCITY))
-        parts.append(_joint_xml(f"{f}_distal_joint", "revolute", f"{f}_proximal", f"{f}_distal",
-                                (model.proximal_length_m, 0.0, 0.0), (0.0, 0.0, 0.0),
-                                lower=0.0, upper=model.distal_max_rad,
-                                effort=URDF_DISTAL_EFFORT_NM, velocity=URDF_DISTAL_VELOCITY))
-        for part, parent, length in (("proximal", f"{f}_proximal", model.proximal_length_m),
-                                     ("distal", f"{f}_distal", model.distal_length_m)):
-            parts.append(_joint_xml(f"{f}_{part}_belt_joint", "prismatic", parent, f"{f}_{part}_belt",
-                                    (0.5 * length, belt_y, 0.0), (0.0, 0.0, 0.0),
-                                    lower=-model.belt_travel_m, upper=model.belt_travel_m,
-                                    effort=URDF_BELT_EFFORT_N, velocity=URDF_BELT_VELOCITY))
-    parts.append("</robot>")
+             urdf_body_xml(model, prefix=prefix), "</robot>"]
     return "\n".join(parts) + "\n"
