@@ -1,0 +1,205 @@
+"""Collision checking of arm configurations and OMPL RRT-Connect motion planning."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from velvet.errors import ConfigError
+from velvet.geometry import to_quat_xyzw
+from velvet.execution.arm import GRIPPER_LINK_NAME, ArmConfig, load_robot
+from velvet.execution.kinematics import IKConfig, fk_gripper
+from velvet.execution.motion import (CollisionChecker, CollisionConfig, MotionConfig, densify_path, plan_motion,
+                                     plan_to_pose, segment_distances)
+
+pybullet = pytest.importorskip("pybullet")
+pytest.importorskip("ompl")
+
+CONFIG = ArmConfig()
+#: The independent re-check of planned paths: every joint moves at most this between checks
+#: (half the planner's own 0.5 deg re-check step, a quarter of a degree).
+RECHECK_STEP_RAD = math.radians(0.25)
+#: Closest points of segments are exact up to rounding; sampling one segment finds them to within
+#: its sample spacing.
+SEGMENT_TOLERANCE_M = 1e-12
+#: pybullet computes capsule distances in single precision in places (~1e-7 m).
+PYBULLET_DISTANCE_TOLERANCE_M = 1e-5
+#: Joint angles of the middle configuration: gripper pointing down 0.54 m in front of the base,
+#: 0.28 m above the table (upper arm 0.6 rad forward, elbow 1.6 rad, wrist levels the palm).
+Q_MIDDLE = np.array([0.0, -0.6, 0.0, -1.6, 0.0, -(math.pi - 2.2), 0.0])
+#: Start and goal: the same arm turned by -+0.8 rad about joint 1, on either side of a wall.
+Q_START = Q_MIDDLE + np.array([-0.8, 0, 0, 0, 0, 0, 0])
+Q_GOAL = Q_MIDDLE + np.array([0.8, 0, 0, 0, 0, 0, 0])
+
+
+def _box(client: int, half, position) -> int:
+    shape = pybullet.createCollisionShape(pybullet.GEOM_BOX, halfExtents=list(half), physicsClientId=client)
+    return pybullet.createMultiBody(0, shape, basePosition=list(position), physicsClientId=client)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """The arm on a table with a wall where the gripper of Q_MIDDLE is: the joint-space straight
+    line from Q_START to Q_GOAL sweeps the gripper through it."""
+    client = pybullet.connect(pybullet.DIRECT)
+    try:
+        arm = load_robot(client, config=CONFIG)
+        table = _box(client, (0.8, 0.8, 0.02), (0.3, 0.0, -0.02))
+        wall = _box(client, (0.05, 0.03, 0.2), fk_gripper(CONFIG, Q_MIDDLE)[:3, 3] + (0.0, 0.0, -0.1))
+        yield arm, table, wall
+    finally:
+        pybullet.disconnect(client)
+
+
+def test_segment_distances_match_brute_force():
+    rng = np.random.default_rng(0)
+    n = 200
+    p0, p1, q0, q1 = (rng.normal(size=(n, 3)) for _ in range(4))
+    # Include degenerate (point) and parallel segments.
+    p1[:20] = p0[:20]
+    q1[20:40] = q0[20:40]
+    q0[40:60], q1[40:60] = p0[40:60] + 0.3, p1[40:60] + 0.3
+    got = segment_distances(p0, p1, q0, q1)
+    samples = 2001
+    t = np.linspace(0.0, 1.0, samples)
+    for k in range(n):
+        # Points along the first segment, each with its exact distance to the second one.
+        a = p0[k] + t[:, None] * (p1[k] - p0[k])
+        d2 = q1[k] - q0[k]
+        length2 = d2 @ d2
+        u = np.clip((a - q0[k]) @ d2 / length2, 0.0, 1.0) if length2 > 0 else np.zeros(samples)
+        brute = np.linalg.norm(a - (q0[k] + u[:, None] * d2), axis=1).min()
+        step = np.linalg.norm(p1[k] - p0[k]) / (samples - 1)
+        assert brute - step - SEGMENT_TOLERANCE_M <= got[k] <= brute + SEGMENT_TOLERANCE_M
+
+
+def test_self_distances_kernel_matches_numpy_and_pybullet(scene):
+    arm, _, _ = scene
+    checker = CollisionChecker(arm)
+    rng = np.random.default_rng(1)
+    exact_pairs = np.flatnonzero(checker._pair_exact)
+    assert len(exact_pairs) > 0
+    for q in rng.uniform(CONFIG.lower, CONFIG.upper, size=(40, 7)):
+        kernel, reference = checker._self_distances(q), checker._self_distances_reference(q)
+        np.testing.assert_allclose(kernel, reference, atol=1e-12)
+        arm.set_joints(q)
+        for k in exact_pairs:  # capsule pairs: the kernel's distance is pybullet's
+            a, b = checker._pair_a[k], checker._pair_b[k]
+            points = pybullet.getClosestPoints(arm.body, arm.body, 10.0, linkIndexA=checker._pybullet_link[a],
+                                               linkIndexB=checker._pybullet_link[b], physicsClientId=arm.client)
+            assert min(pt[8] for pt in points) == pytest.approx(kernel[k], abs=PYBULLET_DISTANCE_TOLERANCE_M)
+
+
+def test_stretched_arm_is_free_and_a_folded_wrist_is_a_self_collision(scene):
+    arm, table, wall = scene
+    checker = CollisionChecker(arm, obstacles=[table, wall])
+    assert checker.first_collision(np.zeros(7)) is None
+    q = np.zeros(7)
+    q[5] = CONFIG.joint_upper_rad[5]  # the wrist bent by 120 deg folds the palm onto the forearm
+    hit = checker.first_collision(q)
+    assert hit is not None and hit.kind == "self"
+    assert {hit.link, hit.other} & {GRIPPER_LINK_NAME, "finger_plus_proximal", "finger_minus_proximal",
+                                    "finger_plus_distal", "finger_minus_distal"}
+    # pybullet agrees that the two are within the self margin there.
+    arm.set_joints(q)
+    points = pybullet.getClosestPoints(arm.body, arm.body, 1.0, linkIndexA=arm.link_index[hit.link],
+                                       linkIndexB=arm.link_index[hit.other], physicsClientId=arm.client)
+    assert min(pt[8] for pt in points) < checker.config.self_margin_m
+
+
+def test_obstacle_margin_and_gripper_contacts(scene):
+    arm, _, _ = scene
+    client = arm.client
+    q = Q_MIDDLE + np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.4])
+    T_world_gripper = arm.T_world_base @ fk_gripper(CONFIG, q)
+    # A small box 5 mm off the palm's -z face (the gripper frame's z), level with the palm.
+    half = np.array([0.02, 0.02, 0.02])
+    palm_half_z = 0.5 * CONFIG.gripper.palm_size_m[2]
+    centre = T_world_gripper @ np.array([0.0, 0.0, -(palm_half_z + 0.005 + half[2]), 1.0])
+    shape = pybullet.createCollisionShape(pybullet.GEOM_BOX, halfExtents=half.tolist(), physicsClientId=client)
+    block = pybullet.createMultiBody(0, shape, basePosition=centre[:3].tolist(),
+                                     baseOrientation=to_quat_xyzw(T_world_gripper).tolist(), physicsClientId=client)
+    try:
+        hit = CollisionChecker(arm, obstacles=[block]).first_collision(q)
+        assert hit is not None and hit.kind == "obstacle" and hit.link == GRIPPER_LINK_NAME
+        assert hit.other == f"body {block}" and hit.distance_m == pytest.approx(0.005, abs=1e-4)
+        assert CollisionChecker(arm, obstacles=[block], config=CollisionConfig(obstacle_margin_m=0.004)).is_valid(q)
+        assert CollisionChecker(arm, obstacles=[block], gripper_may_touch=[block]).is_valid(q)
+    finally:
+        pybullet.removeBody(block, physicsClientId=client)
+
+
+def test_planned_path_goes_around_the_wall_and_is_free_when_rechecked_finely(scene):
+    arm, table, wall = scene
+    checker = CollisionChecker(arm, obstacles=[table, wall])
+    assert checker.is_valid(Q_START) and checker.is_valid(Q_GOAL)
+    straight = checker.first_collision_on_path(np.stack([Q_START, Q_GOAL]), max_step_rad=RECHECK_STEP_RAD)
+    assert straight is not None and straight[1].other == f"body {wall}"  # the problem needs a detour
+    before = np.linspace(0.1, 0.7, 7)
+    arm.set_joints(before)
+    plan = plan_motion(checker, Q_START, Q_GOAL, seed=7)
+    assert plan.success and plan.reason == "ok", plan.message
+    np.testing.assert_allclose(arm.joint_positions(), before, atol=1e-12)  # state restored
+    path = plan.path
+    np.testing.assert_array_equal(path[0], Q_START)
+    np.testing.assert_array_equal(path[-1], Q_GOAL)
+    assert np.all(path >= CONFIG.lower) and np.all(path <= CONFIG.upper)
+    assert plan.path_length_rad <= plan.raw_path_length_rad + 1e-9
+    assert plan.path_length_rad >= np.linalg.norm(Q_GOAL - Q_START)
+    # Independent re-check with pybullet alone, every joint moving <= 0.25 deg between checks: no
+    # robot link other than the base touches the wall or the table; self-collision by the checker.
+    dense = densify_path(path, max_step_rad=RECHECK_STEP_RAD)
+    assert np.abs(np.diff(dense, axis=0)).max() <= RECHECK_STEP_RAD + 1e-12
+    for q in dense:
+        arm.set_joints(q)
+        for body in (wall, table):
+            points = pybullet.getClosestPoints(arm.body, body, 0.0, physicsClientId=arm.client)
+            assert not [pt for pt in points if pt[3] != -1], (q, body)
+    arm.set_joints(before)
+    assert CollisionChecker(arm).first_collision_on_path(path, max_step_rad=RECHECK_STEP_RAD) is None
+
+
+def test_same_seed_same_path(scene):
+    arm, table, wall = scene
+    checker = CollisionChecker(arm, obstacles=[table, wall])
+    first = plan_motion(checker, Q_START, Q_GOAL, seed=3)
+    plan_motion(checker, Q_START, Q_GOAL, seed=4)  # another seed in between must not matter
+    again = plan_motion(checker, Q_START, Q_GOAL, seed=3)
+    assert first.success and again.success
+    np.testing.assert_array_equal(first.path, again.path)
+
+
+def test_goal_in_collision_and_unreachable_goals_are_reported(scene):
+    arm, table, wall = scene
+    checker = CollisionChecker(arm, obstacles=[table, wall])
+    plan = plan_motion(checker, Q_START, Q_MIDDLE, seed=0)
+    assert not plan.success and plan.reason == "goal_in_collision" and plan.path is None
+    assert plan.collision is not None and plan.collision.other == f"body {wall}"
+    start_plan = plan_motion(checker, Q_MIDDLE, Q_GOAL, seed=0)
+    assert start_plan.reason == "start_in_collision"
+    # A gripper pose inside the wall: IK finds poses, all in collision.
+    T_inside = arm.T_world_base @ fk_gripper(CONFIG, Q_MIDDLE)
+    fast = MotionConfig(ik=IKConfig(restarts=4))
+    plan = plan_to_pose(checker, Q_START, T_inside, rng=np.random.default_rng(0), seed=0, config=fast)
+    assert not plan.success and plan.reason == "goal_in_collision" and plan.ik is not None
+    # A pose 2 m away: no IK.
+    T_far = np.eye(4)
+    T_far[:3, 3] = (2.0, 0.0, 0.5)
+    plan = plan_to_pose(checker, Q_START, T_far, rng=np.random.default_rng(0), seed=0, config=fast)
+    assert not plan.success and plan.reason == "no_ik" and plan.ik.reason == "out_of_reach"
+    with pytest.raises(ConfigError):
+        plan_motion(checker, Q_START, np.full(7, 3.5), seed=0)
+
+
+def test_plan_to_a_free_pose_reaches_it(scene):
+    arm, table, wall = scene
+    checker = CollisionChecker(arm, obstacles=[table, wall])
+    T_goal = arm.T_world_base @ fk_gripper(CONFIG, Q_GOAL)
+    plan = plan_to_pose(checker, Q_START, T_goal, rng=np.random.default_rng(5), seed=1)
+    assert plan.success, plan.message
+    T_reached = arm.T_world_base @ fk_gripper(CONFIG, plan.path[-1])
+    # The gripper's half-turn twin counts as the same grasp: compare the approach axis and position.
+    np.testing.assert_allclose(T_reached[:3, 3], T_goal[:3, 3], atol=1e-3)
+    np.testing.assert_allclose(T_reached[:3, 1], T_goal[:3, 1], atol=math.radians(0.5))
