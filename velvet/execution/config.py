@@ -150,11 +150,15 @@ class GripperSimConfig:
         distal_rest_rad: spring rest angle; below 0, so the spring presses the distal phalanx against
             its extended stop with ``k * |rest|`` (assumption: 0.15 N m, above the tendon share of
             the torque free closing needs, even against the fingers' weight; at the contact
-            threshold the distal phalanx wraps to about 1.5 rad when nothing stops it).
+            threshold the distal phalanx wraps to about 0.5 rad when nothing stops it).
         distal_damping_nms: viscous damping of the distal joints (keeps the explicit spring stable).
-        distal_transmission: distal tendon torque per unit proximal motor torque (assumption).
+        distal_transmission: distal tendon torque per unit proximal motor torque (assumption: 0.2,
+            so at the contact threshold an unobstructed distal phalanx wraps to ~0.5 rad and under
+            the final squeeze to its stop; with 0.4 it wrapped past the pull-in's 0.2 rad stop
+            criterion at contact already, and pull-in never ran on boxes held at the fingertips).
         belt_speed_mps: belt speed when driven (NOTES.md: the 2015 driver pulls in at 60 mm/s).
-        belt_force_n: belt motor force limit, N (below the URDF's 50 N effort).
+        belt_force_n: belt motor force limit, N (below the URDF's 50 N effort; assumption: 30 N,
+            with 10 N belts slipped under a box wedged between the fingers instead of pulling it).
         belt_reset_m: a belt link is put back by this travel whenever it has moved that far,
             keeping its velocity (NOTES.md: ~1 cm; the link's range is +-belt_travel_m of the model).
         belt_hold_force_n: force limit holding a belt (sticky mode), N.
@@ -179,9 +183,9 @@ class GripperSimConfig:
     distal_stiffness_nm_per_rad: float = 0.3
     distal_rest_rad: float = -0.5
     distal_damping_nms: float = 0.02
-    distal_transmission: float = 0.4
+    distal_transmission: float = 0.2
     belt_speed_mps: float = 0.06
-    belt_force_n: float = 10.0
+    belt_force_n: float = 30.0
     belt_reset_m: float = 0.01
     belt_hold_force_n: float = 50.0
     pull_in_timeout_s: float = 15.0
