@@ -20,8 +20,8 @@ at the shoulder and 0.11 m at the wrist. These are approximations (no CAD model 
 so that the arm can reach every joint limit without self-contact except where the real arm's links
 would meet too. Inertias are those of solid cylinders of the link's mass around the capsule.
 
-Gripper. The Velvet Fingers links and joints of :func:`velvet.grasping.gripper.urdf_text` hang under
-the flange through the fixed joint ``gripper_mount_joint`` at ``ArmConfig.T_flange_gripper``, keeping
+Gripper. The Velvet Fingers links and joints of :func:`velvet.grasping.gripper.urdf_body_xml` hang
+under the flange through the fixed joint ``palm_mount_joint`` at ``ArmConfig.T_flange_gripper``, keeping
 their names (``palm``, ``finger_plus_proximal_joint``, ...), so the gripper simulation drives them by
 name on the combined body.
 """
@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import math
 import tempfile
-import xml.etree.ElementTree as ET
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -41,7 +40,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..geometry import is_transform, make_transform
-from ..grasping.gripper import VelvetFingersModel, urdf_text
+from ..grasping.gripper import VelvetFingersModel, urdf_body_xml
 
 __all__ = [
     "ARM_JOINT_NAMES",
@@ -56,7 +55,6 @@ __all__ = [
     "default_T_flange_gripper",
     "arm_capsules",
     "arm_urdf_text",
-    "gripper_fragment",
     "robot_urdf_text",
     "load_robot",
     "preserved_arm_state",
@@ -70,7 +68,7 @@ FLANGE_LINK_NAME = "lwr_flange"
 FLANGE_JOINT_NAME = "lwr_flange_joint"
 #: The gripper frame (palm centre, +y approach) is the URDF link "palm" of the gripper fragment.
 GRIPPER_LINK_NAME = "palm"
-GRIPPER_MOUNT_JOINT_NAME = "gripper_mount_joint"
+GRIPPER_MOUNT_JOINT_NAME = "palm_mount_joint"  # named by urdf_body_xml
 
 _DEG = math.pi / 180.0
 #: The forearm capsule ends this far below the wrist centre (the real forearm narrows there): with the
@@ -327,31 +325,13 @@ def _robot_text(config: ArmConfig, *, name: str, extra_links, extra_joints) -> s
     return "\n".join(parts) + "\n"
 
 
-def gripper_fragment(model: VelvetFingersModel) -> tuple[list[str], list[str], str]:
-    """The gripper's URDF links and joints as XML strings, and its root link's name.
-
-    Taken from :func:`velvet.grasping.gripper.urdf_text`, so names, frames, limits and masses are the
-    planning model's. (A reusable fragment from the gripper simulation can replace this function.)
-    """
-    robot = ET.fromstring(urdf_text(model))
-    links = [ET.tostring(e, encoding="unicode").strip() for e in robot.findall("link")]
-    joints = [ET.tostring(e, encoding="unicode").strip() for e in robot.findall("joint")]
-    children = {e.find("child").get("link") for e in robot.findall("joint")}
-    roots = [e.get("name") for e in robot.findall("link") if e.get("name") not in children]
-    if roots != [GRIPPER_LINK_NAME]:
-        raise ConfigError(f"gripper URDF: expected one root link {GRIPPER_LINK_NAME!r}, found {roots}")
-    return ["  " + x for x in links], ["  " + x for x in joints], roots[0]
-
-
 def robot_urdf_text(config: ArmConfig, *, name: str = "kuka_lwr4plus_velvet_fingers") -> str:
-    """One URDF of the arm with the Velvet Fingers on its flange (see the module docstring)."""
-    links, joints, root = gripper_fragment(config.gripper)
-    R = config.T_flange_gripper[:3, :3]
-    mount = (f'  <joint name={quoteattr(GRIPPER_MOUNT_JOINT_NAME)} type="fixed">\n'
-             f"    <parent link={quoteattr(FLANGE_LINK_NAME)}/><child link={quoteattr(root)}/>\n"
-             f'    <origin xyz="{_fmt(config.T_flange_gripper[:3, 3])}" rpy="{_fmt(_rpy_of(R))}"/>\n'
-             f"  </joint>")
-    return _robot_text(config, name=name, extra_links=links, extra_joints=[mount, *joints])
+    """One URDF of the arm with the Velvet Fingers on its flange (see the module docstring): the
+    gripper's links and joints from :func:`velvet.grasping.gripper.urdf_body_xml` (names, frames,
+    limits and masses of the planning model), its palm fixed to ``lwr_flange`` at
+    ``config.T_flange_gripper`` by ``palm_mount_joint``."""
+    gripper = urdf_body_xml(config.gripper, parent_link=FLANGE_LINK_NAME, T_parent_gripper=config.T_flange_gripper)
+    return _robot_text(config, name=name, extra_links=[gripper], extra_joints=())
 
 
 # ------------------------------------------------------------------------------------ in pybullet

@@ -438,7 +438,7 @@ def _seed_ompl(seed: int) -> None:
     ou.RNG.setSeed(int(seed) + 1)  # OMPL treats seed 0 as "pick one from the clock"
 
 
-def _failed(reason: str, message: str, *, start: float, checks: int, collision: Collision | None = None,
+def _failed(reason: str, message: str, *, checks: int, collision: Collision | None = None,
             q_goal: np.ndarray | None = None, ik: IKResult | None = None, planning_time_s: float = 0.0) -> MotionPlan:
     log.info("motion plan failed (%s): %s", reason, message)
     return MotionPlan(False, reason, None, q_goal, math.nan, math.nan, planning_time_s, 0.0, 0.0,
@@ -469,11 +469,11 @@ def plan_motion(checker: CollisionChecker, q_start: np.ndarray, q_goal: np.ndarr
         hit = checker.first_collision(q_start)
         if hit is not None:
             return _failed("start_in_collision", f"the start configuration collides ({hit.link} with {hit.other})",
-                           start=start_time, checks=checker.checks - checks0, collision=hit, q_goal=q_goal)
+                           checks=checker.checks - checks0, collision=hit, q_goal=q_goal)
         hit = checker.first_collision(q_goal)
         if hit is not None:
             return _failed("goal_in_collision", f"the goal configuration collides ({hit.link} with {hit.other})",
-                           start=start_time, checks=checker.checks - checks0, collision=hit, q_goal=q_goal)
+                           checks=checker.checks - checks0, collision=hit, q_goal=q_goal)
 
         _seed_ompl(seed)
         space = ob.RealVectorStateSpace(N_JOINTS)
@@ -506,7 +506,7 @@ def plan_motion(checker: CollisionChecker, q_start: np.ndarray, q_goal: np.ndarr
         planning_time = time.perf_counter() - t0
         if not setup.haveExactSolutionPath():
             return _failed("no_path", f"RRT-Connect found no path within {config.time_limit_s:g} s ({status})",
-                           start=start_time, checks=checker.checks - checks0, q_goal=q_goal,
+                           checks=checker.checks - checks0, q_goal=q_goal,
                            planning_time_s=planning_time)
 
         def states(path) -> np.ndarray:
@@ -558,16 +558,16 @@ def plan_to_pose(checker: CollisionChecker, q_start: np.ndarray, T_world_gripper
             results.append(result)
             if result.success:
                 break
+        invalid = [r for r in results if r.reason == "invalid"]
+        hit = checker.first_collision(invalid[0].q) if invalid and not results[-1].success else None
     ik_time = time.perf_counter() - start
     best = next((r for r in results if r.success), None)
     if best is None:
-        invalid = [r for r in results if r.reason == "invalid"]
         if invalid:
-            hit = checker.first_collision(invalid[0].q)
             plan = _failed("goal_in_collision", "every IK solution found for the pose is in collision: "
-                           + invalid[0].message, start=start, checks=0, collision=hit, ik=invalid[0])
+                           + invalid[0].message, checks=0, collision=hit, ik=invalid[0])
         else:
-            plan = _failed("no_ik", "no joint solution for the pose: " + results[0].message, start=start, checks=0,
+            plan = _failed("no_ik", "no joint solution for the pose: " + results[0].message, checks=0,
                            ik=results[0])
         return _with_ik_time(plan, ik_time)
     plan = plan_motion(checker, q_start, best.q, seed=seed, config=config)
