@@ -14,7 +14,9 @@ from .config import AcquisitionConfig
 from .detection import FrameDetections, MarkerDetection, detect_markers, load_dictionary, make_detector
 from .markermap import MarkerMap, RegisteredView, Registration
 from .observation import MarkerObservation, RejectedObservation, observe_marker
-from .pipeline import ObservationSet, build_marker_map, collect_observations, register_views
+from .calibration import DepthCorrection, DepthNoiseEstimate
+from .pipeline import (CalibratedObservations, ObservationSet, build_marker_map, calibrated_observations,
+                       collect_observations, register_views)
 
 __all__ = [
     "AcquisitionConfig",
@@ -33,6 +35,10 @@ __all__ = [
     "make_detector",
     "observe_marker",
     "collect_observations",
+    "calibrated_observations",
+    "CalibratedObservations",
+    "DepthCorrection",
+    "DepthNoiseEstimate",
     "solve_marker_graph",
     "register_with_map",
 ]

@@ -6,7 +6,7 @@ ArUco markers on a table, a Kinect/Xtion-class RGB-D camera at 0.4-1.2 m).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 
 from ..errors import ConfigError
 
@@ -84,6 +84,26 @@ class AcquisitionConfig:
         covariance_floor_rotation_rad, covariance_floor_translation_m: standard deviations added
             to every observation covariance for what the model leaves out (paper not flat,
             printing scale, calibration); keep them small against the goals (0.2 deg, 0.5 mm).
+    Depth self-calibration and noise estimation, per recording (velvet.acquisition.calibration):
+        calibrate_depth: estimate the depth scale and offset of the recording from the markers'
+            known sizes (range from the edge-fitted corners alone, velvet.acquisition.edges, against
+            the depth plane's range at the marker centre; robust regression) and correct the depth
+            before the observations that build the map (and for fusion: Registration.depth_correction).
+            False is the estimator as it was before (depth taken as exact in scale).
+        estimate_depth_noise: estimate, from the depth residuals over the markers, how much the
+            per-pixel depth noise exceeds sigma_z(z) (sigma scale) and how strongly neighbouring
+            pixels are correlated (variance of block sums over the sum of variances), and use them
+            (sigma_z scaled, depth_correlation_factor replaced) for the final observations. False
+            keeps the configured sigma_z and depth_correlation_factor.
+        depth_scale_min, depth_scale_max: an estimated depth scale outside this range is refused
+            (no structured-light or ToF sensor is 10 % off: the marker lengths are wrong).
+        depth_scale_warn: |scale - 1| beyond this is warned about, with the figure (real Xtion /
+            Kinect depth is off by 0.5-2 %).
+        depth_offset_max_m, depth_offset_warn_m: the same for the offset, metres.
+        depth_calibration_min_observations: fewer usable observations than this: no calibration.
+        posterior_variance_scaling: scale the marker and view covariances by the graph's residual
+            variance factor (chi-square per degree of freedom) when it exceeds 1, so that an
+            over-confident observation model does not give over-confident map covariances.
     Marker graph:
         reference_id: the marker whose frame is the world frame; None = the marker of the largest
             connected component with the most rotation information (the sum over its observations
@@ -129,6 +149,15 @@ class AcquisitionConfig:
     max_corner_scale_error: float = 0.05
     covariance_floor_rotation_rad: float = 5e-4
     covariance_floor_translation_m: float = 1e-4
+    calibrate_depth: bool = True
+    estimate_depth_noise: bool = True
+    depth_scale_min: float = 0.9
+    depth_scale_max: float = 1.1
+    depth_scale_warn: float = 0.025
+    depth_offset_max_m: float = 0.05
+    depth_offset_warn_m: float = 0.01
+    depth_calibration_min_observations: int = 8
+    posterior_variance_scaling: bool = True
     reference_id: int | None = None
     min_views_per_marker: int = 2
     robust_kernel: str = "huber"
@@ -162,6 +191,12 @@ class AcquisitionConfig:
             raise ConfigError("depth_grid_max must be >= 4 and depth_min_points >= 3 (a plane needs 3 points)")
         if self.min_views_per_marker < 1 or self.max_outlier_rounds < 0 or self.lm_max_iterations < 1:
             raise ConfigError("min_views_per_marker and lm_max_iterations must be >= 1, max_outlier_rounds >= 0")
+        if not 0 < self.depth_scale_min < 1 < self.depth_scale_max:
+            raise ConfigError(f"depth_scale_min/max must bracket 1, got {self.depth_scale_min}, {self.depth_scale_max}")
+        if self.depth_scale_warn < 0 or self.depth_offset_warn_m < 0 or self.depth_offset_max_m <= 0:
+            raise ConfigError("depth_scale_warn and depth_offset_warn_m must be >= 0, depth_offset_max_m > 0")
+        if self.depth_calibration_min_observations < 3:
+            raise ConfigError("depth_calibration_min_observations must be >= 3 (two parameters and a residual)")
         if self.covariance_floor_rotation_rad < 0 or self.covariance_floor_translation_m < 0:
             raise ConfigError("covariance floors must be >= 0")
 
@@ -172,3 +207,49 @@ class AcquisitionConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict, *, source: str = "config") -> "AcquisitionConfig":
+        """The config from a JSON object of its fields (as written by :meth:`to_dict`); unknown keys
+        and wrong types are refused naming the source and the key."""
+        if not isinstance(data, dict):
+            raise ConfigError(f"{source}: an acquisition config must be a JSON object of AcquisitionConfig fields")
+        known = {f.name: f for f in fields(cls)}
+        unknown = sorted(set(data) - set(known))
+        if unknown:
+            raise ConfigError(f"{source}: unknown acquisition config key(s) {unknown}; known: {sorted(known)}")
+        values = {}
+        for key, value in data.items():
+            default = getattr(cls(), key)
+            if isinstance(default, bool) and not isinstance(value, bool):
+                raise ConfigError(f"{source}: {key} must be true or false, got {value!r}")
+            if isinstance(default, (int, float)) and not isinstance(default, bool) and value is not None:
+                if isinstance(value, bool) or not isinstance(value, (int, float)):
+                    raise ConfigError(f"{source}: {key} must be a number, got {value!r}")
+                if isinstance(default, int) and not isinstance(default, bool) and key != "reference_id":
+                    if float(value) != int(value):
+                        raise ConfigError(f"{source}: {key} must be an integer, got {value!r}")
+                    value = int(value)
+                elif isinstance(default, float):
+                    value = float(value)
+            if isinstance(default, str) and not isinstance(value, str):
+                raise ConfigError(f"{source}: {key} must be a string, got {value!r}")
+            values[key] = value
+        return cls(**values)
+
+    @classmethod
+    def load(cls, path) -> "AcquisitionConfig":
+        """Read a JSON config file (e.g. the resolved config a previous run saved)."""
+        import json
+        from pathlib import Path
+
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"{path}: acquisition config not found") from None
+        except (OSError, json.JSONDecodeError) as error:
+            raise ConfigError(f"{path}: not a readable JSON file ({error})") from None
+        if isinstance(data, dict) and isinstance(data.get("acquisition"), dict):
+            data = data["acquisition"]  # a resolved-config file of a command holds it under this key
+        return cls.from_dict(data, source=str(path))

@@ -30,10 +30,13 @@ class MarkerDetection:
     Attributes:
         marker_id: the decoded id.
         corners_px: (4, 2) float64 pixel corners in ArUco order (TL, TR, BR, BL), distorted image.
+        edge_corners_px: (4, 2) the same corners from lines fitted to the square's edges (unbiased
+            by blur: velvet.acquisition.edges), or None when not computed or not found.
     """
 
     marker_id: int
     corners_px: np.ndarray
+    edge_corners_px: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -93,10 +96,12 @@ def make_detector(dictionary: cv2.aruco.Dictionary, *, config: AcquisitionConfig
     return cv2.aruco.ArucoDetector(dictionary, params)
 
 
-def detect_markers(image: np.ndarray, detector: cv2.aruco.ArucoDetector) -> list[MarkerDetection]:
+def detect_markers(image: np.ndarray, detector: cv2.aruco.ArucoDetector, *,
+                   edge_corners: bool = False) -> list[MarkerDetection]:
     """Detect markers in an (H, W, 3) uint8 RGB or (H, W) grey image.
 
     Returns every decoded marker (ids may repeat; see :func:`split_detections`), in detector order.
+    ``edge_corners``: also locate the corners from the square's edges (MarkerDetection.edge_corners_px).
     """
     image = np.asarray(image)
     if image.dtype != np.uint8:
@@ -105,8 +110,15 @@ def detect_markers(image: np.ndarray, detector: cv2.aruco.ArucoDetector) -> list
     corners, ids, _rejected = detector.detectMarkers(grey)
     if ids is None or len(ids) == 0:
         return []
-    return [MarkerDetection(int(i), np.asarray(c, dtype=np.float64).reshape(4, 2))
-            for i, c in zip(np.asarray(ids).reshape(-1), corners)]
+    out = [MarkerDetection(int(i), np.asarray(c, dtype=np.float64).reshape(4, 2))
+           for i, c in zip(np.asarray(ids).reshape(-1), corners)]
+    if edge_corners:
+        from .edges import edge_fitted_corners
+
+        modules = int(detector.getDictionary().markerSize) + 2  # the data bits and the black border
+        out = [MarkerDetection(d.marker_id, d.corners_px, edge_fitted_corners(grey, d.corners_px, modules=modules))
+               for d in out]
+    return out
 
 
 def split_detections(index: int, detections: list[MarkerDetection], length_of) -> FrameDetections:

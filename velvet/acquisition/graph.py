@@ -320,7 +320,8 @@ def solve_marker_graph(observations: Sequence[MarkerObservation], *, frames: Seq
             raise AcquisitionError("every observation of the reference component was inconsistent; the marker "
                                    "graph has no consistent solution")
     marginals = _gtsam_call("marker covariances", gtsam.Marginals, solution.graph, solution.values)
-    marker_cov = {m: _gtsam_call(f"covariance of marker {m}", marginals.marginalCovariance, _L(m))
+    variance_factor = _variance_factor(active, solution, config)
+    marker_cov = {m: variance_factor * _gtsam_call(f"covariance of marker {m}", marginals.marginalCovariance, _L(m))
                   for m in solution.markers}
     lengths = {}
     for o in active:
@@ -334,7 +335,7 @@ def solve_marker_graph(observations: Sequence[MarkerObservation], *, frames: Seq
     views = []
     for v in sorted(by_view):
         rows = by_view[v]
-        cov = _gtsam_call(f"covariance of view {v}", marginals.marginalCovariance, _X(v))
+        cov = variance_factor * _gtsam_call(f"covariance of view {v}", marginals.marginalCovariance, _X(v))
         views.append(RegisteredView(v, solution.views[v], tuple(sorted(active[i].marker_id for i in rows)),
                                     float(np.sqrt(np.mean(residuals["reprojection_sq_px2"][rows]))), cov))
     registered = {v.index for v in views}
@@ -357,7 +358,21 @@ def solve_marker_graph(observations: Sequence[MarkerObservation], *, frames: Seq
                                "through shared views (a separate component)")
     report = _graph_report(observations, active, residuals, dropped, solution, marker_map, views, config,
                            single_view=single_view, other_components=other_components, rounds=rounds)
+    report["variance_factor"] = variance_factor
     return Registration(marker_map, views, dict(sorted(unregistered.items())), report)
+
+
+def _variance_factor(active, solution, config: AcquisitionConfig) -> float:
+    """Residual chi-square per degree of freedom of the solved graph (at least 1), when
+    ``posterior_variance_scaling``: the factor by which the observation covariances are too small.
+    Degrees of freedom: 6 per observation minus 6 per unknown pose (the reference's prior fixes the gauge)."""
+    if not config.posterior_variance_scaling:
+        return 1.0
+    dof = 6 * len(active) - 6 * (len(solution.views) + len(solution.markers) - 1)
+    if dof <= 0:
+        return 1.0
+    chi2 = float(np.sum(_solution_residuals(active, solution)["chi2"]))
+    return max(1.0, chi2 / dof)
 
 
 def _moved_markers(dropped, views: dict[int, np.ndarray], config: AcquisitionConfig) -> list[dict]:

@@ -141,12 +141,23 @@ class Registration:
         views: registered views, in frame order.
         unregistered: frame index -> reason it has no pose.
         report: JSON-able report (residuals per marker and view, dropped observations, ...).
+        depth_correction: the recording's depth self-calibration (a
+            velvet.acquisition.calibration.DepthCorrection: ``apply(depth_m)`` gives the corrected
+            depth that the poses were computed with; fusion should integrate that), or None when
+            not calibrated.
     """
 
     marker_map: MarkerMap
     views: list[RegisteredView]
     unregistered: dict[int, str]
     report: dict = field(default_factory=dict)
+    depth_correction: object | None = None
+
+    def corrected_depth(self, depth_m: np.ndarray) -> np.ndarray:
+        """``depth_m`` with the recording's depth correction applied (unchanged without one)."""
+        if self.depth_correction is None or not self.depth_correction.applied:
+            return depth_m
+        return self.depth_correction.apply(depth_m)
 
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
         """((N,) frame indices, (N, 4, 4) T_world_camera) of the registered views."""

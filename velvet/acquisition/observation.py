@@ -109,6 +109,11 @@ class MarkerObservation:
         reprojection_rms_px: RMS corner reprojection error of the refined pose, pixels.
         corner_scale: fitted relative size error of the corner quad (0 without depth): the apparent
             size of the marker against its printed size at the depth-measured range.
+        size_range_m: z of the marker centre from its edge-fitted corners and markers.json length
+            alone (NaN without edge corners): what depth self-calibration compares depth with.
+        depth_range_m: z of the depth plane along the ray through that centre (NaN without depth).
+        depth_noise: (residual variance / sigma_z^2, sum of squared block sums, sum of squares) of
+            the depth over the marker (velvet.acquisition.calibration), or None.
     """
 
     view: int
@@ -125,6 +130,9 @@ class MarkerObservation:
     depth_points: int
     reprojection_rms_px: float
     corner_scale: float = 0.0
+    size_range_m: float = float("nan")
+    depth_range_m: float = float("nan")
+    depth_noise: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -398,6 +406,12 @@ def observe_marker(detection: MarkerDetection, *, view: int, length_m: float, ca
                 view, detection.marker_id,
                 f"corners and depth disagree: {rms:.2f} px corner RMS at the depth-fitted pose (limit "
                 f"{config.max_corner_rms_px} px; wrong marker length in markers.json, or a bad detection)")
+    size_range, depth_range = _size_and_depth_range(detection, camera, length_m, plane)
+    depth_noise = None
+    if depth_used and config.estimate_depth_noise:
+        from .calibration import depth_noise_statistics
+
+        depth_noise = depth_noise_statistics(corners_px, length_m, depth_m, camera, config)
     floor = np.array([config.covariance_floor_rotation_rad] * 3 + [config.covariance_floor_translation_m] * 3)
     covariance = 0.5 * (covariance + covariance.T) + np.diag(floor**2)
     ambiguous = (not depth_used) and errors[1] < AMBIGUOUS_REPROJECTION_RATIO * max(errors[0], 1e-12)
@@ -406,5 +420,24 @@ def observe_marker(detection: MarkerDetection, *, view: int, length_m: float, ca
         T_camera_marker=T, covariance=covariance, candidates=candidates, chosen=chosen, depth_used=depth_used,
         flip_ambiguous=bool(ambiguous), normal_angle_deg=normal_angle,
         depth_points=0 if plane is None else int(len(plane.z)),
-        reprojection_rms_px=rms, corner_scale=float(scale),
+        reprojection_rms_px=rms, corner_scale=float(scale), size_range_m=size_range, depth_range_m=depth_range,
+        depth_noise=depth_noise,
     )
+
+
+def _size_and_depth_range(detection: MarkerDetection, camera: PinholeCamera, length_m: float,
+                          plane: "_DepthPlane | None") -> tuple[float, float]:
+    """(z of the marker centre from the edge-fitted corners and the known length, z of the depth
+    plane along the same ray); NaN where not available."""
+    if detection.edge_corners_px is None:
+        return float("nan"), float("nan")
+    corners = undistort_corners(detection.edge_corners_px, camera)
+    poses, _errors = ippe_solutions(corners, length_m, camera.K)
+    if not len(poses) or not poses[0][2, 3] > 0:
+        return float("nan"), float("nan")
+    t = poses[0][:3, 3]
+    size_range = float(t[2])
+    if plane is None:
+        return size_range, float("nan")
+    denom = float(plane.p @ (t / t[2]))
+    return size_range, (1.0 / denom if denom > 0 else float("nan"))

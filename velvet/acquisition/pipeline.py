@@ -11,7 +11,7 @@ import threading
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 
 import cv2
@@ -24,6 +24,7 @@ from ..viz import NullRecorder, Recorder
 from .config import AcquisitionConfig
 from .detection import FrameDetections, detect_markers, load_dictionary, make_detector, split_detections
 from .markermap import MarkerMap, Registration
+from .calibration import DepthCorrection, DepthNoiseEstimate
 from .observation import MarkerObservation, RejectedObservation, marker_corners_marker, observe_marker
 
 log = logging.getLogger(__name__)
@@ -132,7 +133,8 @@ class _FrameInput:
     seconds_detect: float
 
 
-def _read_and_detect(dataset, index: int, detectors, spec, *, want_depth: bool, want_color: bool) -> _FrameInput:
+def _read_and_detect(dataset, index: int, detectors, spec, *, want_depth: bool, want_color: bool,
+                     edge_corners: bool = False) -> _FrameInput:
     """Image I/O and detection of one frame: OpenCV work that releases the GIL (run on a reader thread).
 
     ``detectors`` (a _Detectors) gives each thread its own detector.
@@ -148,7 +150,7 @@ def _read_and_detect(dataset, index: int, detectors, spec, *, want_depth: bool, 
         if image is None:
             raise AcquisitionError(f"{dataset.color_path(index)}: cannot be read as an image")
     t1 = time.perf_counter()
-    found = detect_markers(image, detector)
+    found = detect_markers(image, detector, edge_corners=edge_corners)
     t2 = time.perf_counter()
     depth = None
     if want_depth and any(spec.length_of(d.marker_id) is not None for d in found):
@@ -158,8 +160,13 @@ def _read_and_detect(dataset, index: int, detectors, spec, *, want_depth: bool, 
 
 
 def collect_observations(dataset, *, config: AcquisitionConfig = AcquisitionConfig(),
-                         recorder: Recorder = NullRecorder(), frames=None) -> ObservationSet:
+                         recorder: Recorder = NullRecorder(), frames=None,
+                         depth_correction: DepthCorrection | None = None) -> ObservationSet:
     """Detect markers in every frame and turn each detection into a flip-checked observation.
+
+    ``depth_correction`` is applied to every depth image before the observation model (see
+    :func:`calibrated_observations`, which estimates it). With ``config.calibrate_depth`` the
+    detections carry edge-fitted corners (the size ranges the calibration needs).
 
     Depth is read only for frames with detections (and only when ``config.use_depth``). Reading and
     detection (OpenCV, which releases the GIL) run on ``READER_THREADS`` reader threads up to
@@ -175,7 +182,7 @@ def collect_observations(dataset, *, config: AcquisitionConfig = AcquisitionConf
     t_read = t_detect = t_observe = 0.0
     t_start = time.perf_counter()
     read = partial(_read_and_detect, dataset, detectors=_Detectors(partial(make_detector, dictionary, config=config)), spec=spec,
-                   want_depth=config.use_depth, want_color=recorder.enabled)
+                   want_depth=config.use_depth, want_color=recorder.enabled, edge_corners=config.calibrate_depth)
     with ThreadPoolExecutor(max_workers=READER_THREADS, thread_name_prefix="velvet-markers-read") as pool:
         read_ahead = _read_ahead(camera, want_color=recorder.enabled)
         pending = deque(pool.submit(read, i) for i in frames[:read_ahead])
@@ -192,9 +199,12 @@ def collect_observations(dataset, *, config: AcquisitionConfig = AcquisitionConf
             frame_det = split_detections(frame.index, frame.found, spec.length_of)
             detections.append(frame_det)
             frame_obs = []
+            depth = frame.depth
+            if depth is not None and depth_correction is not None and not depth_correction.is_identity:
+                depth = depth_correction.apply(depth)
             for det in frame_det.detections:
                 result = observe_marker(det, view=frame.index, length_m=spec.length_of(det.marker_id), camera=camera,
-                                        depth_m=frame.depth, depth_quantum_m=quantum, config=config)
+                                        depth_m=depth, depth_quantum_m=quantum, config=config)
                 (frame_obs if isinstance(result, MarkerObservation) else rejected).append(result)
             observations.extend(frame_obs)
             t_observe += time.perf_counter() - t0
@@ -205,6 +215,128 @@ def collect_observations(dataset, *, config: AcquisitionConfig = AcquisitionConf
     timings = {"read_images": t_read, "detection": t_detect, "observation_model": t_observe,
                "wall": time.perf_counter() - t_start}
     return ObservationSet(frames, tuple(observations), tuple(rejected), tuple(detections), timings)
+
+
+def reobserve(dataset, obs_set: ObservationSet, *, config: AcquisitionConfig,
+              depth_correction: DepthCorrection | None) -> ObservationSet:
+    """The observation model again on ``obs_set``'s detections (no new detection), with the depth
+    corrected and ``config``'s noise model: the second pass of :func:`calibrated_observations`."""
+    spec = _marker_spec(dataset)
+    camera: PinholeCamera = dataset.camera
+    quantum = 1.0 / dataset.depth_scale
+    t_start = time.perf_counter()
+    with_detections = [fd for fd in obs_set.detections if fd.detections]
+
+    def read(fd):
+        if not config.use_depth:
+            return None
+        depth = np.ascontiguousarray(dataset.read_depth(fd.index), dtype=np.float32)
+        if depth_correction is not None and not depth_correction.is_identity:
+            depth = np.ascontiguousarray(depth_correction.apply(depth), dtype=np.float32)
+        return depth
+
+    observations, rejected = [], []
+    t_observe = 0.0
+    with ThreadPoolExecutor(max_workers=READER_THREADS, thread_name_prefix="velvet-markers-reread") as pool:
+        read_ahead = _read_ahead(camera, want_color=False)
+        pending = deque(pool.submit(read, fd) for fd in with_detections[:read_ahead])
+        upcoming = iter(with_detections[read_ahead:])
+        for fd in with_detections:
+            depth = pending.popleft().result()
+            following = next(upcoming, None)
+            if following is not None:
+                pending.append(pool.submit(read, following))
+            t0 = time.perf_counter()
+            for det in fd.detections:
+                result = observe_marker(det, view=fd.index, length_m=spec.length_of(det.marker_id), camera=camera,
+                                        depth_m=depth, depth_quantum_m=quantum, config=config)
+                (observations if isinstance(result, MarkerObservation) else rejected).append(result)
+            t_observe += time.perf_counter() - t0
+    timings = dict(obs_set.timings_s)
+    timings["observation_model_second_pass"] = t_observe
+    timings["second_pass_wall"] = time.perf_counter() - t_start
+    return ObservationSet(obs_set.frames, tuple(observations), tuple(rejected), obs_set.detections, timings)
+
+
+@dataclass(frozen=True)
+class CalibratedObservations:
+    """Observations after depth self-calibration and noise estimation (:func:`calibrated_observations`).
+
+    Attributes:
+        observations: the final ObservationSet (depth corrected, noise model adjusted).
+        config: the config the final observations were made with (sigma_z / correlation factor
+            as estimated, when ``estimate_depth_noise``).
+        depth_correction: the estimate (``applied`` says whether the depth was corrected), or None.
+        depth_noise: the noise estimate, or None.
+        report: JSON-able summary (estimates, warnings, size check).
+    """
+
+    observations: ObservationSet
+    config: AcquisitionConfig
+    depth_correction: DepthCorrection | None
+    depth_noise: DepthNoiseEstimate | None
+    report: dict
+
+
+def calibrated_observations(dataset, *, config: AcquisitionConfig = AcquisitionConfig(),
+                            recorder: Recorder = NullRecorder()) -> CalibratedObservations:
+    """Observations of a recording with its depth self-calibrated (velvet.acquisition.calibration).
+
+    First pass: detection, edge-fitted corners and the observation model on the raw depth. From it,
+    the depth scale/offset (``calibrate_depth``) and the noise level/correlation
+    (``estimate_depth_noise``) are estimated; if either is on, the observation model runs again on
+    the same detections with the depth corrected and the noise model adjusted. A scale outside
+    [depth_scale_min, depth_scale_max] or an offset beyond depth_offset_max_m is refused; beyond the
+    warning limits it is logged with the figure (and kept in the report).
+
+    Raises:
+        AcquisitionError: an implausible depth correction.
+    """
+    from .calibration import estimate_depth_correction, estimate_depth_noise, noise_adjusted_config
+
+    first = collect_observations(dataset, config=config, recorder=recorder)
+    report: dict = {"enabled": config.calibrate_depth, "noise_estimation": config.estimate_depth_noise,
+                    "warnings": []}
+    correction = noise = None
+    final_config = config
+    if config.estimate_depth_noise and config.use_depth:
+        noise = estimate_depth_noise(first.observations)
+        final_config = noise_adjusted_config(config, noise)
+        report["depth_noise"] = None if noise is None else noise.to_dict()
+        report["depth_correlation_factor_used"] = final_config.depth_correlation_factor
+        report["depth_sigma_scale_used"] = final_config.depth_sigma_constant_m / config.depth_sigma_constant_m
+    if config.calibrate_depth and config.use_depth:
+        correction = estimate_depth_correction(first.observations, config)
+        if correction is None:
+            report["warnings"].append("depth not self-calibrated: too few marker observations with both edge-fitted "
+                                      f"corners and depth (need {config.depth_calibration_min_observations})")
+            log.warning("%s: %s", dataset.root, report["warnings"][-1])
+        else:
+            _judge_correction(dataset, correction, config, report)
+            correction = replace(correction, applied=True)
+            log.info("%s: %s", dataset.root, correction.describe())
+        report["depth_correction"] = None if correction is None else correction.to_dict()
+    if correction is None and final_config is config:
+        return CalibratedObservations(first, config, None, noise, report)
+    second = reobserve(dataset, first, config=final_config, depth_correction=correction)
+    return CalibratedObservations(second, final_config, correction, noise, report)
+
+
+def _judge_correction(dataset, correction: DepthCorrection, config: AcquisitionConfig, report: dict) -> None:
+    scale, offset = correction.scale, correction.offset_m
+    if not config.depth_scale_min <= scale <= config.depth_scale_max or abs(offset) > config.depth_offset_max_m:
+        raise AcquisitionError(
+            f"{dataset.root}: implausible depth self-calibration, {correction.describe()}: beyond depth scale "
+            f"{config.depth_scale_min}-{config.depth_scale_max} / offset +-{config.depth_offset_max_m * 1000:.0f} mm. "
+            f"If the depth is right, every marker is {100 * (1 / scale - 1):+.1f} % off its length in markers.json; "
+            "check marker_length_m (measure the printed black square) and the depth units")
+    if abs(scale - 1) > config.depth_scale_warn or abs(offset) > config.depth_offset_warn_m:
+        message = (f"large depth error measured: {correction.describe()} (warning limits +-"
+                   f"{100 * config.depth_scale_warn:.1f} %, +-{config.depth_offset_warn_m * 1000:.0f} mm); the depth is "
+                   f"corrected. If the sensor is in fact right, the markers are {100 * (1 / scale - 1):+.1f} % off their "
+                   "markers.json length - measure one")
+        report["warnings"].append(message)
+        log.warning("%s: %s", dataset.root, message)
 
 
 def _log_detections(recorder: Recorder, index: int, camera: PinholeCamera, color, found, frame_obs) -> None:
@@ -291,22 +423,46 @@ def _check_any(obs_set: ObservationSet, dataset, spec) -> None:
                            f"({'; '.join(reasons)})")
 
 
+def _check_marker_sizes(calibrated: CalibratedObservations, dataset, spec) -> None:
+    """Refuse markers whose edge-measured size disagrees with the (corrected) depth by more than the
+    recording's size noise allows, naming each with the length its observations imply."""
+    from .calibration import marker_size_check
+
+    if not calibrated.config.use_depth:
+        return
+    lengths = {o.marker_id: o.length_m for o in calibrated.observations.observations}
+    flagged = marker_size_check(calibrated.observations.observations, calibrated.depth_correction, lengths,
+                                calibrated.config)
+    calibrated.report["marker_size_check"] = flagged
+    if flagged:
+        raise AcquisitionError(
+            f"{dataset.root / 'markers.json'}: marker size disagrees with depth - "
+            + "; ".join(f"id {f['marker_id']}: {f['length_m'] * 1000:.1f} mm in markers.json, the depth-measured "
+                        f"range makes it {f['estimated_length_m'] * 1000:.1f} mm ({100 * f['relative_error']:+.1f} % "
+                        f"+- {100 * f['sigma']:.1f} %, {f['views']} views)" for f in flagged)
+            + ". Measure the printed black squares and fix marker_length_m / marker_lengths_m")
+
+
 def build_marker_map(dataset, *, config: AcquisitionConfig = AcquisitionConfig(),
                      recorder: Recorder = NullRecorder()) -> Registration:
     """Marker map and every view's pose from one sequence (training or single-sequence mode)."""
     from .graph import solve_marker_graph
 
     spec = _marker_spec(dataset)
-    obs_set = collect_observations(dataset, config=config, recorder=recorder)
+    calibrated = calibrated_observations(dataset, config=config, recorder=recorder)
+    obs_set, config = calibrated.observations, calibrated.config
     _check_any(obs_set, dataset, spec)
+    _check_marker_sizes(calibrated, dataset, spec)
     t0 = time.perf_counter()
     registration = solve_marker_graph(obs_set.observations, frames=obs_set.frames, camera=dataset.camera,
                                       dictionary=spec.dictionary, config=config,
                                       unregistered=obs_set.unregistered_reasons())
     timings = dict(obs_set.timings_s, graph=time.perf_counter() - t0)
     report = {"mode": "build", "dataset": str(dataset.root), "detection": obs_set.report() | {"timings_s": timings},
-              "graph": registration.report, "unregistered": {str(k): v for k, v in registration.unregistered.items()}}
-    registration = Registration(registration.marker_map, registration.views, registration.unregistered, report)
+              "depth_calibration": calibrated.report, "graph": registration.report,
+              "unregistered": {str(k): v for k, v in registration.unregistered.items()}}
+    registration = Registration(registration.marker_map, registration.views, registration.unregistered, report,
+                                calibrated.depth_correction)
     log_registration(recorder, registration, dataset.camera)
     return registration
 
@@ -320,8 +476,10 @@ def register_views(dataset, marker_map: MarkerMap, *, config: AcquisitionConfig 
     if spec.dictionary != marker_map.dictionary:
         raise AcquisitionError(f"{dataset.root / 'markers.json'}: dictionary {spec.dictionary} differs from the map's "
                                f"{marker_map.dictionary}; register against a map of the same markers")
-    obs_set = collect_observations(dataset, config=config, recorder=recorder)
+    calibrated = calibrated_observations(dataset, config=config, recorder=recorder)
+    obs_set, config = calibrated.observations, calibrated.config
     _check_any(obs_set, dataset, spec)
+    _check_marker_sizes(calibrated, dataset, spec)
     mismatched = sorted({o.marker_id for o in obs_set.observations if o.marker_id in marker_map.lengths_m
                          and abs(o.length_m - marker_map.lengths_m[o.marker_id]) > LENGTH_MATCH_TOLERANCE_M})
     if mismatched:
@@ -332,7 +490,9 @@ def register_views(dataset, marker_map: MarkerMap, *, config: AcquisitionConfig 
                                      config=config, unregistered=obs_set.unregistered_reasons())
     timings = dict(obs_set.timings_s, graph=time.perf_counter() - t0)
     report = {"mode": "register", "dataset": str(dataset.root), "detection": obs_set.report() | {"timings_s": timings},
-              "graph": registration.report, "unregistered": {str(k): v for k, v in registration.unregistered.items()}}
-    registration = Registration(registration.marker_map, registration.views, registration.unregistered, report)
+              "depth_calibration": calibrated.report, "graph": registration.report,
+              "unregistered": {str(k): v for k, v in registration.unregistered.items()}}
+    registration = Registration(registration.marker_map, registration.views, registration.unregistered, report,
+                                calibrated.depth_correction)
     log_registration(recorder, registration, dataset.camera)
     return registration

@@ -1,0 +1,317 @@
+"""Depth self-calibration and depth-noise estimation from the markers of one recording.
+
+Depth scale and offset
+----------------------
+A marker of known side L seen at range z spans f L / z pixels, so its corners alone give its range
+(IPPE on the edge-fitted corners, velvet.acquisition.edges: unbiased by blur to ~0.01 %, 0.12 %
+per observation on the synthetic Xtion renders). The depth image gives the range of the same point
+as the depth plane's z along the ray through the marker centre. The sensor model is
+
+    measured depth = scale * true depth + offset,
+
+so size range r_s and depth range r_d of one observation satisfy r_s = (r_d - offset) / scale plus
+the size noise (relative, sigma ~ k r_d). r_s is regressed on r_d (the depth range, a plane over
+hundreds of pixels, is the precise variable) by iteratively reweighted least squares with a Huber
+kernel on the relative residuals, scale from their MAD; the parameter covariance is the weighted
+LS covariance times the residual variance. A marker whose printed size differs from markers.json
+has residuals that agree among themselves: :func:`marker_size_check` names it with the length its
+observations imply. A per-pixel-radius term is not modelled (not supported by the data here: the
+synthetic sensor has none, and real ones were not available to fit it).
+
+Depth noise
+-----------
+Per observation, the depth samples over the marker (the grid of the observation model) are fitted
+by a plane with MAD-based gating, and the residuals normalised by the model sigma_z(z). Their
+robust variance v says how much the per-pixel noise exceeds the model; the sums over b x b blocks
+of the grid (b = a quarter of the grid) say how much neighbouring samples are correlated: for
+independent samples E[(sum of a block)^2] = E[sum of squares], for correlated ones the ratio is the
+variance inflation of block means, which the plane fit over the whole marker inherits. Pooled over
+the recording they give the sigma scale sqrt(median v) and the correlation factor.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, dataclass, replace
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from ..camera import PinholeCamera
+from .config import AcquisitionConfig
+
+log = logging.getLogger(__name__)
+
+__all__ = ["DepthCorrection", "DepthNoiseEstimate", "depth_noise_statistics", "estimate_depth_correction",
+           "estimate_depth_noise", "noise_adjusted_config", "marker_size_check", "IDENTITY_CORRECTION"]
+
+#: Huber threshold on the normalised residuals (95 % efficiency at the Gaussian).
+HUBER_K = 1.345
+#: MAD -> standard deviation for Gaussian data.
+MAD_TO_SIGMA = 1.4826
+#: IRLS rounds of the robust regression (it settles in 3-5).
+IRLS_ROUNDS = 10
+#: Depth samples over one marker needed for its noise statistics.
+NOISE_MIN_SAMPLES = 32
+#: Residuals beyond this many robust sigmas are holes, edges or occluders, not noise.
+NOISE_GATE_SIGMAS = 3.5
+#: Plane refits of the noise statistics (gating settles in 2-3).
+NOISE_FIT_ROUNDS = 3
+#: Blocks per grid side of the correlation statistic, and the least samples per block.
+NOISE_BLOCKS_PER_SIDE = 4
+NOISE_MIN_BLOCK_SIDE = 3
+#: Range of the estimated sigma scale that is used (outside: clipped, and logged).
+SIGMA_SCALE_RANGE = (0.5, 10.0)
+#: Observations whose depth range is this close to the sensor's range limits are not used (m).
+RANGE_LIMIT_MARGIN_M = 0.05
+#: Observations needed for a noise estimate.
+NOISE_MIN_OBSERVATIONS = 5
+#: A marker's size is flagged when its implied length is this many standard errors off and ...
+SIZE_CHECK_SIGMAS = 5.0
+#: ... at least this far off, relative (printing and measuring a marker is good to ~0.5 %).
+SIZE_CHECK_MIN_RELATIVE = 0.01
+#: ... from at least this many observations.
+SIZE_CHECK_MIN_VIEWS = 3
+
+
+@dataclass(frozen=True)
+class DepthCorrection:
+    """The depth error of a recording, measured = scale * true + offset, and its inverse.
+
+    Attributes:
+        scale: multiplicative depth error (1.01: depth 1 % too far).
+        offset_m: additive depth error, metres.
+        scale_sigma, offset_sigma_m: standard errors of the two.
+        correlation: correlation coefficient of the two estimates.
+        observations: observations the estimate is made from (after the robust weighting, the ones
+            with full weight are most of them).
+        residual_relative_sigma: robust standard deviation of the relative size residuals.
+        applied: whether the correction was applied to the depth (False: estimated and reported only).
+    """
+
+    scale: float = 1.0
+    offset_m: float = 0.0
+    scale_sigma: float = 0.0
+    offset_sigma_m: float = 0.0
+    correlation: float = 0.0
+    observations: int = 0
+    residual_relative_sigma: float = 0.0
+    applied: bool = False
+
+    def apply(self, depth_m: np.ndarray) -> np.ndarray:
+        """(H, W) corrected depth (measured - offset) / scale in metres; 0 and NaN (no depth) kept as 0."""
+        depth = np.asarray(depth_m)
+        out = (depth.astype(np.float64) - self.offset_m) / self.scale
+        valid = np.isfinite(depth) & (depth > 0)
+        out = np.where(valid & (out > 0), out, 0.0)
+        return out.astype(depth.dtype if np.issubdtype(depth.dtype, np.floating) else np.float32)
+
+    @property
+    def is_identity(self) -> bool:
+        return self.scale == 1.0 and self.offset_m == 0.0
+
+    def describe(self) -> str:
+        return (f"depth scale {self.scale:.4f} +- {self.scale_sigma:.4f}, offset {self.offset_m * 1000:+.2f} +- "
+                f"{self.offset_sigma_m * 1000:.2f} mm (from {self.observations} marker observations)")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+IDENTITY_CORRECTION = DepthCorrection()
+
+
+@dataclass(frozen=True)
+class DepthNoiseEstimate:
+    """How the recording's depth noise compares with the model sigma_z(z).
+
+    Attributes:
+        sigma_scale: per-pixel noise standard deviation over sigma_z(z) (robust, median over markers).
+        correlation_factor: variance inflation of block sums of neighbouring samples (1 = independent).
+        observations: markers it is pooled from.
+    """
+
+    sigma_scale: float
+    correlation_factor: float
+    observations: int
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _sigma_z(z: np.ndarray, config: AcquisitionConfig) -> np.ndarray:
+    return config.depth_sigma_m(z)
+
+
+def _grid_size(corners_px: np.ndarray, config: AcquisitionConfig) -> int:
+    sides = np.linalg.norm(np.roll(corners_px, -1, axis=0) - corners_px, axis=1)
+    return int(min(max(np.floor(sides.min() * config.depth_sample_fraction), 4), config.depth_grid_max))
+
+
+def depth_noise_statistics(corners_px: np.ndarray, length_m: float, depth_m: np.ndarray, camera: PinholeCamera,
+                           config: AcquisitionConfig) -> tuple[float, float, float] | None:
+    """(robust residual variance over sigma_z^2, sum over blocks of (block sum)^2, sum over blocks of
+    the sum of squares) of the depth samples over one marker (module docstring), or None.
+
+    corners_px: (4, 2) undistorted corners; depth_m: (H, W) metres, 0/NaN = none.
+    """
+    n = _grid_size(corners_px, config)
+    half = 0.5 * length_m * config.depth_sample_fraction
+    obj = np.array([[-0.5, 0.5], [0.5, 0.5], [0.5, -0.5], [-0.5, -0.5]], np.float32) * np.float32(length_m)
+    H = cv2.getPerspectiveTransform(obj, np.asarray(corners_px, dtype=np.float32))
+    g = np.linspace(-half, half, n)
+    gx, gy = np.meshgrid(g, g)  # rows follow the marker's y, columns its x
+    pts = np.stack([gx.ravel(), gy.ravel(), np.ones(n * n)], axis=1) @ H.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.floor(pts[:, 0] / pts[:, 2] + 0.5)
+        v = np.floor(pts[:, 1] / pts[:, 2] + 0.5)
+    height, width = depth_m.shape
+    inside = np.isfinite(u) & np.isfinite(v) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    z = np.zeros(n * n)
+    z[inside] = depth_m[v[inside].astype(np.int64), u[inside].astype(np.int64)]
+    valid = np.isfinite(z) & (z > 0)
+    if valid.sum() < NOISE_MIN_SAMPLES:
+        return None
+    rays = np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones(n * n)], axis=1)
+    sigma = np.where(valid, _sigma_z(np.where(valid, z, 1.0), config), 1.0)
+    keep = valid.copy()
+    residual = np.zeros(n * n)
+    scale = 1.0
+    for _ in range(NOISE_FIT_ROUNDS + 1):
+        if keep.sum() < NOISE_MIN_SAMPLES:
+            return None
+        w = (z[keep] ** 2 / sigma[keep]) ** 2  # sigma(1/z) = sigma_z / z^2
+        A = rays[keep]
+        try:
+            p = np.linalg.solve(A.T @ (A * w[:, None]), A.T @ (w / z[keep]))
+        except np.linalg.LinAlgError:
+            return None
+        with np.errstate(divide="ignore", invalid="ignore"):
+            predicted = 1.0 / (rays @ p)
+        residual = np.where(valid, (z - predicted) / sigma, 0.0)
+        r = residual[keep]
+        scale = MAD_TO_SIGMA * float(np.median(np.abs(r - np.median(r))))
+        if not np.isfinite(scale) or scale <= 0:
+            return None
+        keep = valid & np.isfinite(residual) & (np.abs(residual) <= NOISE_GATE_SIGMAS * scale)
+    e = np.where(keep, residual, 0.0).reshape(n, n)
+    k = keep.reshape(n, n)
+    b = max(NOISE_MIN_BLOCK_SIDE, n // NOISE_BLOCKS_PER_SIDE)
+    sum_block_sq = sum_sq = 0.0
+    for i in range(0, n - b + 1, b):
+        for j in range(0, n - b + 1, b):
+            if k[i:i + b, j:j + b].sum() < 0.5 * b * b:
+                continue
+            block = e[i:i + b, j:j + b]
+            sum_block_sq += float(block.sum()) ** 2
+            sum_sq += float(np.sum(block ** 2))
+    if sum_sq <= 0:
+        return None
+    return scale ** 2, sum_block_sq, sum_sq
+
+
+def estimate_depth_noise(observations: Sequence) -> DepthNoiseEstimate | None:
+    """Pool the per-observation depth-noise statistics (MarkerObservation.depth_noise) of a recording."""
+    stats = np.array([o.depth_noise for o in observations if o.depth_noise is not None])
+    if len(stats) < NOISE_MIN_OBSERVATIONS:
+        return None
+    sigma_scale = float(np.sqrt(np.median(stats[:, 0])))
+    correlation = float(stats[:, 1].sum() / stats[:, 2].sum())
+    return DepthNoiseEstimate(sigma_scale, correlation, int(len(stats)))
+
+
+def noise_adjusted_config(config: AcquisitionConfig, noise: DepthNoiseEstimate | None) -> AcquisitionConfig:
+    """The config with sigma_z scaled by the estimate and depth_correlation_factor replaced by it
+    (never below 1: fewer than independent samples is not a thing the plane fit may assume)."""
+    if noise is None:
+        return config
+    scale = float(np.clip(noise.sigma_scale, *SIGMA_SCALE_RANGE))
+    if scale != noise.sigma_scale:
+        log.warning("estimated depth sigma scale %.2f clipped to %.2f", noise.sigma_scale, scale)
+    return replace(config, depth_sigma_constant_m=config.depth_sigma_constant_m * scale,
+                   depth_sigma_quadratic_m_per_m2=config.depth_sigma_quadratic_m_per_m2 * scale,
+                   depth_correlation_factor=max(1.0, noise.correlation_factor))
+
+
+def _ranges(observations: Sequence, config: AcquisitionConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
+    # near the sensor's minimum range the plane is fitted to the far part of the marker only
+    # (extrapolated to the centre: +1.5 % on the synthetic Xtion below 0.5 m), so those are left out
+    near = config.depth_min_range_m + RANGE_LIMIT_MARGIN_M
+    far = config.depth_max_range_m - RANGE_LIMIT_MARGIN_M
+    rows = [(o.size_range_m, o.depth_range_m, o.marker_id, o) for o in observations
+            if np.isfinite(o.size_range_m) and np.isfinite(o.depth_range_m) and near <= o.depth_range_m <= far]
+    if not rows:
+        return np.zeros(0), np.zeros(0), np.zeros(0, np.int64), []
+    size, depth, ids, obs = zip(*rows)
+    return np.array(size), np.array(depth), np.array(ids), list(obs)
+
+
+def _robust_line(x: np.ndarray, y: np.ndarray):
+    """Huber IRLS of y = a + b x with errors sigma ~ x^2 (a relative size error ~ 1 / pixel size ~ x);
+    returns (a, b, cov (2, 2), sigma of the relative residual at x = 1 m, weights)."""
+    A = np.column_stack([np.ones_like(x), x])
+    base = 1.0 / x ** 4
+    w = base.copy()
+    beta = np.zeros(2)
+    scale = 1.0
+    for _ in range(IRLS_ROUNDS):
+        beta = np.linalg.solve(A.T @ (A * w[:, None]), A.T @ (w * y))
+        rel = (y - A @ beta) / x ** 2
+        scale = MAD_TO_SIGMA * float(np.median(np.abs(rel - np.median(rel))))
+        scale = max(scale, 1e-9)
+        t = np.abs(rel) / scale
+        w = base * np.where(t <= HUBER_K, 1.0, HUBER_K / np.maximum(t, 1e-12))
+    info = A.T @ (A * w[:, None])
+    cov = np.linalg.inv(info) * scale ** 2
+    return beta[0], beta[1], cov, scale, w / base
+
+
+def estimate_depth_correction(observations: Sequence, config: AcquisitionConfig) -> DepthCorrection | None:
+    """Depth scale and offset of a recording from its observations (module docstring); None when too
+    few observations have both a size range and a depth range, or they span too little range."""
+    size, depth, _ids, _obs = _ranges(observations, config)
+    if len(size) < config.depth_calibration_min_observations:
+        return None
+    a, b, cov, rel_sigma, weights = _robust_line(depth, size)
+    if not b > 0:
+        return None
+    scale = 1.0 / b
+    offset = -a / b
+    J = np.array([[0.0, -1.0 / b ** 2], [-1.0 / b, a / b ** 2]])  # d(scale, offset) / d(a, b)
+    c = J @ cov @ J.T
+    sig = np.sqrt(np.maximum(np.diag(c), 0.0))
+    corr = float(c[0, 1] / (sig[0] * sig[1])) if sig[0] > 0 and sig[1] > 0 else 0.0
+    return DepthCorrection(scale=float(scale), offset_m=float(offset), scale_sigma=float(sig[0]),
+                           offset_sigma_m=float(sig[1]), correlation=corr, observations=int(len(size)),
+                           residual_relative_sigma=float(rel_sigma), applied=False)
+
+
+def marker_size_check(observations: Sequence, correction: DepthCorrection | None, lengths_m: dict[int, float],
+                      config: AcquisitionConfig) -> list[dict]:
+    """Markers whose size disagrees with the (corrected) depth by more than the noise allows.
+
+    For each marker id, each observation implies a length L r_d' / r_s (r_d' the corrected depth
+    range, r_s the size range for the markers.json length L); the median over its observations is
+    compared with L against the recording's size noise. Returns one dict per flagged marker
+    (marker_id, length_m in markers.json, estimated_length_m, relative_error, sigma, views).
+    """
+    size, depth, ids, _obs = _ranges(observations, config)
+    if not len(size):
+        return []
+    correction = correction or IDENTITY_CORRECTION
+    corrected = (depth - correction.offset_m) / correction.scale
+    ratio = corrected / size - 1.0
+    rel_sigma = MAD_TO_SIGMA * float(np.median(np.abs(ratio - np.median(ratio))))
+    out = []
+    for marker_id in sorted(set(ids.tolist())):
+        r = ratio[ids == marker_id]
+        if len(r) < SIZE_CHECK_MIN_VIEWS:
+            continue
+        centre = float(np.median(r))
+        standard_error = 1.2533 * rel_sigma / np.sqrt(len(r))  # of a median
+        if abs(centre) > max(SIZE_CHECK_SIGMAS * standard_error, SIZE_CHECK_MIN_RELATIVE):
+            length = float(lengths_m[marker_id])
+            out.append({"marker_id": int(marker_id), "length_m": length, "estimated_length_m": length * (1 + centre),
+                        "relative_error": centre, "sigma": float(standard_error), "views": int(len(r))})
+    return out
