@@ -23,14 +23,20 @@ class FeatureConfig:
         sift_contrast_threshold: SIFT's DoG contrast threshold (OpenCV default 0.04); lower finds more
             keypoints on the low-contrast printed textures of table-top objects.
         orb_fast_threshold: FAST threshold of ORB (OpenCV default 20).
+        image_scale: detect on the image resized by this factor (keypoints are mapped back). SIFT's first
+            octave doubles the image it is given, so 0.5 starts its pyramid at the camera's own resolution:
+            about a quarter of the cost, losing only keypoints finer than the sensor resolves anyway.
     """
 
     detector: str = "sift"
     max_features: int = 1500
     sift_contrast_threshold: float = 0.03
     orb_fast_threshold: int = 12
+    image_scale: float = 1.0
 
     def __post_init__(self) -> None:
+        if not 0.1 <= self.image_scale <= 1.0:
+            raise ConfigError(f"image_scale must be in [0.1, 1], got {self.image_scale}")
         if self.detector not in DETECTORS:
             raise ConfigError(f"feature detector {self.detector!r} is not one of {', '.join(DETECTORS)}")
         if self.max_features < 0:
@@ -77,6 +83,8 @@ class TrainingConfig:
         mesh_views: views rendered for ``--from-mesh`` training (on a sphere around the object).
         mesh_view_distance_m: camera distance of those views, metres.
         mesh_view_elevations_deg: elevations of the rings of rendered views, degrees above the base plane.
+        render_faces: the mesh rendered to find the object's pixels is decimated to about this many faces
+            (full-resolution views: 40000 faces keep silhouettes within a pixel of a 250k-face scan).
     """
 
     features: FeatureConfig = field(default_factory=FeatureConfig)
@@ -91,6 +99,7 @@ class TrainingConfig:
     mesh_views: int = 24
     mesh_view_distance_m: float = 0.7
     mesh_view_elevations_deg: tuple[float, ...] = (15.0, 40.0, 65.0)
+    render_faces: int = 40000
 
     def __post_init__(self) -> None:
         for name in ("object_depth_tolerance_m", "merge_radius_m", "edge_radius_m", "mesh_view_distance_m"):
@@ -209,6 +218,8 @@ class VerificationConfig:
         min_score: detections scoring below this are dropped.
         nms_iou: detections whose visible silhouettes overlap more than this (intersection over union)
             compete; the lower score goes.
+        model_faces: the mesh rendered for verification is decimated to about this many faces (a scanned
+            mesh has ~250k; at the 160x120 verification grid 8000 faces differ from it by well under a cell).
     """
 
     downsample: int = 4
@@ -221,6 +232,7 @@ class VerificationConfig:
     color_tolerance: float = 0.06
     min_score: float = 0.3
     nms_iou: float = 0.3
+    model_faces: int = 8000
 
 
 @dataclass(frozen=True)

@@ -55,6 +55,11 @@ def detect_features(color: np.ndarray, *, config: FeatureConfig, mask: np.ndarra
     """
     grey = color if color.ndim == 2 else cv2.cvtColor(np.ascontiguousarray(color), cv2.COLOR_RGB2GRAY)
     mask8 = None if mask is None else mask.astype(np.uint8) * 255
+    scale = config.image_scale
+    if scale != 1.0:
+        size = (max(1, round(grey.shape[1] * scale)), max(1, round(grey.shape[0] * scale)))
+        grey = cv2.resize(grey, size, interpolation=cv2.INTER_AREA)
+        mask8 = None if mask8 is None else cv2.resize(mask8, size, interpolation=cv2.INTER_NEAREST)
     detector = _make_detector(config)
     keypoints, descriptors = detector.detectAndCompute(grey, mask8)
     if descriptors is None or not keypoints:
@@ -62,6 +67,8 @@ def detect_features(color: np.ndarray, *, config: FeatureConfig, mask: np.ndarra
         dtype = np.float32 if config.detector == "sift" else np.uint8
         return Keypoints(np.zeros((0, 2)), np.zeros((0, width), dtype), np.zeros(0, np.float32), config.detector)
     uv = np.array([k.pt for k in keypoints], dtype=np.float64)
+    if scale != 1.0:  # pixel centres: u_full + 0.5 = (u_small + 0.5) / scale
+        uv = (uv + 0.5) / np.array([grey.shape[1] / color.shape[1], grey.shape[0] / color.shape[0]]) - 0.5
     response = np.array([k.response for k in keypoints], dtype=np.float32)
     if config.detector == "sift":
         descriptors = descriptors.astype(np.float32)

@@ -21,6 +21,8 @@ __all__ = ["Matches", "Hypothesis", "match_features", "generate_hypotheses", "ka
 
 #: Greedy clique searches started per group (from the best-connected matches): more seeds, better cliques.
 _CLIQUE_SEEDS = 3
+#: A group whose matches are mostly inliers of hypotheses already found is not searched again.
+_EXPLAINED_FRACTION = 0.7
 #: Two hypotheses of one object closer than this (m, rad) are the same; the one with more inliers stays.
 _SAME_POSE_M = 0.02
 _SAME_POSE_RAD = np.radians(15.0)
@@ -106,6 +108,8 @@ def kabsch(model_points: np.ndarray, scene_points: np.ndarray, weights: np.ndarr
 
 
 def _greedy_clique(C: np.ndarray) -> np.ndarray:
+    """A large clique of the symmetric boolean graph C (no self loops): from each of the best-connected seeds,
+    repeatedly add the candidate with the most neighbours among the remaining candidates (O(n^2) per seed)."""
     degree = C.sum(axis=1)
     best = np.zeros(0, np.int64)
     for seed in np.argsort(-degree)[:_CLIQUE_SEEDS]:
@@ -113,13 +117,16 @@ def _greedy_clique(C: np.ndarray) -> np.ndarray:
             break
         clique = [int(seed)]
         candidates = C[seed].copy()
+        within = C[:, candidates].sum(axis=1)
         while candidates.any():
             idx = np.flatnonzero(candidates)
-            within = C[np.ix_(idx, idx)].sum(axis=1)
-            pick = int(idx[np.argmax(within)])
+            pick = int(idx[np.argmax(within[idx])])
             clique.append(pick)
+            removed = candidates & ~C[pick]
+            removed[pick] = True
             candidates &= C[pick]
             candidates[pick] = False
+            within -= C[:, removed].sum(axis=1)
         if len(clique) > len(best):
             best = np.array(clique, np.int64)
     return best
@@ -177,7 +184,10 @@ def generate_hypotheses(matches: Matches, library: ModelLibrary, adjacency: list
             groups[b"all"] = np.arange(len(mine))
         ordered = sorted(groups.values(), key=len, reverse=True)[: config.max_groups]
         found: list[Hypothesis] = []
+        explained = np.zeros(len(mine), dtype=bool)
         for members in ordered:
+            if explained[members].mean() > _EXPLAINED_FRACTION:
+                continue  # a hypothesis found from an overlapping group already accounts for these matches
             groups_examined += 1
             sub = C[np.ix_(members, members)]
             clique = members[_greedy_clique(sub)]
@@ -194,6 +204,7 @@ def generate_hypotheses(matches: Matches, library: ModelLibrary, adjacency: list
                 T = kabsch(model_points[inliers], scene_points[inliers])
             duplicate = next((i for i, h in enumerate(found) if _same_pose(h.T_camera_object, T)), None)
             hypothesis = Hypothesis(k, T, mine[clique], mine[inliers])
+            explained[inliers] = True
             if duplicate is None:
                 found.append(hypothesis)
             elif len(inliers) > len(found[duplicate].inliers):

@@ -10,8 +10,8 @@ import cv2
 import numpy as np
 
 from ..mesh import Mesh
-from .config import MatchingConfig, RefinementConfig
-from .model import MODEL_KIND, FeatureModel, FeatureModelFormatError, RecognitionError
+from .config import MatchingConfig, RefinementConfig, VerificationConfig
+from .model import FORMAT_VERSION, MODEL_KIND, FeatureModel, FeatureModelFormatError, RecognitionError
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +57,9 @@ class ObjectModel:
         diameter_m: largest extent of the mesh, metres.
         symmetries: (S, 4, 4) T_object_object transforms leaving its look unchanged (identity first).
         surface_points, surface_normals: (P, 3) samples of the mesh surface (object frame) for ICP.
-        face_colors: (F, 3) float mean vertex colour per face (0-255), or None when the mesh has no colours.
+        render_mesh: ``mesh`` decimated for verification renders.
+        face_colors: (F, 3) float mean vertex colour per face of ``render_mesh`` (0-255), or None when the mesh
+            has no colours.
         edge_keys: sorted int64 keys i * N + j of the feature graph edges.
     """
 
@@ -66,6 +68,7 @@ class ObjectModel:
     mesh: Mesh
     diameter_m: float
     symmetries: np.ndarray
+    render_mesh: Mesh
     surface_points: np.ndarray
     surface_normals: np.ndarray
     face_colors: np.ndarray | None
@@ -73,13 +76,17 @@ class ObjectModel:
 
     @classmethod
     def build(cls, name: str, features: FeatureModel, mesh: Mesh, *, symmetries: dict | None = None,
-              refinement: RefinementConfig = RefinementConfig(), seed: int = 0) -> "ObjectModel":
+              refinement: RefinementConfig = RefinementConfig(),
+              verification: VerificationConfig = VerificationConfig(), seed: int = 0) -> "ObjectModel":
+        from ..tsdf.cleanup import decimate
+
         points, normals = _sample_surface(mesh, refinement.model_points, np.random.default_rng(seed))
+        render_mesh = decimate(mesh, target_faces=verification.model_faces)
         colors = None
-        if mesh.vertex_colors is not None:
-            colors = mesh.vertex_colors.astype(np.float64)[mesh.faces].mean(axis=1)
-        return cls(name, features, mesh, float(mesh.diameter()), symmetry_transforms(symmetries), points, normals,
-                   colors, features.edge_keys())
+        if render_mesh.vertex_colors is not None:
+            colors = render_mesh.vertex_colors.astype(np.float64)[render_mesh.faces].mean(axis=1)
+        return cls(name, features, mesh, float(mesh.diameter()), symmetry_transforms(symmetries), render_mesh,
+                   points, normals, colors, features.edge_keys())
 
     @property
     def centre_object(self) -> np.ndarray:
@@ -162,8 +169,8 @@ class ModelLibrary:
         return indices, dists
 
 
-def load_models(db, names: Sequence[str] | None = None, *, refinement: RefinementConfig = RefinementConfig()
-                ) -> list[ObjectModel]:
+def load_models(db, names: Sequence[str] | None = None, *, refinement: RefinementConfig = RefinementConfig(),
+                verification: VerificationConfig = VerificationConfig()) -> list[ObjectModel]:
     """The ObjectModels of ``names`` (default: every object) of an open ModelDatabase.
 
     Raises RecognitionError for an empty database or an object without a feature model (naming it and
@@ -181,14 +188,12 @@ def load_models(db, names: Sequence[str] | None = None, *, refinement: Refinemen
             raise RecognitionError(f"{db.path}: object {name!r} has no feature model; train it with "
                                    f"`velvet train --db {db.path} --object {name}`")
         latest = stored[-1]
-        version = getattr(latest, "format_version", None)
-        from .model import FORMAT_VERSION
-
-        if version is not None and version != FORMAT_VERSION:
+        version = latest.format_version
+        if version != FORMAT_VERSION:
             raise FeatureModelFormatError(
                 f"{db.path}: the feature model of {name!r} has format version {version}, this velvet reads "
                 f"{FORMAT_VERSION}; retrain it with `velvet train --db {db.path} --object {name}`")
         features = FeatureModel.from_bytes(latest.data, source=f"{db.path}: feature model of {name!r}")
-        models.append(ObjectModel.build(name, features, record.mesh, symmetries=getattr(record, "symmetries", None),
-                                        refinement=refinement))
+        models.append(ObjectModel.build(name, features, record.mesh, symmetries=record.symmetries,
+                                        refinement=refinement, verification=verification))
     return models

@@ -142,12 +142,15 @@ def train_feature_model(name: str, mesh: Mesh, views: list[TrainingView], *,
     (nearby and similar descriptors); edges between nearby nodes seen together.
     Raises RecognitionError when no view shows enough of the object or no feature was found.
     """
+    from ..tsdf.cleanup import decimate
+
     started = time.perf_counter()
+    render_mesh = decimate(mesh, target_faces=config.render_faces)
     builder = _NodeBuilder(config, binary=config.features.detector == "orb")
     used = 0
     features_total = 0
     for view in views:
-        mask, model_depth = object_pixels(mesh, view, tolerance_m=config.object_depth_tolerance_m)
+        mask, _ = object_pixels(render_mesh, view, tolerance_m=config.object_depth_tolerance_m)
         if mask.sum() < _MIN_OBJECT_PIXELS:
             log.debug("%s: view %d shows %d object pixels, skipped", name, view.index, int(mask.sum()))
             continue

@@ -109,7 +109,7 @@ def verify_pose(model: ObjectModel, T_camera_object: np.ndarray, grid_points_cam
     """
     from ..render import mesh_depth
 
-    model_depth, face = mesh_depth(model.mesh, camera_grid, T_camera_object)
+    model_depth, face = mesh_depth(model.render_mesh, camera_grid, T_camera_object)
     z = grid_points_camera[..., 2]
     projected = model_depth > 0
     measured = projected & np.isfinite(z)
