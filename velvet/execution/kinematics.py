@@ -170,6 +170,10 @@ def grasp_twins(T_world_gripper: np.ndarray, R_world_current: np.ndarray | None 
 
 # ------------------------------------------------------------------------------ inverse kinematics
 
+#: The refinement gives up on a seed when a step improves the error by less than 2 %: converging
+#: steps near a solution shrink it many-fold (Gauss-Newton), so this only cuts hopeless seeds short.
+DLS_STALL = 0.02
+
 
 @dataclass(frozen=True)
 class IKConfig:
@@ -253,20 +257,40 @@ def _wrap_into_limits(q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np
 
 def _refine_dls(config: ArmConfig, q: np.ndarray, T_base_target: np.ndarray, ik: IKConfig,
                 lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, float, float, int]:
-    """Damped least squares on the DH kinematics, clipped to the limits. (q, pos err, rot err, steps)."""
+    """Damped least squares on the DH kinematics, clipped to the limits. (q, pos err, rot err, steps).
+
+    Stops at a tenth of the tolerances, after ``dls_iterations`` steps, or when a step improves the
+    error by less than DLS_STALL (the target is out of reach from this seed: no use going on).
+    """
     damping = ik.dls_damping**2 * np.eye(6)
-    for step in range(ik.dls_iterations + 1):
+    previous = math.inf
+    step = 0
+    while True:
         J, T = jacobian_gripper(config, q)
         e, position_error, orientation_error = pose_error(T_base_target, T)
-        if (position_error <= 0.1 * ik.position_tolerance_m and orientation_error <= 0.1 * ik.orientation_tolerance_rad) \
-                or step == ik.dls_iterations:
+        error = position_error + orientation_error
+        done = position_error <= 0.1 * ik.position_tolerance_m and orientation_error <= 0.1 * ik.orientation_tolerance_rad
+        within = position_error <= ik.position_tolerance_m and orientation_error <= ik.orientation_tolerance_rad
+        stalled = not within and error > (1.0 - DLS_STALL) * previous
+        if done or stalled or step == ik.dls_iterations:
             return q, position_error, orientation_error, step
-        dq = J.T @ np.linalg.solve(J @ J.T + damping, e)
+        previous = error
+        step += 1
+        # Joints at a limit that the step would push further out are frozen (their Jacobian column
+        # dropped) and the step recomputed, so the others make up for them instead of the clip
+        # silently shortening the step (which stalls the refinement next to a limit).
+        free = np.ones(N_JOINTS, dtype=bool)
+        for _ in range(N_JOINTS):
+            Jf = J * free
+            dq = Jf.T @ np.linalg.solve(Jf @ Jf.T + damping, e)
+            blocked = free & (((q <= lower) & (dq < 0)) | ((q >= upper) & (dq > 0)))
+            if not blocked.any():
+                break
+            free &= ~blocked
         largest = np.abs(dq).max()
         if largest > ik.dls_max_step_rad:
             dq *= ik.dls_max_step_rad / largest
         q = np.clip(q + dq, lower, upper)
-    raise AssertionError("unreachable")  # the loop returns on its last step
 
 
 def pybullet_ik_once(arm: LoadedArm, T_world_gripper: np.ndarray, q_seed: np.ndarray, *,
