@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import replace
 from typing import Sequence
 
 import numpy as np
@@ -69,16 +70,14 @@ def recognize(frame: RGBDFrame, models: ModelLibrary | Sequence[ObjectModel], *,
     check_frame(frame, source=f"frame {frame.index}")
     camera = frame.camera
     step = config.verification.downsample
-    if config.segmentation.downsample != step:
-        log.debug("segmentation grid %d, verification grid %d", config.segmentation.downsample, step)
 
     t = time.perf_counter()
     segmentation = segment_patches(frame.depth_m, camera, config=config.segmentation)
     timings["segmentation"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    feature_config = config.features if config.features.detector == library.detector else \
-        type(config.features)(**{**config.features.__dict__, "detector": library.detector})
+    # the scene must be described like the models were
+    feature_config = replace(config.features, detector=library.detector)
     depth_mask = np.isfinite(frame.depth_m) & (frame.depth_m > 0)
     keypoints = detect_features(frame.color, config=feature_config, mask=depth_mask)
     points, valid = lift_keypoints(keypoints.uv, frame.depth_m, camera)
