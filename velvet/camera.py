@@ -7,11 +7,15 @@ with 0 or NaN meaning "no measurement".
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-__all__ = ["PinholeCamera", "RGBDFrame"]
+__all__ = ["PinholeCamera", "RGBDFrame", "OPENCV_DISTORTION_LENGTHS"]
+
+#: Distortion vector lengths OpenCV accepts (0 = none; 4/5 plumb bob, 8 rational, 12 thin prism, 14 tilted).
+OPENCV_DISTORTION_LENGTHS = (0, 4, 5, 8, 12, 14)
 
 
 @dataclass(frozen=True)
@@ -37,9 +41,19 @@ class PinholeCamera:
     def __post_init__(self) -> None:
         if self.width <= 0 or self.height <= 0:
             raise ValueError(f"PinholeCamera: width and height must be positive, got {self.width}x{self.height}")
-        if not (self.fx > 0 and self.fy > 0):
-            raise ValueError(f"PinholeCamera: fx and fy must be positive, got fx={self.fx}, fy={self.fy}")
-        object.__setattr__(self, "distortion", tuple(float(d) for d in self.distortion))
+        if not (math.isfinite(self.fx) and math.isfinite(self.fy) and self.fx > 0 and self.fy > 0):
+            raise ValueError(f"PinholeCamera: fx and fy must be finite and positive, got fx={self.fx}, fy={self.fy}")
+        if not (math.isfinite(self.cx) and math.isfinite(self.cy)):
+            raise ValueError(f"PinholeCamera: cx and cy must be finite, got cx={self.cx}, cy={self.cy}")
+        distortion = tuple(float(d) for d in self.distortion)
+        if len(distortion) not in OPENCV_DISTORTION_LENGTHS:
+            raise ValueError(
+                f"PinholeCamera: {len(distortion)} distortion coefficients {list(distortion)}; OpenCV takes "
+                f"{', '.join(map(str, OPENCV_DISTORTION_LENGTHS[1:]))} (k1 k2 p1 p2 [k3 [k4 k5 k6 [s1..s4 [tx ty]]]]) "
+                "or none; pad with zeros, e.g. [k1, k2, 0, 0, 0]")
+        if not all(math.isfinite(d) for d in distortion):
+            raise ValueError(f"PinholeCamera: distortion coefficients must be finite, got {list(distortion)}")
+        object.__setattr__(self, "distortion", distortion)
 
     @property
     def K(self) -> np.ndarray:

@@ -45,6 +45,7 @@ import hashlib
 import json
 import logging
 import math
+import os
 import sqlite3
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -91,6 +92,8 @@ SCHEMA_VERSION = 2
 #: Our writes (a scan, a few hundred grasps) take well under a second; waiting longer would only hide
 #: a stuck or long-running writer from the user, who is told to retry.
 DEFAULT_BUSY_TIMEOUT_S = 2.0
+#: A writer that has waited this long for the lock says so (then waits out the rest of its timeout), seconds.
+BUSY_NOTICE_AFTER_S = 1.0
 #: Grasp flavours of the Velvet Fingers planner (pinch: fingertip grasp; envelope: power grasp).
 FLAVOURS = ("pinch", "envelope")
 #: Longest object name: names end up in file names, rerun entity paths and terminal tables.
@@ -559,8 +562,8 @@ class ModelDatabase:
             cls._check_header(path)
         try:
             if readonly:
-                connection = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True,
-                                             timeout=busy_timeout_s, isolation_level=None)
+                connection = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro{cls._immutable_flag(path)}",
+                                             uri=True, timeout=busy_timeout_s, isolation_level=None)
             else:
                 connection = sqlite3.connect(str(path), timeout=busy_timeout_s, isolation_level=None)
         except sqlite3.Error as error:
@@ -573,6 +576,26 @@ class ModelDatabase:
             connection.close()
             raise
         return db
+
+    @staticmethod
+    def _immutable_flag(path: Path) -> str:
+        """``&immutable=1`` for a database on a read-only file system (a CD, a read-only mount, a snapshot).
+
+        SQLite needs a -shm file beside a WAL database even to read it, which it cannot create there;
+        nothing can change such a file, so it is read as immutable. A leftover -wal (changes not yet
+        checkpointed) would then be ignored, so that case is refused instead of read stale.
+        """
+        try:
+            on_readonly_fs = bool(os.statvfs(path).f_flag & os.ST_RDONLY)
+        except (OSError, AttributeError):
+            return ""
+        if not on_readonly_fs:
+            return ""
+        wal = path.with_name(path.name + "-wal")
+        if wal.exists() and wal.stat().st_size > 0:
+            raise DatabaseError(f"{path}: on a read-only file system with unsaved changes in {wal.name}; open it once "
+                                "where it is writable (any velvet db command) so SQLite folds them in, then copy it")
+        return "&immutable=1"
 
     @staticmethod
     def _check_header(path: Path) -> None:
@@ -736,7 +759,7 @@ class ModelDatabase:
         if isinstance(error, sqlite3.OperationalError) and _is_busy(error):
             return DatabaseError(
                 f"{self.path}: another process is writing to this database (waited {self.busy_timeout_s:g} s "
-                f"to {doing}); retry when it has finished, or allow a longer busy timeout"
+                f"to {doing}); retry when it has finished, or wait longer with --busy-timeout SECONDS"
             )
         if "not a database" in text:
             return DatabaseError(
@@ -748,16 +771,33 @@ class ModelDatabase:
                 f"{self.path}: cannot {doing}: the file is read-only ({text}); check its permissions")
         return DatabaseError(f"{self.path}: cannot {doing} ({text})")
 
+    def _begin_immediate(self, conn: sqlite3.Connection, doing: str) -> None:
+        """Take the write lock; when another process holds it, say so and wait up to ``busy_timeout_s``."""
+        first_wait_s = min(self.busy_timeout_s, BUSY_NOTICE_AFTER_S)
+        try:
+            conn.execute(f"PRAGMA busy_timeout = {int(round(first_wait_s * 1000))}")
+            try:
+                conn.execute("BEGIN IMMEDIATE")
+                return
+            except sqlite3.OperationalError as error:
+                if not _is_busy(error) or self.busy_timeout_s <= first_wait_s:
+                    raise
+            log.warning("%s: another process is writing to the database; waiting up to %g s more to %s "
+                        "(--busy-timeout changes the wait)", self.path, self.busy_timeout_s - first_wait_s, doing)
+            conn.execute(f"PRAGMA busy_timeout = {int(round((self.busy_timeout_s - first_wait_s) * 1000))}")
+            conn.execute("BEGIN IMMEDIATE")
+        except sqlite3.Error as error:
+            raise self._error(error, doing) from None
+        finally:
+            conn.execute(f"PRAGMA busy_timeout = {int(round(self.busy_timeout_s * 1000))}")
+
     @contextmanager
     def _write(self, doing: str) -> Iterator[sqlite3.Connection]:
         """One write transaction (BEGIN IMMEDIATE ... COMMIT); rolled back on any exception."""
         conn = self._connection()
         if self.readonly:
             raise DatabaseError(f"{self.path} was opened read-only; cannot {doing} (open it with readonly=False)")
-        try:
-            conn.execute("BEGIN IMMEDIATE")
-        except sqlite3.Error as error:
-            raise self._error(error, doing) from None
+        self._begin_immediate(conn, doing)
         try:
             yield conn
             conn.execute("COMMIT")

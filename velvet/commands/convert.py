@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import textwrap
 from pathlib import Path
 
@@ -23,6 +24,7 @@ from .. import __version__
 from ..errors import ConfigError
 from ..viz import Recorder
 from . import COMMANDS
+from ._checks import at_least, positive_finite
 
 _PRESETS_HELP = ", ".join(f"{name} ({v[0]:g} {v[1]:g} {v[2]:g} {v[3]:g})" for name, v in INTRINSICS_PRESETS.items())
 
@@ -190,6 +192,8 @@ def _parse_intrinsics(values: list[str], distortion: list[float] | None):
     except ValueError:
         raise ConfigError(f"--intrinsics: {' '.join(values)!r} are not four numbers; give FX FY CX CY in pixels "
                           f"or a preset ({', '.join(INTRINSICS_PRESETS)})") from None
+    if not all(math.isfinite(v) for v in numbers) or numbers[0] <= 0 or numbers[1] <= 0:
+        raise ConfigError(f"--intrinsics {' '.join(values)}: FX FY must be finite and > 0, CX CY finite (pixels)")
     return numbers, tuple(distortion) if distortion is not None else (0.0,) * 5
 
 
@@ -201,7 +205,22 @@ def _provenance(args: argparse.Namespace) -> dict:
             "source": str(Path(args.src).resolve()), "options": options}
 
 
+def _check_numbers(args: argparse.Namespace) -> None:
+    """Numeric options before any frame is read (inf/nan would otherwise reach OpenCV and numpy)."""
+    at_least(args.stride, "--stride", 1)
+    at_least(args.max_frames, "--max-frames", 1)
+    for option in ("depth_scale", "max_dt"):
+        value = getattr(args, option, None)
+        if value is not None:
+            positive_finite(value, "--" + option.replace("_", "-"))
+    for option in ("distortion", "intrinsics"):
+        values = getattr(args, option, None)
+        if values and all(isinstance(v, float) for v in values) and not all(math.isfinite(v) for v in values):
+            raise ConfigError(f"--{option} must be finite numbers, got {values}")
+
+
 def run(args: argparse.Namespace, recorder: Recorder) -> int:
+    _check_numbers(args)
     common = dict(stride=args.stride, max_frames=args.max_frames, overwrite=args.force,
                   provenance=_provenance(args))
     if args.kind == "tum":

@@ -15,12 +15,14 @@ from .. import __version__, geometry
 from ..datasets import open_dataset
 from ..datasets.recorded import read_tum_trajectory
 from ..errors import ConfigError, DatasetError
-from ..fileio import atomic_write_bytes, atomic_write_json, write_config
+from ..fileio import atomic_write_bytes, atomic_write_json, config_path_for, write_config
 from ..tsdf import TSDFConfig, allocate_volume, extract_mesh
 from ..tsdf.config import MeshConfig, TrackerConfig
 from ..tsdf.pipeline import fuse_views
 from ..viz import Recorder
 from . import COMMANDS
+from ._checks import at_least, check_outputs, positive_finite
+from .scan import check_voxel_size
 
 log = logging.getLogger(__name__)
 
@@ -94,13 +96,26 @@ def _auto_box(dataset, views, config: TSDFConfig) -> tuple[np.ndarray, np.ndarra
 
 def run(args: argparse.Namespace, recorder: Recorder) -> int:
     t_start = time.perf_counter()
-    if not args.voxel_size > 0:
-        raise ConfigError(f"--voxel-size must be positive, got {args.voxel_size}")
+    check_voxel_size(args.voxel_size)
+    positive_finite(args.max_memory_gb, "--max-memory-gb", unit="(GiB)")
+    positive_finite(args.max_depth, "--max-depth", unit="(metres)")
+    at_least(args.smooth, "--smooth", 0)
+    if args.truncation is not None:
+        for value in args.truncation:
+            positive_finite(value, "--truncation", unit="(metres)")
+    if args.box is not None and not all(np.isfinite(args.box)):
+        raise ConfigError(f"--box must be six finite numbers (metres), got {args.box}")
+    if args.out.suffix.lower() != ".ply":
+        raise ConfigError(f"--out {args.out}: only .ply meshes are written")
+    report_path = args.out.with_name(args.out.name + ".report.json")
+    # the mesh, its report and its config are checked before the fusion, not after it
+    check_outputs({"--out": args.out, "the report beside --out": report_path}, with_config=False)
+    check_outputs({"the config beside --out": config_path_for(args.out)})
     truncation = args.truncation or (TRUNCATION_VOXELS[0] * args.voxel_size, TRUNCATION_VOXELS[1] * args.voxel_size)
     config = TSDFConfig(voxel_size_m=args.voxel_size, truncation_m=truncation[0], truncation_neg_m=truncation[1],
                         depth_max_m=args.max_depth, max_memory_bytes=int(args.max_memory_gb * 1024**3),
                         tracker=TrackerConfig(enabled=args.track),
-                        mesh=MeshConfig(taubin_iterations=args.smooth, close_bottom=False))
+                        mesh=MeshConfig(taubin_iterations=args.smooth, close_bottom=False, target_faces=0))
     dataset = open_dataset(args.dataset)
     views = _poses(dataset, args.poses)
     if not views:
@@ -115,8 +130,6 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
     fusion = fuse_views(dataset, views, volume, config=config, recorder=recorder)
     result = extract_mesh(volume, config=config.mesh, threads=config.threads)
     mesh = result.mesh.transformed(volume.T_world_volume)
-    if args.out.suffix.lower() != ".ply":
-        raise ConfigError(f"--out {args.out}: only .ply meshes are written")
     atomic_write_bytes(args.out, mesh.to_ply_bytes())
     recorder.mesh("world/tsdf/mesh", mesh.vertices, mesh.faces, vertex_colors=mesh.vertex_colors, static=True)
     report = {
@@ -127,7 +140,6 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
         "tracking": fusion.tracking_report() if args.track else None,
         "timings_s": dict(fusion.timings_s, total=time.perf_counter() - t_start),
     }
-    report_path = args.out.with_name(args.out.name + ".report.json")
     atomic_write_json(report_path, report)
     write_config(args.out, dataclasses.asdict(config))
     print(json.dumps({"out": str(args.out), "faces": len(mesh.faces), "views_fused": report["views_fused"],

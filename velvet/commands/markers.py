@@ -19,9 +19,10 @@ import numpy as np
 from ..acquisition import AcquisitionConfig, MarkerMap, build_marker_map, register_views
 from ..datasets import open_dataset, write_tum_trajectory
 from ..errors import ConfigError
-from ..fileio import atomic_write_json, write_config
+from ..fileio import atomic_write_json, config_path_for, write_config
 from ..viz import Recorder
 from . import COMMANDS
+from ._checks import at_least, check_outputs, print_json
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +52,8 @@ def register(subparsers, parents) -> None:
                         help="markers seen in fewer views stay out of the map (default 2)")
     parser.add_argument("--no-depth", action="store_true",
                         help="ignore the depth image (flip chosen by reprojection error only)")
+    parser.add_argument("--json", action="store_true",
+                        help="print a one-line JSON summary on stdout instead of the text lines")
     parser.set_defaults(func=run)
 
 
@@ -80,8 +83,12 @@ def _outputs(args) -> tuple[Path | None, Path, Path]:
 
 
 def run(args: argparse.Namespace, recorder: Recorder) -> int:
+    at_least(args.min_views, "--min-views", 1)
     config = _config(args)
     map_path, trajectory_path, report_path = _outputs(args)
+    # every output checked before detection and the graph solve, not after them
+    check_outputs({"--out": map_path, "--trajectory": trajectory_path, "--report": report_path})
+    check_outputs({"the config beside the report": config_path_for(report_path)})
     dataset = open_dataset(args.dataset)
     if args.map is not None:
         registration = register_views(dataset, MarkerMap.load(args.map), config=config, recorder=recorder)
@@ -103,6 +110,15 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
     m = registration.marker_map
     graph = registration.report.get("graph", {})
     rms = [v.reprojection_rms_px for v in registration.views]
+    if args.json:
+        print_json({"markers": [int(i) for i in m.ids], "reference_id": int(m.reference_id),
+                    "views_registered": len(registration.views), "views": len(dataset),
+                    "median_reprojection_rms_px": float(np.median(rms)) if rms else None,
+                    "dropped_observations": len(graph.get("dropped_observations", [])),
+                    "unregistered": {str(k): v for k, v in registration.unregistered.items()},
+                    "map": None if map_path is None else str(map_path),
+                    "trajectory": str(trajectory_path) if len(frames) else None, "report": str(report_path)})
+        return 0
     print(f"markers      {len(m.ids)} in the map (reference {m.reference_id}): {m.ids}")
     print(f"views        {len(registration.views)} of {len(dataset)} registered; "
           f"median reprojection RMS {np.median(rms) if rms else float('nan'):.3f} px")

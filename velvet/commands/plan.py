@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import PlanningError
+from ..errors import DatabaseError, PlanningError
 from ..fileio import StagedOutputs, config_path_for, json_bytes, to_jsonable
 from ..grasping.annealing import AnnealingConfig
 from ..grasping.planner import FLAVOURS, MODES, PlannerConfig, PlanningResult, split_counts, plan_grasps
@@ -33,6 +33,8 @@ REPORT_FORMAT = 1
 #: worker whose parent was killed (kill -9, a crash) exits within this time instead of planning on
 #: for nobody and holding its memory.
 PARENT_WATCH_INTERVAL_S = 0.5
+#: Spare bytes in the staged report per object, for what the database write changes (a refused object).
+REPORT_RESERVE_BYTES_PER_OBJECT = 1024
 #: After an interrupt, wait this long for terminated workers to exit before killing them, seconds.
 WORKER_EXIT_WAIT_S = 1.0
 
@@ -213,6 +215,8 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
     failures: dict[str, str] = {}
     tasks = [(name, flavour, (name, meshes[name], flavour, n, config, task_seed(args.seed, name, flavour), nthreads))
              for name in names for flavour, n in counts.items()]
+    log.info("planning %d %s grasps for %s (%d tasks, %d worker%s)", args.count, args.flavour, ", ".join(names),
+             len(tasks), args.workers, "" if args.workers == 1 else "s")
     _plan_all(tasks, args.workers, parts, failures)
     results = {}
     for name in names:
@@ -229,15 +233,30 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
     planner_config = {"config": to_jsonable(config), "mode": args.flavour, "seed": args.seed}
     with StagedOutputs() as outputs:
         # written beside their targets before the database changes: a full disk stops here
-        outputs.add(report_path, json_bytes(report))
+        outputs.add(report_path, json_bytes(report), reserve=REPORT_RESERVE_BYTES_PER_OBJECT * (1 + len(results)))
         outputs.add(config_path_for(report_path), json_bytes({"type": type(config).__name__, "config": config}))
         stored = {}
         if results:
             with ModelDatabase.open(args.db, create=False, busy_timeout_s=timeout_s) as db:
-                for name, result in results.items():
-                    ids = db.add_grasps(name, [g.to_record() for g in result.grasps], planner_config=planner_config,
-                                        replace=True, flavours=list(counts), mesh_sha256=mesh_shas[name])
+                for name, result in list(results.items()):
+                    try:
+                        ids = db.add_grasps(name, [g.to_record() for g in result.grasps],
+                                            planner_config=planner_config, replace=True, flavours=list(counts),
+                                            mesh_sha256=mesh_shas[name])
+                    except DatabaseError as error:
+                        if db.has_object(name) and db.get_object(name).mesh_sha256 == mesh_shas[name]:
+                            raise
+                        # the mesh changed (or the object went) while planning: this object is refused, the
+                        # others are stored
+                        failures[name] = str(error)
+                        log.error("%s", error)
+                        del results[name]
+                        continue
                     stored[name] = len(ids)
+        # the report says what was stored (an object refused above leaves the list)
+        report["objects"] = {name: {**r.report(), "stored": stored[name]} for name, r in results.items()}
+        report["failed"] = failures
+        outputs.rewrite(report_path, json_bytes(report))
         outputs.commit()
     for name, result in results.items():
         if recorder.enabled:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import logging
 import platform
@@ -54,7 +55,9 @@ def register(subparsers, parents) -> None:
     parser.add_argument("--no-track", action="store_true", help="fuse the marker poses as they are")
     parser.add_argument("--no-close-bottom", action="store_true", help="leave the unseen bottom open")
     parser.add_argument("--target-faces", type=int, default=MeshConfig.target_faces,
-                        help="decimate to about this many faces (0 = keep all)")
+                        help="faces of the stored (planner-ready) mesh, decimated by quadric edge collapse; the "
+                             "full-resolution mesh goes to <name>.full.ply beside the report (0 = store it "
+                             "undecimated)")
     parser.add_argument("--max-memory-gb", type=float, default=TSDFConfig.max_memory_bytes / 1024**3,
                         help="refuse volumes needing more memory than this")
     add_busy_timeout(parser)
@@ -123,6 +126,11 @@ def synthetic_model_alignment(dataset, *, reference_id: int, T_world_object: np.
     return ModelAlignment(model_name, T_model_object)
 
 
+def full_mesh_path(report_path: Path, name: str) -> Path:
+    """Where the full-resolution mesh goes: ``<name>.full.ply`` beside the report."""
+    return report_path.with_name(f"{name}.full.ply")
+
+
 def run(args: argparse.Namespace, recorder: Recorder) -> int:
     from ..acquisition import AcquisitionConfig, MarkerMap, build_marker_map, register_views
     from ..db import ModelDatabase, validate_name
@@ -132,9 +140,11 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
     config = _config(args)
     timeout_s = busy_timeout(args)
     report_path = args.report or args.db.resolve().parent / f"{name}.scan.json"
+    full_path = full_mesh_path(report_path, name)
     # all outputs checked before minutes of work, and none of them may be the database
     check_outputs({"--mesh-out": args.mesh_out, "--report": report_path,
-                   "the config beside the report": config_path_for(report_path)}, db=args.db)
+                   "the config beside the report": config_path_for(report_path),
+                   "the full-resolution mesh beside the report": full_path}, db=args.db)
     if args.mesh_out is not None and args.mesh_out.suffix.lower() != ".ply":
         raise ConfigError(f"--mesh-out {args.mesh_out}: the mesh is written as PLY; give a file name ending in .ply")
     dataset = open_dataset(args.dataset)
@@ -160,6 +170,11 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
     result = scan_object(dataset, views, T_world_marker=registration.marker_map.T_world_marker, config=config,
                          box_world=box, recorder=recorder)
     metrics = result.metrics()
+    decimated = result.mesh_full is not None and result.mesh_full is not result.mesh
+    if decimated:
+        full_bytes = result.mesh_full.to_ply_bytes()
+        metrics["mesh"]["full_resolution"].update(path=str(full_path),
+                                                  sha256=hashlib.sha256(full_bytes).hexdigest())
     metrics["views_registered"] = len(registration.views)
     metrics["views_unregistered"] = {str(k): v for k, v in sorted(registration.unregistered.items())}
     metrics["timings_s"] = dict(metrics["timings_s"], registration=t_registration)
@@ -173,12 +188,15 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
               "T_world_support": result.T_world_support, "box_min_support_m": result.box_min_support,
               "box_max_support_m": result.box_max_support, "metrics": metrics,
               "registration": registration.report, "provenance": provenance,
-              "mesh_out": None if args.mesh_out is None else str(args.mesh_out)}
+              "mesh_out": None if args.mesh_out is None else str(args.mesh_out),
+              "mesh_full": str(full_path) if decimated else None}
     with StagedOutputs() as outputs:
         # every file is written beside its target before the database changes (a full disk or a
         # read-only folder stops the scan here) and renamed into place after the commit
         if args.mesh_out is not None:
             outputs.add(args.mesh_out, result.mesh.to_ply_bytes())
+        if decimated:
+            outputs.add(full_path, full_bytes)
         outputs.add(report_path, json_bytes(report), reserve=REPORT_RESERVE_BYTES)
         outputs.add(config_path_for(report_path), json_bytes({"type": "dict", "config": config_dict}))
         with ModelDatabase.open(args.db, create=True, busy_timeout_s=timeout_s) as db:
@@ -194,6 +212,7 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
         outputs.rewrite(report_path, json_bytes(report))
         outputs.commit()
     summary = {"name": name, "scan_id": scan_id, "faces": len(result.mesh.faces),
+               "faces_full": len(result.mesh_full.faces) if decimated else len(result.mesh.faces),
                "watertight": metrics["mesh"]["watertight"], "views_fused": metrics["views_fused"],
                "seconds": round(metrics["timings_s"]["total"], 2), "report": str(report_path)}
     print(json.dumps(summary))

@@ -39,6 +39,7 @@ from ..errors import DatasetError
 from ..progress import track
 from .recorded import (
     DatasetWriter,
+    frame_order,
     check_depth_scale,
     read_color_image,
     read_depth_raw,
@@ -360,7 +361,7 @@ def find_image_pairs(src: str | Path, *, pattern: str = "*") -> list[ImagePair]:
     if orphans:
         log.warning("%s: %d depth image(s) without colour ignored (e.g. %s)", where, len(orphans),
                     depths[orphans[0]].name)
-    return [ImagePair(colors[k], depths[k], k) for k in sorted(colors, key=_natural_key)]
+    return [ImagePair(colors[k], depths[k], k) for k in frame_order(colors, where=where)]
 
 
 # ----------------------------------------------------------------------------------------- the writer

@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import shutil
 import tempfile
 from dataclasses import dataclass, field
@@ -56,6 +57,16 @@ __all__ = [
 #: Median valid depth (m) of a frame outside this range means the depth unit is wrong: RGB-D
 #: cameras of the Kinect/Xtion class measure 0.3-10 m; a table-top scene sits at 0.4-2 m.
 DEPTH_PLAUSIBLE_RANGE_M = (0.05, 20.0)
+#: Median valid depth (m) an RGB-D sensor of the Kinect/Xtion/RealSense class reports for a scene: they
+#: measure from ~0.2 m (short-range modes) to ~8 m; outside this the depth unit is wrong.
+SENSOR_MEDIAN_DEPTH_RANGE_M = (0.2, 8.0)
+#: Coarsest depth resolution of such a sensor, m: Kinect v1 quantises ~4 cm at 5 m; a step above 5 cm
+#: between the closest stored depths means the unit is wrong (e.g. whole metres with depth_scale 1).
+MAX_DEPTH_STEP_M = 0.05
+#: Stored values all below this with depth_scale 1 (and no scale fitting) read as whole metres.
+WHOLE_METRE_MAX_RAW = 100
+#: A TUM quaternion shorter than this is no rotation (zero, or all digits lost); longer ones are normalised.
+MIN_QUATERNION_NORM = 1e-6
 #: poses.txt and timestamps.txt are written with 6 decimals (microseconds).
 POSE_TIMESTAMP_TOLERANCE_S = 1e-5
 #: A suggested depth_scale must put the median depth where indoor RGB-D scenes usually are.
@@ -150,27 +161,44 @@ def read_depth_png(path: Path, depth_scale: float) -> np.ndarray:
 
 def check_depth_scale(raw_depth: np.ndarray, depth_scale: float, *, source: str,
                       fix: str = "Fix depth_scale in camera.json (stored units per metre).") -> None:
-    """Raise DatasetError when ``depth_scale`` makes the median depth implausible, suggesting one that fits.
+    """Raise DatasetError when ``depth_scale`` cannot be the unit of this depth image, naming one that fits.
 
-    ``raw_depth`` holds stored units (before dividing by the scale); ``fix`` ends the message (what
-    the user should change: camera.json here, a command-line option in a converter).
+    Judged against what an RGB-D sensor sees: the median valid depth must lie in
+    :data:`SENSOR_MEDIAN_DEPTH_RANGE_M` (catches millimetres read as metres, or as 1/5000 m on a
+    table-top scene), and the smallest step between stored values must be a depth resolution a sensor
+    has (:data:`MAX_DEPTH_STEP_M`: catches depth stored in whole metres with depth_scale 1, which turns
+    a 200 mm box into an 834 mm staircase). ``raw_depth`` holds stored units (before dividing by the
+    scale); ``fix`` ends the message (camera.json here, a command-line option in a converter).
     """
     valid = raw_depth[np.isfinite(raw_depth) & (raw_depth > 0)]
     if valid.size == 0:
         return
     median_raw = float(np.median(valid))
     median_m = median_raw / depth_scale
-    low, high = DEPTH_PLAUSIBLE_RANGE_M
-    if low <= median_m <= high:
+    values = np.unique(valid)
+    step_raw = float(np.diff(values).min()) if values.size >= 2 else None
+    low, high = SENSOR_MEDIAN_DEPTH_RANGE_M
+
+    def plausible(scale: float) -> bool:
+        step_ok = step_raw is None or step_raw / scale <= MAX_DEPTH_STEP_M
+        return low <= median_raw / scale <= high and step_ok
+
+    if plausible(depth_scale):
         return
     low_fit, high_fit = _SUGGESTED_MEDIAN_RANGE_M
-    fits = sorted(s for s in _COMMON_DEPTH_SCALES if low_fit <= median_raw / s <= high_fit)
+    fits = sorted(s for s in _COMMON_DEPTH_SCALES if plausible(s) and low_fit <= median_raw / s <= high_fit)
     hint = ("depth_scale " + " or ".join(f"{s:g} (median {median_raw / s:.2f} m)" for s in fits) + " would fit"
-            if fits else "check the depth unit of the recording")
-    raise DatasetError(
-        f"{source}: depth_scale {depth_scale:g} gives a median depth of {median_m:.3g} m, outside the plausible "
-        f"{low}-{high} m; {hint}. {fix}"
-    )
+            if fits else "no usual depth_scale fits; check the depth unit of the recording")
+    if not low <= median_m <= high:
+        problem = f"gives a median depth of {median_m:.3g} m, outside the plausible {low}-{high} m of an RGB-D sensor"
+    else:
+        step_m = step_raw / depth_scale
+        problem = (f"means the depth values are at least {step_m:.3g} m apart (steps of {step_raw:g} units), coarser "
+                   f"than any RGB-D sensor's {MAX_DEPTH_STEP_M * 100:g} cm")
+        if not fits and values.max() < WHOLE_METRE_MAX_RAW:
+            hint = ("the values look like whole metres, which no depth_scale can repair; export the depth in "
+                    "millimetres (depth_scale 1000)")
+    raise DatasetError(f"{source}: depth_scale {depth_scale:g} {problem}; {hint}. {fix}")
 
 
 def _load_json(path: Path) -> dict:
@@ -224,10 +252,37 @@ def _layout_hint(root: Path) -> str:
     return f"; {root} looks like {kind}: convert it first with `{command} {root} --out DIR` (see its --help)"
 
 
+def natural_key(text: str) -> tuple:
+    """Sort key ordering embedded numbers by value: "2" before "10" (frames 0.png ... 19.png)."""
+    return tuple((0, int(p), "") if p.isdigit() else (1, 0, p.lower()) for p in re.split(r"(\d+)", text) if p)
+
+
+def frame_order(names, *, where: str) -> list[str]:
+    """``names`` (file stems) in frame order: numbers by value. Names that only differ in zero padding
+    or case ("7" and "007") would make the order a guess, so they are refused."""
+    names = list(names)
+    by_key: dict[tuple, str] = {}
+    for name in names:
+        key = natural_key(name)
+        if key in by_key and by_key[key] != name:
+            raise DatasetError(f"{where}: frames {by_key[key]!r} and {name!r} have the same number, so their order "
+                               "is ambiguous; rename them with one numbering (e.g. 000007)")
+        by_key[key] = name
+    return sorted(names, key=natural_key)
+
+
 def _image_files(folder: Path) -> dict[str, Path]:
+    """Image files of ``folder`` by stem, in frame order (numbers by value, not as text)."""
     if not folder.is_dir():
         return {}
-    return {p.stem: p for p in sorted(folder.iterdir()) if p.suffix.lower() in _IMAGE_SUFFIXES}
+    files: dict[str, Path] = {}
+    for p in sorted(folder.iterdir()):
+        if p.suffix.lower() not in _IMAGE_SUFFIXES:
+            continue
+        if p.stem in files:
+            raise DatasetError(f"{folder}: {files[p.stem].name} and {p.name} are the same frame in two files; keep one")
+        files[p.stem] = p
+    return {name: files[name] for name in frame_order(files, where=str(folder))}
 
 
 class RecordedDataset:
@@ -402,7 +457,8 @@ def open_dataset(root: str | Path) -> RecordedDataset:
 def read_tum_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """Read TUM lines ``t tx ty tz qx qy qz qw`` -> ((N,) timestamps s, (N, 4, 4) T_world_camera).
 
-    Comment lines (#) and blank lines are skipped.
+    Comment lines (#) and blank lines are skipped. Quaternions are normalised; a zero (or non-finite)
+    one raises DatasetError naming the line.
     """
     path = Path(path)
     rows = []
@@ -414,9 +470,16 @@ def read_tum_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         if len(parts) != 8:
             raise DatasetError(f"{path}:{number}: expected 8 numbers 't tx ty tz qx qy qz qw', got {len(parts)}")
         try:
-            rows.append([float(x) for x in parts])
+            row = [float(x) for x in parts]
         except ValueError:
             raise DatasetError(f"{path}:{number}: not a number in {line!r}") from None
+        if not all(np.isfinite(row)):
+            raise DatasetError(f"{path}:{number}: non-finite value in {line!r}; every number must be finite")
+        norm = float(np.linalg.norm(row[4:8]))
+        if norm < MIN_QUATERNION_NORM:
+            raise DatasetError(f"{path}:{number}: the quaternion qx qy qz qw = {' '.join(parts[4:8])} has length "
+                               f"{norm:.3g}, so it is no rotation; a unit quaternion is expected (identity: 0 0 0 1)")
+        rows.append(row)
     data = np.array(rows, dtype=np.float64).reshape(-1, 8)
     poses = np.stack([geometry.from_quat_xyzw(r[4:8], r[1:4]) for r in data]) if len(data) else np.zeros((0, 4, 4))
     return data[:, 0], poses
