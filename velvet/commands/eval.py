@@ -36,7 +36,7 @@ def register(subparsers, parents) -> None:
     recognition.add_argument("--models-from-db", type=Path, default=None, metavar="DB",
                              help="the results are poses of this database's (scanned) models: ground truth is moved "
                                   "into their frames with each object's model alignment and errors are measured on "
-                                  "the scanned meshes")
+                                  "the scanned meshes (objects not in the database keep the ground truth's models)")
     recognition.add_argument("--no-vsd", action="store_true", help="skip VSD (no rendering; AR from MSSD and MSPD)")
     recognition.add_argument("--report", type=Path, default=None, metavar="FILE.json",
                              help="JSON report (default: RESULTS.eval.json next to the results)")
@@ -59,8 +59,12 @@ def run_recognition(args: argparse.Namespace, recorder: Recorder) -> int:
         from ..evaluation.db_models import db_eval_models, reframe_ground_truth
 
         with ModelDatabase.open(args.models_from_db, create=False, readonly=True) as db:
-            models, alignments = db_eval_models(db, models)
+            db_models, alignments = db_eval_models(db, models)
         images = reframe_ground_truth(images, alignments)
+        others = sorted(set(models) - set(db_models))
+        if others:
+            log.info("objects %s are not in %s: scored with the ground truth's models", others, args.models_from_db)
+        models = {**models, **db_models}
     evaluation = evaluate_recognition(results, images, models, config=config)
     report = args.report or args.results.with_name(args.results.name + ".eval.json")
     data = evaluation_to_dict(evaluation)
