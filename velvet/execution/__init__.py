@@ -6,5 +6,6 @@ Modules (imported on use, so a missing optional dependency of one does not break
     objects       simulated objects from meshes (mass, inertia, convex decomposition)
     gripper_sim   SimulatedGripper: coupled closing actuator, spring-loaded distal joints, belts, pull-in
     grasp_test    grasp_outcome(): close at a stored grasp, lift, hold, shake -> GraspOutcome
+    camera        WristCamera: eye-in-hand RGB-D (velvet.render + the synthetic Xtion sensor model)
     arm / kinematics / motion   the KUKA arm, IK and motion planning (arm engineer)
 """

@@ -1,0 +1,69 @@
+"""The wrist camera renders the simulated poses: exact depth matches velvet.render.mesh_depth, noise on."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from velvet.datasets.synth.objects import make_object
+from velvet.datasets.synth.sensor import SensorConfig
+from velvet.execution.camera import GRIPPER_LABEL, WristCamera, WristCameraConfig
+from velvet.execution.gripper_sim import add_floating_gripper
+from velvet.execution.objects import add_object
+from velvet.execution.world import SimWorld
+from velvet.geometry import invert, look_at
+from velvet.render import mesh_depth
+
+#: Ideal depth is rounded to nothing here; both renderers are the same exact ray caster.
+EXACT_DEPTH_TOLERANCE_M = 1e-9
+#: The Xtion model's axial noise at ~0.6 m is a few mm; 1 cm bounds its median with quantisation.
+NOISY_DEPTH_TOLERANCE_M = 0.01
+
+
+def _scene(world):
+    mesh, _ = make_object("ball")
+    obj = add_object(world, mesh, name="ball")
+    # the camera ~60 cm above the ball (beyond the Xtion's minimum range), looking down at it (approach = world -z)
+    T = look_at(np.array([0.0, -0.05, 1.45]), np.array([0.0, 0.0, 0.77]))  # OpenCV camera frame, z forward
+    T_world_gripper = T @ np.array([[1, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1.0]])  # y_g = z_cam
+    gripper, _ = add_floating_gripper(world, T_world_gripper, 0.3)
+    return obj, gripper
+
+
+def test_exact_depth_of_the_object_at_its_simulated_pose():
+    with SimWorld() as world:
+        obj, gripper = _scene(world)
+        world.step(world.steps_for(0.2))
+        camera = WristCamera(world, gripper, config=WristCameraConfig(sensor=SensorConfig(enabled=False)))
+        label = camera.add_object(obj)
+        frame = camera.capture(rng=np.random.default_rng(0))
+        np.testing.assert_allclose(frame.T_world_camera, gripper.T_world_gripper() @ camera.config.camera_pose())
+        expected, face = mesh_depth(obj.mesh, camera.camera, invert(frame.T_world_camera) @ obj.pose())
+        gripper.reset(1.5)  # nearly closed: the fingers reach into the view
+        closed = camera.capture(rng=np.random.default_rng(0))
+    ball = frame.label == label
+    assert ball.sum() > 2000  # the ball fills a good part of the view
+    np.testing.assert_allclose(frame.depth_m[ball], expected[ball], atol=EXACT_DEPTH_TOLERANCE_M)
+    assert np.all(face[ball] >= 0)
+    assert not (frame.label == GRIPPER_LABEL).any()  # opened fingers are outside the field of view
+    assert (closed.label == GRIPPER_LABEL).sum() > 1000  # closed fingers occlude part of the view
+
+
+def test_the_sensor_model_adds_noise_and_dropouts_and_is_seeded():
+    with SimWorld() as world:
+        obj, gripper = _scene(world)
+        camera = WristCamera(world, gripper)
+        label = camera.add_object(obj)
+        ideal = WristCamera(world, gripper, config=WristCameraConfig(sensor=SensorConfig(enabled=False)))
+        ideal.add_object(obj)
+        exact = ideal.capture(rng=np.random.default_rng(0)).depth_m
+        a = camera.capture(rng=np.random.default_rng(5))
+        b = camera.capture(rng=np.random.default_rng(5))
+    np.testing.assert_array_equal(a.depth_m, b.depth_m)
+    np.testing.assert_array_equal(a.color, b.color)
+    ball = (a.label == label) & (a.depth_m > 0)
+    assert ball.sum() > 1000
+    error = np.abs(a.depth_m[ball] - exact[ball])
+    assert np.median(error) < NOISY_DEPTH_TOLERANCE_M and error.max() > 0  # noisy, not wrong
+    assert ((a.label == label) & (a.depth_m == 0)).any()  # dropouts at grazing angles / edges
+    assert a.color.dtype == np.uint8 and a.color.shape == (480, 640, 3)

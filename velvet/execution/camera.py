@@ -1,0 +1,181 @@
+"""The eye-in-hand RGB-D camera: the project's rasteriser and synthetic Xtion sensor model on simulated poses.
+
+:class:`WristCamera` renders what a camera fixed to the gripper sees: the table, the simulated
+objects at their *simulated* poses (read from pybullet at capture time) and, optionally, the
+gripper's own palm and phalanx boxes at their simulated link poses (the fingers occlude the view as
+on the real robot). Images come from ``velvet.render`` (exact ray-cast depth, supersampled colour)
+followed by the synthetic sensor model of ``velvet.datasets.synth.sensor`` (depth noise, dropouts,
+disparity quantisation, projector shadow, colour gain/blur/noise), with the Xtion intrinsics of
+``velvet.datasets.synth.generate.xtion_camera``. With ``SensorConfig(enabled=False)`` the depth is
+exact.
+
+Camera frame: OpenCV (x right, y down, z forward). Default mount (assumption, the paper's Xtion sits
+on the wrist): optical axis along the gripper's approach (+y), image x along the closing axis (+x),
+on the palm's face 9 cm off the fingers' plane along the gripper's +z, so the fingertips are in view.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..camera import PinholeCamera
+from ..grasping.gripper import VelvetFingersModel, collision_boxes
+from ..mesh import Mesh
+from .gripper_sim import SimulatedGripper
+from .objects import SimObject
+from .world import SimWorld
+
+__all__ = ["WristCameraConfig", "WristFrame", "WristCamera", "default_T_gripper_camera"]
+
+#: Surface labels: 0 the table, 1..K the objects in the order added, this for the gripper's boxes.
+GRIPPER_LABEL = 1000
+
+
+def default_T_gripper_camera(model: VelvetFingersModel = VelvetFingersModel(), *, offset_z_m: float = 0.09):
+    """(4, 4) the default camera mount: on the palm face, ``offset_z_m`` along +z, looking along +y."""
+    T = np.eye(4)
+    T[:3, 0] = [1.0, 0.0, 0.0]   # image x = closing axis
+    T[:3, 1] = [0.0, 0.0, -1.0]  # image y (down) = -z of the gripper
+    T[:3, 2] = [0.0, 1.0, 0.0]   # optical axis = approach
+    T[:3, 3] = [0.0, model.palm_face_y_m, offset_z_m]
+    return T
+
+
+@dataclass(frozen=True)
+class WristCameraConfig:
+    """The wrist camera.
+
+    Attributes:
+        T_gripper_camera: (4, 4) row-major as 16 floats: the camera in the gripper frame (default:
+            :func:`default_T_gripper_camera`).
+        sensor: the synthetic sensor model (velvet.datasets.synth.sensor.SensorConfig; its
+            ``enabled=False`` gives exact depth).
+        render: rendering options (velvet.render.RenderConfig).
+        show_gripper: render the gripper's palm and phalanges (they occlude the view).
+        depth_unit_m: storage unit the depth is later rounded to (budgeted into the noise).
+    """
+
+    T_gripper_camera: tuple[float, ...] = tuple(default_T_gripper_camera().reshape(-1))
+    sensor: object = None
+    render: object = None
+    show_gripper: bool = True
+    depth_unit_m: float = 0.001
+
+    def camera_pose(self) -> np.ndarray:
+        return np.array(self.T_gripper_camera, dtype=np.float64).reshape(4, 4)
+
+
+@dataclass(frozen=True, eq=False)
+class WristFrame:
+    """One capture.
+
+    Attributes:
+        color: (H, W, 3) uint8 RGB.
+        depth_m: (H, W) float32 metres, 0 = no measurement.
+        label: (H, W) int32 surface label at each pixel (ideal; -1 nothing, 0 table, k object k,
+            GRIPPER_LABEL the gripper).
+        T_world_camera: (4, 4) the camera pose at capture.
+        camera: the intrinsics.
+        sim_time_s: the world's simulated time at capture.
+    """
+
+    color: np.ndarray
+    depth_m: np.ndarray
+    label: np.ndarray
+    T_world_camera: np.ndarray
+    camera: PinholeCamera
+    sim_time_s: float
+
+
+def _plain_texture(mesh: Mesh, rgb) -> "object":
+    from ..render import Texture
+
+    normals = mesh.face_normals()
+    if mesh.vertex_colors is not None:
+        # one texel per vertex colour: each face corner samples its vertex's texel
+        image = mesh.vertex_colors.reshape(1, -1, 3).astype(np.uint8)
+        uv = np.stack([mesh.faces.astype(np.float64), np.zeros(mesh.faces.shape)], axis=-1)
+    else:
+        image = np.array(rgb, dtype=np.uint8).reshape(1, 1, 3)
+        uv = np.zeros(mesh.faces.shape + (2,))
+    return Texture(image, uv, np.repeat(normals[:, None, :], 3, axis=1))
+
+
+def _box_mesh(center: np.ndarray, half: np.ndarray) -> Mesh:
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
+    vertices = center + signs * half
+    faces = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                      [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]], dtype=np.int64)
+    return Mesh(vertices, faces)
+
+
+class WristCamera:
+    """An RGB-D camera fixed to a simulated gripper.
+
+    Args:
+        world: the world (the table is rendered from its config).
+        gripper: the gripper the camera is mounted on.
+        camera: intrinsics (default: the Xtion's, velvet.datasets.synth.generate.xtion_camera).
+        config: mount, sensor and rendering settings.
+        textures: optional ``{object name: velvet.render.Texture}`` (e.g. from the synthetic
+            generator); other objects use their vertex colours or grey.
+    """
+
+    def __init__(self, world: SimWorld, gripper: SimulatedGripper, *, camera: PinholeCamera | None = None,
+                 config: WristCameraConfig = WristCameraConfig()):
+        from ..datasets.synth.generate import xtion_camera
+        from ..datasets.synth.sensor import SensorConfig
+        from ..render import RenderConfig, Surface
+
+        self.world, self.gripper, self.config = world, gripper, config
+        self.camera = xtion_camera() if camera is None else camera
+        self._sensor = SensorConfig() if config.sensor is None else config.sensor
+        self._render = RenderConfig() if config.render is None else config.render
+        self._Surface = Surface
+        self._objects: list[tuple[SimObject, object]] = []
+        half = 0.5 * np.array(world.config.table_size_m)
+        table = _box_mesh(np.array([0.0, 0.0, world.table_top_z_m - half[2]]), half)
+        self._table = Surface(table.vertices, table.faces, _plain_texture(table, (150, 120, 90)), 0)
+        self._gripper_parts: list[tuple[int, object]] = []
+        if config.show_gripper:
+            links = {name: index for index, name in gripper._link_names.items()}
+            for box in collision_boxes(gripper.model):
+                mesh = _box_mesh(np.array(box.center_link), np.array(box.half_extents))
+                prefixed = box.link if box.link in links else gripper.joints.palm_link if box.link == "palm" else None
+                if prefixed is None:
+                    prefixed = next(n for n in links if n.endswith(box.link))
+                surface = Surface(mesh.vertices, mesh.faces, _plain_texture(mesh, (60, 60, 70)), GRIPPER_LABEL)
+                self._gripper_parts.append((links[prefixed], surface))
+
+    def add_object(self, obj: SimObject, *, texture=None) -> int:
+        """Render ``obj`` from now on; returns its label (1, 2, ...)."""
+        label = len(self._objects) + 1
+        tex = _plain_texture(obj.mesh, (170, 170, 170)) if texture is None else texture
+        self._objects.append((obj, self._Surface(obj.mesh.vertices, obj.mesh.faces, tex, label)))
+        return label
+
+    def T_world_camera(self) -> np.ndarray:
+        return self.gripper.T_world_gripper() @ self.config.camera_pose()
+
+    def capture(self, *, rng: np.random.Generator) -> WristFrame:
+        """Render the current simulated state and apply the sensor model (``rng`` draws its noise)."""
+        from ..datasets.synth.sensor import apply_color_model, sensor_depth
+        from ..render import build_scene, render
+
+        surfaces = [self._table]
+        poses = [np.eye(4)]
+        for obj, surface in self._objects:
+            surfaces.append(surface)
+            poses.append(obj.pose())
+        for link, surface in self._gripper_parts:
+            surfaces.append(surface)
+            poses.append(self.world.link_pose(self.gripper.body_id, link))
+        scene = build_scene(surfaces, poses)
+        T = self.T_world_camera()
+        frame = render(scene, self.camera, T, config=self._render)
+        color = apply_color_model(frame.color, config=self._sensor, rng=rng)
+        depth = sensor_depth(scene, self.camera, T, frame, config=self._sensor, rng=rng,
+                             depth_unit_m=self.config.depth_unit_m, near_m=self._render.near_m)
+        return WristFrame(color, depth, frame.label, T, self.camera, self.world.sim_time_s)
