@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -14,6 +16,8 @@ from velvet.cli import main
 from velvet.datasets.synth import SynthConfig, synth_scan
 from velvet.db import ModelDatabase
 from velvet.mesh import Mesh
+from velvet.tsdf.config import PLANNER_TARGET_FACES
+from velvet.tsdf.meshing import is_watertight
 
 #: 12 ideal views (exact depth, rounded to mm) of the tall box: enough to see every side.
 VIEWS = 12
@@ -22,6 +26,8 @@ VIEWS = 12
 #: rounding and marker-registration error of ~1 mm at 0.6 m both count here).
 MEDIAN_M = 0.001
 P95_M = 0.003
+#: The decimated (stored) mesh encloses the full mesh's volume to 0.5% (measured ~0.01% on scans).
+DECIMATED_VOLUME_REL = 0.005
 
 
 @pytest.fixture(scope="module")
@@ -60,6 +66,14 @@ def test_scan_stores_a_mesh_on_the_true_surface(recording, scanned):
     assert report["metrics"]["views_fused"] == VIEWS
     assert Mesh.load(ply).vertices.shape == mesh.vertices.shape
     assert (recording / "box.scan.json.config.json").exists()
+    # planner-ready by default: decimated to the documented size, the full-resolution mesh kept beside it
+    assert len(mesh.faces) <= PLANNER_TARGET_FACES
+    full_info = report["metrics"]["mesh"]["full_resolution"]
+    full = Mesh.load(report["mesh_full"])
+    assert len(full.faces) == full_info["faces"] > 5 * len(mesh.faces)
+    assert hashlib.sha256(Path(report["mesh_full"]).read_bytes()).hexdigest() == full_info["sha256"]
+    assert is_watertight(full) and is_watertight(mesh)
+    assert mesh.volume() == pytest.approx(full.volume(), rel=DECIMATED_VOLUME_REL)
     # object frame: base centre on the table, z up
     assert mesh.vertices[:, 2].min() == pytest.approx(0.0, abs=1e-9)
     lo, hi = mesh.bounds()

@@ -99,10 +99,43 @@ def taubin_smooth(mesh: Mesh, *, iterations: int, lam: float, mu: float, fix_bou
     return Mesh(v, mesh.faces, mesh.vertex_colors)
 
 
-def decimate(mesh: Mesh, *, target_faces: int) -> Mesh:
-    """Quadric decimation to about ``target_faces`` faces (open3d); no-op when already smaller."""
+def decimate(mesh: Mesh, *, target_faces: int, scale: float | None = None, pinned: np.ndarray | None = None
+             ) -> Mesh:
+    """Quadric decimation to about ``target_faces`` faces; no-op when already smaller.
+
+    velvet's own edge collapse (:mod:`.decimate`, link condition: a closed mesh stays closed) first; if
+    its result is not watertight although the input was, or it stopped far above the target, Open3D's
+    quadric decimation (several times slower, measured in scripts/bench_tsdf.py) is used instead.
+    ``scale`` (metres) is the unit of the error thresholds (default: the mean edge length); ``pinned`` (V,)
+    bool marks vertices on a plane that must stay on it (a bottom on the support: see quadric_decimate).
+    """
     if target_faces <= 0 or len(mesh.faces) <= target_faces:
         return mesh
+    from .decimate import quadric_decimate
+    from .meshing import is_watertight
+
+    if scale is None:
+        e = mesh.vertices[mesh.faces[:, 1]] - mesh.vertices[mesh.faces[:, 0]]
+        scale = float(np.mean(np.linalg.norm(e, axis=1))) or 1.0
+    colors = None if mesh.vertex_colors is None else mesh.vertex_colors.astype(np.float64)
+    v, f, c, passes = quadric_decimate(mesh.vertices, mesh.faces, target_faces=target_faces, scale=scale,
+                                       colors=colors, pinned=pinned)
+    out = Mesh(v, f, None if c is None else np.clip(np.round(c), 0, 255).astype(np.uint8))
+    closed_in = is_watertight(mesh)
+    if (closed_in and not is_watertight(out)) or len(f) > _DECIMATE_FALLBACK_RATIO * target_faces:
+        log.warning("decimation to %d faces gave %d faces (%s); falling back to Open3D's quadric decimation",
+                    target_faces, len(f), "not watertight" if closed_in and not is_watertight(out) else "too many")
+        return _decimate_open3d(mesh, target_faces=target_faces)
+    log.debug("decimated %d -> %d faces in %d passes", len(mesh.faces), len(f), passes)
+    return out
+
+
+#: velvet's decimation stops short of the target only where every remaining collapse would break the
+#: mesh (tiny closed pieces); above this multiple of the target Open3D's is tried instead.
+_DECIMATE_FALLBACK_RATIO = 1.5
+
+
+def _decimate_open3d(mesh: Mesh, *, target_faces: int) -> Mesh:
     import open3d as o3d
 
     m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices),

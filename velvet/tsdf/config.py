@@ -17,7 +17,11 @@ import numpy as np
 
 from ..errors import ConfigError
 
-__all__ = ["TrackerConfig", "MeshConfig", "TSDFConfig"]
+__all__ = ["TrackerConfig", "MeshConfig", "TSDFConfig", "PLANNER_TARGET_FACES"]
+
+#: Faces of the stored (planner-ready) scan mesh: the grasp planner's 20 s goal for 400 grasps was met on
+#: 20k-face meshes; the full marching-tetrahedra mesh of a 2 mm scan has 150k-400k faces.
+PLANNER_TARGET_FACES = 20_000
 
 
 @dataclass(frozen=True)
@@ -92,7 +96,11 @@ class MeshConfig:
         taubin_iterations: Taubin smoothing passes (the paper stores smoothed meshes); 0 = none.
         taubin_lambda, taubin_mu: Taubin's shrink / inflate factors (lambda > 0 > mu, |mu| > lambda;
             0.5 / -0.53 are Taubin's classic values).
-        target_faces: decimate to about this many faces (open3d quadric decimation); 0 = no decimation.
+        target_faces: decimate to about this many faces (quadric edge collapse, :mod:`velvet.tsdf.decimate`);
+            0 = no decimation. The default :data:`PLANNER_TARGET_FACES` is the planner-ready size: `velvet plan`
+            meets its 400-grasps-in-20-s goal on meshes of this size, and the decimated scans keep the
+            Chamfer goal (<= 1 mm, F@2mm >= 0.95; measured in scripts/eval_scan.py, docs/results/eval_scan.json).
+            The full-resolution mesh is kept beside it (ScanResult.mesh_full, `velvet scan` writes it).
         close_bottom: close the unseen bottom of the object on the support plane (watertight model).
         fill_min_weight: when closing, voxels with less weight count as unobserved and are decided inside /
             outside from the voxels above them. 0 (default) keeps every measurement; on the synthetic ball
@@ -108,7 +116,7 @@ class MeshConfig:
     taubin_iterations: int = 10
     taubin_lambda: float = 0.5
     taubin_mu: float = -0.53
-    target_faces: int = 0
+    target_faces: int = PLANNER_TARGET_FACES
     close_bottom: bool = True
     fill_min_weight: float = 0.0
     max_hole_vertices: int = 120

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -36,6 +37,8 @@ class MeshResult:
         watertight: every edge shared by exactly two faces with opposite directions.
         holes_filled: small boundary loops (unobserved patches) closed by a fan (open models only).
         voxels_filled_inside: unobserved voxels decided inside when closing (see :func:`fill_unobserved`).
+        full_mesh: the cleaned mesh before decimation (``mesh`` itself when not decimated).
+        timings_s: seconds per step (marching, cleanup, decimation).
     """
 
     mesh: Mesh
@@ -44,6 +47,8 @@ class MeshResult:
     watertight: bool
     holes_filled: int = 0
     voxels_filled_inside: int = 0
+    full_mesh: Mesh | None = None
+    timings_s: dict = field(default_factory=dict)
 
 
 def is_watertight(mesh: Mesh) -> bool:
@@ -103,6 +108,7 @@ def extract_mesh(volume: TSDFVolume, *, config: MeshConfig = MeshConfig(), suppo
     """
     closing = config.close_bottom and support_z is not None
     filled = 0
+    t0 = time.perf_counter()
     with _kernels.threads(threads):
         if closing:
             sdf, filled = fill_unobserved(volume.sdf, volume.weight,
@@ -119,6 +125,7 @@ def extract_mesh(volume: TSDFVolume, *, config: MeshConfig = MeshConfig(), suppo
             f"the TSDF volume ({volume.dims} voxels, {100 * volume.observed_fraction():.1f}% observed) holds no "
             "surface: no view saw anything inside the box; check the poses, the box (--box) and the depth units"
         )
+    t1 = time.perf_counter()
     mesh = remove_small_components(raw, min_fraction=config.min_component_fraction)
     bottom = None
     holes = 0
@@ -136,6 +143,12 @@ def extract_mesh(volume: TSDFVolume, *, config: MeshConfig = MeshConfig(), suppo
     else:
         mesh = taubin_smooth(mesh, iterations=config.taubin_iterations, lam=config.taubin_lambda, mu=config.taubin_mu)
         mesh, holes = fill_small_holes(mesh, max_vertices=config.max_hole_vertices)
-    mesh = decimate(mesh, target_faces=config.target_faces)
+    t2 = time.perf_counter()
+    full = mesh
+    # the bottom stays on the support plane (the object frame's z = 0 is where the object stands)
+    pinned = (full.vertices[:, 2] == float(support_z)) if closing else None
+    mesh = decimate(full, target_faces=config.target_faces, scale=volume.voxel_size_m, pinned=pinned)
+    t3 = time.perf_counter()
     return MeshResult(mesh=mesh, raw_faces=len(raw.faces), bottom=bottom, watertight=is_watertight(mesh),
-                      holes_filled=holes, voxels_filled_inside=filled)
+                      holes_filled=holes, voxels_filled_inside=filled, full_mesh=full,
+                      timings_s={"marching": t1 - t0, "cleanup": t2 - t1, "decimation": t3 - t2})

@@ -31,7 +31,9 @@ class ScanResult:
     """A scanned object model.
 
     Attributes:
-        mesh: (object frame) the cleaned, optionally watertight mesh, metres.
+        mesh: (object frame) the cleaned, optionally watertight mesh, metres, decimated to
+            ``config.mesh.target_faces`` (planner-ready; what `velvet scan` stores).
+        mesh_full: (object frame) the same before decimation (full resolution of the volume).
         T_world_object: (4, 4) the object frame in the map's world frame.
         T_world_support: (4, 4) the support frame (volume frame) in the world.
         box_min_support, box_max_support: (3,) the fused box in the support frame, metres.
@@ -48,6 +50,7 @@ class ScanResult:
     fusion: FusionResult
     meshing: MeshResult
     timings_s: dict = field(default_factory=dict)
+    mesh_full: Mesh | None = None
 
     def view_poses_object(self) -> dict[int, np.ndarray]:
         """Frame index -> (4, 4) T_object_camera of every fused view, as fused (what training must use)."""
@@ -70,7 +73,10 @@ class ScanResult:
                      "volume_m3": m.volume() if self.meshing.watertight else None, "extent_m": extent,
                      "bottom_cap_faces": None if self.meshing.bottom is None else self.meshing.bottom.faces_added,
                      "voxels_filled_inside": self.meshing.voxels_filled_inside,
-                     "holes_filled": self.meshing.holes_filled},
+                     "holes_filled": self.meshing.holes_filled,
+                     "full_resolution": None if self.mesh_full is None else {
+                         "vertices": len(self.mesh_full.vertices), "faces": len(self.mesh_full.faces),
+                         "area_m2": self.mesh_full.area()}},
             "tracking": self.fusion.tracking_report(),
             "timings_s": self.timings_s,
         }
@@ -110,13 +116,17 @@ def scan_object(dataset, views: list[tuple[int, np.ndarray]], *, T_world_marker:
     t2 = time.perf_counter()
     # the support plane is z = 0 of the volume frame (auto box: the marker plane; user box: world z = 0)
     meshing = extract_mesh(volume, config=config.mesh, support_z=0.0, threads=config.threads)
-    T_support_object = object_frame(meshing.mesh)
+    T_support_object = object_frame(meshing.mesh)  # of the stored mesh: its xy bounds are centred
     mesh_object = meshing.mesh.transformed(geometry.invert(T_support_object))
+    full_object = (mesh_object if meshing.full_mesh is None or meshing.full_mesh is meshing.mesh
+                   else meshing.full_mesh.transformed(geometry.invert(T_support_object)))
     t3 = time.perf_counter()
     T_world_object = T_world_support @ T_support_object
     recorder.mesh("world/tsdf/mesh", *(lambda m: (m.vertices, m.faces))(mesh_object.transformed(T_world_object)),
                   vertex_colors=mesh_object.vertex_colors, static=True)
-    timings = {"box": t1 - t0, "fusion": t2 - t1, "meshing": t3 - t2, **{f"fusion_{k}": v for k, v in fusion.timings_s.items()}}
+    timings = {"box": t1 - t0, "fusion": t2 - t1, "meshing": t3 - t2,
+               **{f"fusion_{k}": v for k, v in fusion.timings_s.items()},
+               **{f"meshing_{k}": v for k, v in meshing.timings_s.items()}}
     return ScanResult(mesh=mesh_object, T_world_object=T_world_object, T_world_support=T_world_support,
                       box_min_support=box.box_min, box_max_support=box.box_max, fusion=fusion, meshing=meshing,
-                      timings_s=timings)
+                      timings_s=timings, mesh_full=full_object)
