@@ -17,8 +17,9 @@ resetJointState calls, one getClosestPoints per checked link pair and per obstac
 and pairs), with the fraction of configurations on which the two agree.
 
 RRT-Connect (OMPL 2.0.1) around obstacles: the wall scene of tests/execution/test_motion.py and a
-two-box gate, --plan-seeds seeds each: success, planning / simplification / dense re-check times,
-collision checks, path lengths before and after simplification.
+two-box gate, --plan-seeds seeds each, with velvet's default simplification ("shortcut": OMPL's
+reduceVertices + ropeShortcutPath) and with OMPL's simplifyMax: success, planning / simplification /
+dense re-check times, collision checks, path lengths before and after simplification.
 
     .venv/bin/python scripts/bench_motion.py --out docs/results/bench_motion.json
 """
@@ -195,10 +196,10 @@ def bench_checks(p, n_checks: int, seed: int) -> dict:
 
 def bench_planning(p, seeds: int) -> dict:
     from velvet.execution.arm import load_robot
-    from velvet.execution.motion import CollisionChecker, plan_motion
+    from velvet.execution.motion import CollisionChecker, MotionConfig, plan_motion
 
     out = {}
-    for kind in ("wall", "gate"):
+    for kind, simplify in (("wall", "shortcut"), ("gate", "shortcut"), ("wall", "max"), ("gate", "max")):
         client = p.connect(p.DIRECT)
         try:
             arm = load_robot(client)
@@ -210,7 +211,7 @@ def bench_planning(p, seeds: int) -> dict:
             rows = []
             for seed in range(seeds):
                 t0 = time.perf_counter()
-                plan = plan_motion(checker, q_start, q_goal, seed=seed)
+                plan = plan_motion(checker, q_start, q_goal, seed=seed, config=MotionConfig(simplify=simplify))
                 rows.append({"seed": seed, "success": plan.success, "reason": plan.reason,
                              "total_s": time.perf_counter() - t0, "planning_s": plan.planning_time_s,
                              "simplify_s": plan.simplify_time_s, "recheck_s": plan.recheck_time_s,
@@ -218,7 +219,7 @@ def bench_planning(p, seeds: int) -> dict:
                              "length_rad": plan.path_length_rad,
                              "waypoints": None if plan.path is None else len(plan.path)})
             ok = [r for r in rows if r["success"]]
-            out[kind] = {"straight_line_blocked": straight_blocked, "success": len(ok), "of": seeds,
+            out[f"{kind}_simplify_{simplify}"] = {"straight_line_blocked": straight_blocked, "success": len(ok), "of": seeds,
                          "total_s": _stats([r["total_s"] for r in rows]),
                          "planning_s": _stats([r["planning_s"] for r in rows]),
                          "simplify_s": _stats([r["simplify_s"] for r in ok]),

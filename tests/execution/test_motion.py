@@ -12,7 +12,7 @@ from velvet.geometry import to_quat_xyzw
 from velvet.execution.arm import GRIPPER_LINK_NAME, ArmConfig, load_robot
 from velvet.execution.kinematics import IKConfig, fk_gripper
 from velvet.execution.motion import (CollisionChecker, CollisionConfig, MotionConfig, densify_path, plan_motion,
-                                     plan_to_pose, segment_distances)
+                                     plan_to_pose, segment_distances, time_path)
 
 pybullet = pytest.importorskip("pybullet")
 pytest.importorskip("ompl")
@@ -203,3 +203,63 @@ def test_plan_to_a_free_pose_reaches_it(scene):
     # The gripper's half-turn twin counts as the same grasp: compare the approach axis and position.
     np.testing.assert_allclose(T_reached[:3, 3], T_goal[:3, 3], atol=1e-3)
     np.testing.assert_allclose(T_reached[:3, 1], T_goal[:3, 1], atol=math.radians(0.5))
+
+
+def _held_box(arm, q, half, offset_along_approach_m: float) -> int:
+    """A free box ``offset`` ahead of the palm centre along the approach axis of the gripper at q."""
+    client = arm.client
+    T = arm.T_world_base @ fk_gripper(CONFIG, q)
+    centre = T @ np.array([0.0, offset_along_approach_m, 0.0, 1.0])
+    shape = pybullet.createCollisionShape(pybullet.GEOM_BOX, halfExtents=list(half), physicsClientId=client)
+    return pybullet.createMultiBody(0.1, shape, basePosition=centre[:3].tolist(),
+                                    baseOrientation=to_quat_xyzw(T).tolist(), physicsClientId=client)
+
+
+def test_a_held_object_moves_with_the_gripper_and_is_checked(scene):
+    arm, table, wall = scene
+    client = arm.client
+    arm.set_joints(Q_START)
+    small = _held_box(arm, Q_START, (0.02, 0.02, 0.02), 0.15)  # 10 cm below the palm face
+    long = _held_box(arm, Q_START, (0.02, 0.2, 0.02), 0.3)  # reaches 22 cm into the table
+    try:
+        pose_before = pybullet.getBasePositionAndOrientation(small, physicsClientId=client)
+        checker = CollisionChecker(arm, obstacles=[table, wall, small], attached=[small])
+        assert checker.obstacles == (table, wall)  # a held body is no obstacle of itself
+        assert checker.is_valid(Q_START)
+        hit = CollisionChecker(arm, obstacles=[table, wall], attached=[long]).first_collision(Q_START)
+        assert hit is not None and hit.kind == "attached" and hit.other == f"body {table}"
+        # Carried from start to goal around the wall: the box stays clear too (pybullet alone, 0.25 deg).
+        plan = plan_motion(checker, Q_START, Q_GOAL, seed=2)
+        assert plan.success, plan.message
+        pose_after = pybullet.getBasePositionAndOrientation(small, physicsClientId=client)
+        # Restored (pybullet keeps poses in single precision in places: ~1e-8 m).
+        np.testing.assert_allclose(pose_after[0], pose_before[0], atol=1e-6)
+        np.testing.assert_allclose(pose_after[1], pose_before[1], atol=1e-6)
+        T_gripper_box = np.linalg.inv(arm.T_world_base @ fk_gripper(CONFIG, Q_START)) @ np.array(
+            [*pose_before[0], 1.0])
+        for q in densify_path(plan.path, max_step_rad=RECHECK_STEP_RAD):
+            T = arm.T_world_base @ fk_gripper(CONFIG, q)
+            position = (T @ T_gripper_box)[:3]
+            pybullet.resetBasePositionAndOrientation(small, position.tolist(), to_quat_xyzw(T).tolist(),
+                                                     physicsClientId=client)
+            for body in (table, wall):
+                assert not pybullet.getClosestPoints(small, body, 0.0, physicsClientId=client)
+        pybullet.resetBasePositionAndOrientation(small, *pose_before, physicsClientId=client)
+    finally:
+        pybullet.removeBody(small, physicsClientId=client)
+        pybullet.removeBody(long, physicsClientId=client)
+
+
+def test_time_path_respects_the_velocity_limit():
+    path = np.array([np.zeros(7), np.r_[1.0, np.zeros(6)], np.r_[1.0, -0.5, np.zeros(5)]])
+    times, q = time_path(path, joint_velocity_rad_s=2.0, time_step_s=0.01)
+    assert times[-1] == pytest.approx(0.5 + 0.25)
+    np.testing.assert_allclose(q[-1], path[-1])
+    assert np.all(np.diff(times) > 0)
+    assert np.abs(np.diff(q, axis=0)).max() <= 2.0 * 0.01 + 1e-12
+    for waypoint in path:  # the waypoints are on the timed path
+        assert np.abs(q - waypoint).sum(axis=1).min() < 1e-12
+    with pytest.raises(ConfigError):
+        time_path(path, joint_velocity_rad_s=0.0, time_step_s=0.01)
+    with pytest.raises(ConfigError):
+        MotionConfig(simplify="fast")

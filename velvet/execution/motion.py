@@ -27,7 +27,8 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numba
@@ -37,7 +38,8 @@ from ..errors import ConfigError
 from ..grasping.gripper import belt_boxes, collision_boxes
 from .arm import (ARM_LINK_NAMES, BASE_LINK_NAME, GRIPPER_LINK_NAME, N_JOINTS, LoadedArm, arm_capsules,
                   preserved_arm_state)
-from .kinematics import IKConfig, IKResult, dh_frames, grasp_twins, solve_ik
+from ..geometry import from_quat_xyzw, to_quat_xyzw
+from .kinematics import IKConfig, IKResult, dh_frames, fk_gripper, grasp_twins, solve_ik
 
 __all__ = [
     "CollisionConfig",
@@ -46,6 +48,8 @@ __all__ = [
     "MotionConfig",
     "MotionPlan",
     "densify_path",
+    "time_path",
+    "SIMPLIFIERS",
     "plan_motion",
     "plan_to_pose",
     "segment_distances",
@@ -79,8 +83,9 @@ class Collision:
     """Why a configuration is invalid.
 
     Attributes:
-        kind: ``"self"`` (two robot links) or ``"obstacle"`` (a robot link and a world body).
-        link: the robot link's URDF name.
+        kind: ``"self"`` (two robot links), ``"obstacle"`` (a robot link and a world body) or
+            ``"attached"`` (a held body and a world body or an arm link).
+        link: the robot link's URDF name (``"body <id>"`` of the held body for ``"attached"``).
         other: the other robot link's name, or ``"body <id>"`` for an obstacle.
         distance_m: their distance (negative: penetration), below the applicable margin.
     """
@@ -197,6 +202,11 @@ def _self_distances_kernel(q, dh_d, dh_a, dh_alpha, T_flange_gripper, shape_fram
     return out
 
 
+def _base_pose(p, client: int, body: int) -> np.ndarray:
+    position, quat = p.getBasePositionAndOrientation(body, physicsClientId=client)
+    return from_quat_xyzw(np.array(quat), np.array(position))
+
+
 class CollisionChecker:
     """Validity of arm configurations against themselves and the world (see the module docstring).
 
@@ -206,18 +216,23 @@ class CollisionChecker:
         config: margins.
         gripper_may_touch: obstacle bodies the gripper links may touch (the object being grasped, at
             the grasp pose); the arm links are still checked against them.
+        attached: bodies held by the gripper (a grasped object being carried): they move with the
+            gripper frame, keeping the pose they have now relative to it, and are checked against the
+            obstacles and the arm links (not the gripper's) with the obstacle margin. Checking moves
+            them in the client: wrap direct calls in :meth:`preserved_state` (the planner does).
 
     Attributes:
         checks: number of configurations checked so far.
     """
 
     def __init__(self, arm: LoadedArm, *, obstacles: Sequence[int] = (), config: CollisionConfig | None = None,
-                 gripper_may_touch: Sequence[int] = ()) -> None:
+                 gripper_may_touch: Sequence[int] = (), attached: Sequence[int] = ()) -> None:
         import pybullet as p
 
         self.arm = arm
         self.config = config or CollisionConfig()
-        self.obstacles = tuple(int(b) for b in obstacles)
+        self.attached = tuple(int(b) for b in attached)
+        self.obstacles = tuple(int(b) for b in obstacles if int(b) not in self.attached)
         self.gripper_may_touch = frozenset(int(b) for b in gripper_may_touch)
         self.checks = 0
         cfg = arm.config
@@ -257,6 +272,9 @@ class CollisionChecker:
         self._dh_alpha = np.array(cfg.dh_alpha_rad)
         self._pair_a, self._pair_b = self._pair_a.astype(np.int64), self._pair_b.astype(np.int64)
         self._p = p
+        # Held bodies keep their current pose relative to the gripper frame.
+        T_palm_world = np.linalg.inv(T_world_palm)
+        self._T_gripper_attached = [T_palm_world @ _base_pose(p, arm.client, b) for b in self.attached]
 
     # -- geometry --------------------------------------------------------------------------------
     def _segments_base(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -320,7 +338,41 @@ class CollisionChecker:
                     continue
                 name = next(n for n, i in arm.link_index.items() if i == link)
                 return Collision("obstacle", name, f"body {body}", float(pt[8]))
+        if self.attached:
+            return self._attached_collision(q, margin)
         return None
+
+    def _attached_collision(self, q: np.ndarray, margin: float) -> Collision | None:
+        p, arm = self._p, self.arm
+        T_world_gripper = arm.T_world_base @ fk_gripper(arm.config, q)
+        for body, T_gripper_body in zip(self.attached, self._T_gripper_attached):
+            T = T_world_gripper @ T_gripper_body
+            p.resetBasePositionAndOrientation(body, T[:3, 3].tolist(), to_quat_xyzw(T).tolist(),
+                                              physicsClientId=arm.client)
+        for body in self.attached:
+            for other in self.obstacles:
+                points = p.getClosestPoints(body, other, margin, physicsClientId=arm.client)
+                if points:
+                    return Collision("attached", f"body {body}", f"body {other}", float(min(pt[8] for pt in points)))
+            for pt in p.getClosestPoints(body, arm.body, margin, physicsClientId=arm.client):
+                if pt[4] not in self._gripper_link_indices:
+                    name = next(n for n, i in arm.link_index.items() if i == pt[4])
+                    return Collision("attached", f"body {body}", name, float(pt[8]))
+        return None
+
+    @contextmanager
+    def preserved_state(self) -> Iterator[None]:
+        """Restore the arm joints and the attached bodies' poses and velocities on exit."""
+        p, client = self._p, self.arm.client
+        saved = [(b, p.getBasePositionAndOrientation(b, physicsClientId=client),
+                  p.getBaseVelocity(b, physicsClientId=client)) for b in self.attached]
+        with preserved_arm_state(self.arm):
+            try:
+                yield
+            finally:
+                for body, (position, quat), (linear, angular) in saved:
+                    p.resetBasePositionAndOrientation(body, position, quat, physicsClientId=client)
+                    p.resetBaseVelocity(body, linear, angular, physicsClientId=client)
 
     def is_valid(self, q: np.ndarray) -> bool:
         """True if ``q`` (7,) rad keeps every margin."""
@@ -352,7 +404,35 @@ def densify_path(path: np.ndarray, *, max_step_rad: float) -> np.ndarray:
     return np.concatenate(out)
 
 
+def time_path(path: np.ndarray, *, joint_velocity_rad_s: float | np.ndarray,
+              time_step_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """A (K, 7) joint path timed for execution: each segment at constant joint velocities, as fast as
+    the joint that moves most relative to its velocity limit allows (rad/s, scalar or (7,)).
+
+    Returns ``(times_s (M,), q (M, 7))`` sampled every ``time_step_s`` (the simulation's step), the
+    waypoints included; ``times_s[-1]`` is the duration. Velocities jump at waypoints (position
+    control in the simulation follows them; no acceleration limits are modelled).
+    """
+    path = np.asarray(path, dtype=np.float64)
+    limit = np.broadcast_to(np.asarray(joint_velocity_rad_s, dtype=np.float64), (path.shape[1],))
+    if time_step_s <= 0 or np.any(limit <= 0):
+        raise ConfigError("time_path: time_step_s and joint_velocity_rad_s must be positive")
+    times, qs, t = [np.zeros(1)], [path[:1]], 0.0
+    for a, b in zip(path[:-1], path[1:]):
+        duration = float(np.max(np.abs(b - a) / limit))
+        n = max(1, int(math.ceil(duration / time_step_s)))
+        f = np.arange(1, n + 1) / n
+        times.append(t + f * duration)
+        qs.append(a + f[:, None] * (b - a))
+        t += duration
+    return np.concatenate(times), np.concatenate(qs)
+
+
 # ---------------------------------------------------------------------------------------- planning
+
+
+#: Path simplification choices of MotionConfig.simplify.
+SIMPLIFIERS = ("shortcut", "max", "none")
 
 
 @dataclass(frozen=True)
@@ -366,8 +446,11 @@ class MotionConfig:
             link 1 m from the joint moves 2 cm between checks at most, and the re-check below catches
             what falls between.
         range_rad: RRT-Connect's extension length (0: OMPL's default, 20 % of the space's extent).
-        simplify: run OMPL's path simplifier (shortcutting, vertex reduction, smoothing) without a
-            time limit, so that it is deterministic.
+        simplify: ``"shortcut"``: OMPL's reduceVertices then ropeShortcutPath; ``"max"``: OMPL's
+            simplifyMax (shortcuts, vertex reduction, B-spline smoothing); ``"none"``. On the
+            bench_motion wall / gate scenes (median of 10 seeds, docs/results/bench_motion.json)
+            "shortcut" took 0.07 / 0.14 s for paths of 2.6 / 4.1 rad, "max" 0.18 / 0.61 s for
+            3.1 / 4.6 rad. None of them takes a time limit, so a plan is deterministic.
         recheck_step_rad: dense re-check of the returned path: largest single-joint change between
             checked states (0.5 deg, finer than the planner's own edge checks).
         ik: inverse kinematics settings for :func:`plan_to_pose`.
@@ -376,7 +459,7 @@ class MotionConfig:
     time_limit_s: float = 5.0
     edge_step_rad: float = 0.02
     range_rad: float = 0.0
-    simplify: bool = True
+    simplify: str = "shortcut"
     recheck_step_rad: float = math.radians(0.5)
     ik: IKConfig = IKConfig()
 
@@ -384,6 +467,8 @@ class MotionConfig:
         if self.time_limit_s <= 0 or self.edge_step_rad <= 0 or self.recheck_step_rad <= 0 or self.range_rad < 0:
             raise ConfigError("MotionConfig: time_limit_s, edge_step_rad and recheck_step_rad must be > 0, "
                               "range_rad >= 0")
+        if self.simplify not in SIMPLIFIERS:
+            raise ConfigError(f"MotionConfig.simplify: {self.simplify!r} is not one of {', '.join(SIMPLIFIERS)}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -465,7 +550,7 @@ def plan_motion(checker: CollisionChecker, q_start: np.ndarray, q_goal: np.ndarr
         if np.any(q < lower - 1e-9) or np.any(q > upper + 1e-9):
             raise ConfigError(f"plan_motion: the {name} configuration {np.round(q, 4).tolist()} is outside the "
                               f"joint limits; clip it or solve IK again")
-    with preserved_arm_state(arm):
+    with checker.preserved_state():
         hit = checker.first_collision(q_start)
         if hit is not None:
             return _failed("start_in_collision", f"the start configuration collides ({hit.link} with {hit.other})",
@@ -512,14 +597,20 @@ def plan_motion(checker: CollisionChecker, q_start: np.ndarray, q_goal: np.ndarr
         def states(path) -> np.ndarray:
             return np.array([[path.getState(k)[i] for i in range(N_JOINTS)] for k in range(path.getStateCount())])
 
-        raw = states(setup.getSolutionPath())
+        solution = setup.getSolutionPath()
+        raw = states(solution)
         simplify_time = 0.0
         candidates = [raw]
-        if config.simplify:
+        if config.simplify != "none":
             t0 = time.perf_counter()
-            setup.simplifySolution()
+            simplifier = og.PathSimplifier(info)
+            if config.simplify == "max":
+                simplifier.simplifyMax(solution)
+            else:
+                simplifier.reduceVertices(solution)
+                simplifier.ropeShortcutPath(solution)
             simplify_time = time.perf_counter() - t0
-            candidates.insert(0, states(setup.getSolutionPath()))
+            candidates.insert(0, states(solution))
         t0 = time.perf_counter()
         for path in candidates:
             path[0], path[-1] = q_start, q_goal  # exact end points (OMPL stores them in double anyway)
@@ -546,13 +637,11 @@ def plan_to_pose(checker: CollisionChecker, q_start: np.ndarray, T_world_gripper
     config = config or MotionConfig()
     arm = checker.arm
     q_start = np.asarray(q_start, dtype=np.float64)
-    from .kinematics import fk_gripper
-
     R_world_current = arm.T_world_base[:3, :3] @ fk_gripper(arm.config, q_start)[:3, :3]
     targets = grasp_twins(T_world_gripper, R_world_current) if try_twin else np.asarray(T_world_gripper)[None]
     start = time.perf_counter()
     results = []
-    with preserved_arm_state(arm):
+    with checker.preserved_state():
         for target in targets:
             result = solve_ik(arm, target, rng=rng, config=config.ik, q_seed=q_start, is_valid=checker.is_valid)
             results.append(result)
