@@ -46,7 +46,7 @@ def test_free_closing_is_symmetric_keeps_the_distal_phalanges_extended_and_ends_
         worst_gap, worst_distal = 0.0, 0.0
         for _ in range(30):
             world.step(4)
-            states = world.bullet.getJointStates(gripper.body_id, gripper._proximal)
+            states = world.bullet.getJointStates(gripper.body_id, gripper.proximal_joints)
             worst_gap = max(worst_gap, abs(states[0][0] - states[1][0]))
             worst_distal = max(worst_distal, max(abs(d) for d in gripper.distal_rad))
         result = gripper.close()
@@ -111,7 +111,7 @@ def test_a_belt_pulls_a_pressed_box_at_the_belt_speed_beyond_its_joint_travel():
         limit_seen = 0.0
         for _ in range(world.steps_for(duration)):
             press_and_step(1)
-            q = [s[0] for s in world.bullet.getJointStates(gripper.body_id, gripper._belts)]
+            q = [s[0] for s in world.bullet.getJointStates(gripper.body_id, gripper.belt_joints)]
             limit_seen = max(limit_seen, max(abs(v) for v in q))
         moved = start - along_phalanx()  # towards the proximal joint, i.e. the palm
         travel = gripper.belt_travel_m - travel_start

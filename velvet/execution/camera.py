@@ -16,7 +16,8 @@ on the palm's face 9 cm off the fingers' plane along the gripper's +z, so the fi
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -26,6 +27,10 @@ from ..mesh import Mesh
 from .gripper_sim import SimulatedGripper
 from .objects import SimObject
 from .world import SimWorld
+
+if TYPE_CHECKING:  # the renderer and the sensor model load numba: imported when a camera is made
+    from ..datasets.synth.sensor import SensorConfig
+    from ..render import RenderConfig
 
 __all__ = ["WristCameraConfig", "WristFrame", "WristCamera", "default_T_gripper_camera"]
 
@@ -50,16 +55,16 @@ class WristCameraConfig:
     Attributes:
         T_gripper_camera: (4, 4) row-major as 16 floats: the camera in the gripper frame (default:
             :func:`default_T_gripper_camera`).
-        sensor: the synthetic sensor model (velvet.datasets.synth.sensor.SensorConfig; its
-            ``enabled=False`` gives exact depth).
-        render: rendering options (velvet.render.RenderConfig).
+        sensor: the synthetic sensor model (None: ``SensorConfig()``; ``SensorConfig(enabled=False)``
+            gives exact depth).
+        render: rendering options (None: ``RenderConfig()``).
         show_gripper: render the gripper's palm and phalanges (they occlude the view).
         depth_unit_m: storage unit the depth is later rounded to (budgeted into the noise).
     """
 
     T_gripper_camera: tuple[float, ...] = tuple(default_T_gripper_camera().reshape(-1))
-    sensor: object = None
-    render: object = None
+    sensor: "SensorConfig | None" = None
+    render: "RenderConfig | None" = None
     show_gripper: bool = True
     depth_unit_m: float = 0.001
 
@@ -89,7 +94,7 @@ class WristFrame:
     sim_time_s: float
 
 
-def _plain_texture(mesh: Mesh, rgb) -> "object":
+def _plain_texture(mesh: Mesh, rgb: tuple[int, int, int]):
     from ..render import Texture
 
     normals = mesh.face_normals()
@@ -119,8 +124,6 @@ class WristCamera:
         gripper: the gripper the camera is mounted on.
         camera: intrinsics (default: the Xtion's, velvet.datasets.synth.generate.xtion_camera).
         config: mount, sensor and rendering settings.
-        textures: optional ``{object name: velvet.render.Texture}`` (e.g. from the synthetic
-            generator); other objects use their vertex colours or grey.
     """
 
     def __init__(self, world: SimWorld, gripper: SimulatedGripper, *, camera: PinholeCamera | None = None,
@@ -140,7 +143,7 @@ class WristCamera:
         self._table = Surface(table.vertices, table.faces, _plain_texture(table, (150, 120, 90)), 0)
         self._gripper_parts: list[tuple[int, object]] = []
         if config.show_gripper:
-            links = {name: index for index, name in gripper._link_names.items()}
+            links = {name: index for index, name in gripper.link_names.items()}
             for box in collision_boxes(gripper.model):
                 mesh = _box_mesh(np.array(box.center_link), np.array(box.half_extents))
                 prefixed = box.link if box.link in links else gripper.joints.palm_link if box.link == "palm" else None
@@ -150,7 +153,8 @@ class WristCamera:
                 self._gripper_parts.append((links[prefixed], surface))
 
     def add_object(self, obj: SimObject, *, texture=None) -> int:
-        """Render ``obj`` from now on; returns its label (1, 2, ...)."""
+        """Render ``obj`` from now on, with ``texture`` (a velvet.render.Texture of its mesh, e.g. from
+        velvet.datasets.synth.objects.make_object) or its vertex colours / grey; returns its label (1, 2, ...)."""
         label = len(self._objects) + 1
         tex = _plain_texture(obj.mesh, (170, 170, 170)) if texture is None else texture
         self._objects.append((obj, self._Surface(obj.mesh.vertices, obj.mesh.faces, tex, label)))

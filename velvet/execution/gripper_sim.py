@@ -244,6 +244,26 @@ class SimulatedGripper:
         self.set_belts(BeltMode.HOLD)
         world.add_controller(self)
 
+    @property
+    def proximal_joints(self) -> tuple[int, int]:
+        """Joint indices (= child link indices) of the (plus, minus) proximal joints."""
+        return tuple(self._proximal)
+
+    @property
+    def distal_joints(self) -> tuple[int, int]:
+        """Joint indices (= child link indices) of the (plus, minus) distal joints."""
+        return tuple(self._distal)
+
+    @property
+    def belt_joints(self) -> tuple[int, int, int, int]:
+        """Joint indices of the belts, in the order of ``joints.belts``."""
+        return tuple(self._belts)
+
+    @property
+    def link_names(self) -> dict[int, str]:
+        """``{link index: name}`` of the gripper's links (the palm as -1 when it is the base)."""
+        return dict(self._link_names)
+
     # -- setup ------------------------------------------------------------------------------------
     def _apply_contact_parameters(self) -> None:
         c = self.world.contact
