@@ -11,8 +11,8 @@ from velvet.errors import ConfigError
 from velvet.geometry import to_quat_xyzw
 from velvet.execution.arm import GRIPPER_LINK_NAME, ArmConfig, load_robot
 from velvet.execution.kinematics import IKConfig, fk_gripper
-from velvet.execution.motion import (CollisionChecker, CollisionConfig, MotionConfig, densify_path, plan_motion,
-                                     plan_to_pose, segment_distances, time_path)
+from velvet.execution.motion import (CollisionChecker, CollisionConfig, MotionConfig, densify_path, linear_move,
+                                     plan_motion, plan_to_pose, segment_distances, time_path)
 
 pybullet = pytest.importorskip("pybullet")
 pytest.importorskip("ompl")
@@ -263,3 +263,31 @@ def test_time_path_respects_the_velocity_limit():
         time_path(path, joint_velocity_rad_s=0.0, time_step_s=0.01)
     with pytest.raises(ConfigError):
         MotionConfig(simplify="fast")
+
+
+def test_linear_move_keeps_the_gripper_on_the_line_and_stops_at_the_table(scene):
+    arm, table, _ = scene
+    checker = CollisionChecker(arm, obstacles=[table])
+    q = Q_MIDDLE + np.array([0.3, 0, 0, 0, 0, 0, 0])  # away from the wall
+    T_start = arm.T_world_base @ fk_gripper(CONFIG, q)
+    down = T_start.copy()
+    down[2, 3] -= 0.10
+    move = linear_move(checker, q, down)
+    assert move.success and move.fraction == 1.0, move.message
+    T = arm.T_world_base @ fk_gripper(CONFIG, move.path)
+    # On the vertical line through the start, orientation unchanged, descending monotonically.
+    np.testing.assert_allclose(T[:, :2, 3], np.broadcast_to(T_start[:2, 3], (len(T), 2)), atol=1e-3)
+    assert np.all(np.diff(T[:, 2, 3]) < 0) and T[-1, 2, 3] == pytest.approx(down[2, 3], abs=1e-3)
+    for Tk in T:
+        assert np.linalg.norm(Tk[:3, :3] - T_start[:3, :3]) < math.radians(0.5)
+    # 35 cm down would push the fingers into the table (the palm starts 28 cm above it).
+    deep = T_start.copy()
+    deep[2, 3] -= 0.35
+    move = linear_move(checker, q, deep)
+    assert not move.success and move.reason == "collision" and move.collision.other == f"body {table}"
+    assert 0.0 < move.fraction < 1.0
+    # 1.5 m sideways leaves the workspace on the way.
+    far = T_start.copy()
+    far[1, 3] += 1.5
+    move = linear_move(checker, q, far)
+    assert not move.success and move.reason in ("lost_line", "discontinuous") and move.fraction < 1.0

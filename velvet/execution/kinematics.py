@@ -46,6 +46,7 @@ __all__ = [
     "IKConfig",
     "IKResult",
     "solve_ik",
+    "refine_ik",
     "pybullet_ik_once",
     "wrist_reach_bounds",
     "grasp_twins",
@@ -291,6 +292,18 @@ def _refine_dls(config: ArmConfig, q: np.ndarray, T_base_target: np.ndarray, ik:
         if largest > ik.dls_max_step_rad:
             dq *= ik.dls_max_step_rad / largest
         q = np.clip(q + dq, lower, upper)
+
+
+def refine_ik(config: ArmConfig, q: np.ndarray, T_base_gripper: np.ndarray, *,
+              ik: IKConfig | None = None) -> tuple[np.ndarray, float, float]:
+    """Damped least squares from ``q`` (7,) towards the gripper pose ``T_base_gripper`` (base frame),
+    within the joint limits: ``(q, position_error_m, orientation_error_rad)``. Local: for following a
+    path of nearby poses (a straight approach) from the previous solution, not for far targets."""
+    ik = ik or IKConfig()
+    q = np.clip(np.asarray(q, dtype=np.float64), config.lower, config.upper)
+    q, position_error, orientation_error, _ = _refine_dls(config, q, np.asarray(T_base_gripper, dtype=np.float64),
+                                                          ik, config.lower, config.upper)
+    return q, position_error, orientation_error
 
 
 def pybullet_ik_once(arm: LoadedArm, T_world_gripper: np.ndarray, q_seed: np.ndarray, *,

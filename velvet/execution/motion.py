@@ -52,6 +52,8 @@ __all__ = [
     "SIMPLIFIERS",
     "plan_motion",
     "plan_to_pose",
+    "LinearMove",
+    "linear_move",
     "segment_distances",
 ]
 
@@ -426,6 +428,80 @@ def time_path(path: np.ndarray, *, joint_velocity_rad_s: float | np.ndarray,
         qs.append(a + f[:, None] * (b - a))
         t += duration
     return np.concatenate(times), np.concatenate(qs)
+
+
+# ---------------------------------------------------------------------------------- straight moves
+
+
+@dataclass(frozen=True, eq=False)
+class LinearMove:
+    """Outcome of :func:`linear_move`.
+
+    Attributes:
+        success: the gripper follows the straight line to the goal, collision-free on the dense check.
+        reason: ``"ok"``, ``"lost_line"`` (no joint solution within tolerance near the previous one:
+            a joint limit or the workspace boundary), ``"discontinuous"`` (a step needs a joint jump
+            larger than ``max_joint_step_rad``: a wrist flip through a singularity), ``"collision"``.
+        path: (K, 7) joint waypoints from q_start, one per line sample (None on failure).
+        fraction: the part of the line (0..1) that was followed before it failed (1 on success).
+        collision: the collision for ``"collision"``.
+        message: one line for people.
+    """
+
+    success: bool
+    reason: str
+    path: np.ndarray | None
+    fraction: float
+    collision: Collision | None
+    message: str
+
+
+def linear_move(checker: CollisionChecker, q_start: np.ndarray, T_world_goal: np.ndarray, *,
+                step_m: float = 0.005, step_rad: float = math.radians(2.0), max_joint_step_rad: float = 0.2,
+                recheck_step_rad: float = math.radians(0.5), ik: IKConfig | None = None) -> LinearMove:
+    """Joint waypoints that move the gripper on a straight line (slerp for the rotation) from its pose
+    at ``q_start`` to ``T_world_goal``: the approach from a pre-grasp to a grasp, or a lift.
+
+    Each line sample (at most ``step_m`` / ``step_rad`` apart) is solved by damped least squares from
+    the previous waypoint (so the arm moves continuously) and must be within the IK tolerances; the
+    waypoints and the motion between them (``recheck_step_rad``) must be collision-free for
+    ``checker`` (build it with ``gripper_may_touch`` for the object being grasped). The arm's state is
+    restored afterwards.
+    """
+    from ..geometry import interpolate, invert, rotation_distance, translation_distance
+    from .kinematics import refine_ik
+
+    ik = ik or IKConfig()
+    arm = checker.arm
+    cfg = arm.config
+    q = np.asarray(q_start, dtype=np.float64).reshape(N_JOINTS)
+    T_world_start = arm.T_world_base @ fk_gripper(cfg, q)
+    T_world_goal = np.asarray(T_world_goal, dtype=np.float64)
+    n = max(1, int(math.ceil(max(translation_distance(T_world_start, T_world_goal) / step_m,
+                                 rotation_distance(T_world_start, T_world_goal) / step_rad))))
+    T_base_world = invert(arm.T_world_base)
+    waypoints = [q]
+    for k in range(1, n + 1):
+        T_target = T_base_world @ interpolate(T_world_start, T_world_goal, k / n)
+        q_next, position_error, orientation_error = refine_ik(cfg, waypoints[-1], T_target, ik=ik)
+        fraction = (k - 1) / n
+        if position_error > ik.position_tolerance_m or orientation_error > ik.orientation_tolerance_rad:
+            return LinearMove(False, "lost_line", None, fraction, None,
+                              f"no joint solution near the previous one at {100 * k / n:.0f} % of the line "
+                              f"({1e3 * position_error:.1f} mm, {math.degrees(orientation_error):.1f} deg off)")
+        jump = float(np.abs(q_next - waypoints[-1]).max())
+        if jump > max_joint_step_rad:
+            return LinearMove(False, "discontinuous", None, fraction, None,
+                              f"a joint jumps {math.degrees(jump):.0f} deg at {100 * k / n:.0f} % of the line")
+        waypoints.append(q_next)
+    path = np.array(waypoints)
+    with checker.preserved_state():
+        hit = checker.first_collision_on_path(path, max_step_rad=recheck_step_rad)
+    if hit is not None:
+        segment, collision = hit
+        return LinearMove(False, "collision", None, segment / n, collision,
+                          f"{collision.link} hits {collision.other} at {100 * segment / n:.0f} % of the line")
+    return LinearMove(True, "ok", path, 1.0, None, f"{n} steps along {translation_distance(T_world_start, T_world_goal):.3f} m")
 
 
 # ---------------------------------------------------------------------------------------- planning
