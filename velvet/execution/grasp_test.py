@@ -194,8 +194,9 @@ def grasp_outcome(mesh: Mesh, T_object_gripper: np.ndarray, alpha_rad: float, *,
         T_world_gripper = T_world_object @ T_grasp
         gripper, base = add_floating_gripper(world, T_world_gripper, alpha_rad, model=model, config=c.gripper)
         run = _Run(world, obj, gripper, base, c)
-        clearance = min(world.closest_distance(gripper.body_id, obj.body_id),
-                        world.closest_distance(gripper.body_id, world.table_id))
+        clearance_object = world.closest_distance(gripper.body_id, obj.body_id)
+        clearance_table = world.closest_distance(gripper.body_id, world.table_id)
+        clearance = min(clearance_object, clearance_table)
         phase_times["setup"] = world.sim_time_s
 
         def finish(success: bool, reason: str | None, phase: str | None, result=None, contacts_grasp=None):
@@ -214,7 +215,8 @@ def grasp_outcome(mesh: Mesh, T_object_gripper: np.ndarray, alpha_rad: float, *,
             return out
 
         if clearance < -c.penetration_tolerance_m:
-            return finish(False, f"starts {-clearance * 1000:.1f} mm deep in the object or the table "
+            where = "the object" if clearance_object <= clearance_table else "the table"
+            return finish(False, f"starts {-clearance * 1000:.1f} mm deep in {where} "
                                  f"(tolerance {c.penetration_tolerance_m * 1000:.1f} mm)", "setup")
         t0 = world.sim_time_s
         result = gripper.grasp(object_body=obj.body_id, pull_in=c.pull_in, max_close_s=c.max_close_s)
@@ -229,7 +231,10 @@ def grasp_outcome(mesh: Mesh, T_object_gripper: np.ndarray, alpha_rad: float, *,
                 why = "stalled below the current threshold"
             return finish(False, why, "close", result, contacts)
         if contacts.points == 0:
-            return finish(False, "fingers stalled without touching the object", "close", result, contacts)
+            on_table = gripper.contacts_with(world.table_id).points > 0
+            why = "fingers stalled on the table, not on the object" if on_table else \
+                "fingers stalled without touching the object"
+            return finish(False, why, "close", result, contacts)
         run.T_gripper_object_ref = run.relative()
         check_every = world.steps_for(0.05)
 
