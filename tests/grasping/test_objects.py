@@ -104,3 +104,34 @@ def test_grid_energy_tracks_the_exact_energy_on_legal_states():
     error = np.abs(problem.energy(states, chains) - exact)[near]
     assert np.percentile(error, 90) <= ENERGY_P90
     assert np.percentile(error, 99) <= ENERGY_P99
+
+
+#: The working copy of a 20k-face sphere simplified to 2k faces stays within this of the full
+#: mesh (quadric decimation keeps vertices near the surface; the sagitta of a 4.8 mm facet on a
+#: 4 cm sphere is ~0.1 mm, plus the vertices' own moves: measured 0.30 mm).
+SIMPLIFIED_SPHERE_DEVIATION_M = 5e-4
+
+
+def test_a_large_mesh_is_planned_on_a_simplified_working_copy():
+    from velvet.grasping.objects import ObjectGeometryConfig, simplify_for_planning
+
+    radius = 0.04
+    tm = trimesh.creation.icosphere(subdivisions=5, radius=radius)  # 20 480 faces
+    config = ObjectGeometryConfig(planning_faces=2000)
+    geometry = prepare_object(Mesh(tm.vertices, tm.faces), name="sphere", config=config)
+    assert len(geometry.mesh.faces) <= 2000 < geometry.source_faces == len(tm.faces)
+    assert any("simplification" in r for r in geometry.repairs)
+    copy = trimesh.Trimesh(geometry.mesh.vertices, geometry.mesh.faces, process=False)
+    assert copy.is_watertight and copy.is_winding_consistent
+    # Its deviation is measured, small, and the copy lies on the analytic sphere within it.
+    assert 0 < geometry.simplification_error_m <= SIMPLIFIED_SPHERE_DEVIATION_M
+    r = np.linalg.norm(geometry.mesh.vertices, axis=1)
+    assert np.abs(r - radius).max() <= SIMPLIFIED_SPHERE_DEVIATION_M
+    # Inside/outside and distances come from the copy: a point 2 mm out is 2 mm out.
+    p = np.array([[0.0, 0.0, radius + 0.002], [0.0, 0.0, radius - 0.002]])
+    np.testing.assert_allclose(geometry.signed_distance(p), [0.002, -0.002], atol=SIMPLIFIED_SPHERE_DEVIATION_M)
+    # planning_faces = 0, or a mesh already small enough, keeps the full mesh.
+    mesh = Mesh(tm.vertices, tm.faces)
+    for faces in (0, len(tm.faces)):
+        kept, error, note = simplify_for_planning(mesh, config=ObjectGeometryConfig(planning_faces=faces))
+        assert kept is mesh and error == 0.0 and note is None

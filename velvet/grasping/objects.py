@@ -28,6 +28,9 @@ __all__ = ["ObjectGeometryConfig", "ObjectGeometry", "repair_mesh", "prepare_obj
 
 log = logging.getLogger(__name__)
 
+#: Hull face normals per block in :func:`min_width_m` (bounds its temporary to ~8 MB per 1000 hull vertices).
+MIN_WIDTH_CHUNK = 1024
+
 
 @dataclass(frozen=True)
 class ObjectGeometryConfig:
@@ -56,6 +59,18 @@ class ObjectGeometryConfig:
             it the transform's error of up to about a voxel is 1 in E per contact at s = 3 mm).
         support_plane: the object rests on a table at its lowest point (the scan's object frame: z up,
             base on the table); grasps must not put the gripper below that plane.
+        planning_faces: a (repaired) mesh with more faces is simplified to about this many (open3d
+            quadric decimation) for the planner's own working copy: every query (distance grid,
+            closest points, winding number, the exact collision check's vertex and edge tests) then
+            runs on the copy, whose cost grows with the face count (``velvet scan`` stores
+            200k-400k faces). 0 = never simplify. Why 20 000 (scripts/bench_planner.py,
+            "simplification"): on marched scans of the paper's five objects (245k-395k faces) the
+            copy deviates by at most ``simplification_error_m`` (measured <= 0.3 mm, far below the
+            2 mm collision tolerance), and the energies of planned grasps recomputed on the full
+            mesh differ by a median of about 0.01-0.1 (E_max = 20).
+        max_simplification_error_m: the copy is used only if the full mesh's vertices lie within
+            this distance of it (1 mm: half the collision tolerance); otherwise the full mesh is
+            kept (and a log line says why).
     """
 
     repair: bool = True
@@ -67,6 +82,8 @@ class ObjectGeometryConfig:
     sdf_exact_band_voxels: float = 2.5
     sdf_exact_outside_m: float = 0.03
     support_plane: bool = True
+    planning_faces: int = 20_000
+    max_simplification_error_m: float = 0.001
 
 
 def repair_mesh(mesh: Mesh, *, config: ObjectGeometryConfig = ObjectGeometryConfig(),
@@ -144,8 +161,12 @@ def min_width_m(vertices: np.ndarray) -> float:
         return 0.0
     normals = hull.equations[:, :3]
     points = vertices[hull.vertices]
-    proj = points @ normals.T
-    return float((proj.max(axis=0) - proj.min(axis=0)).min())
+    # In chunks of normals: a (hull vertices x hull faces) matrix of a round scan is gigabytes.
+    width = np.inf
+    for start in range(0, len(normals), MIN_WIDTH_CHUNK):
+        proj = points @ normals[start:start + MIN_WIDTH_CHUNK].T
+        width = min(width, float((proj.max(axis=0) - proj.min(axis=0)).min()))
+    return width
 
 
 @dataclass(eq=False)
@@ -164,6 +185,9 @@ class ObjectGeometry:
         sdf_origin / sdf_voxel_m / sdf_values: signed-distance grid (negative inside), (nx, ny, nz)
             float64 samples at ``origin + voxel * index``.
         nthreads: threads for open3d queries (0 = all cores; 1 inside a process pool).
+        source_faces: faces of the repaired mesh before simplification (``len(mesh.faces)`` if none).
+        simplification_error_m: largest distance (m) of a vertex of the repaired full mesh from the
+            working copy or of a vertex of the copy from the full mesh (0 without simplification).
     """
 
     name: str
@@ -178,6 +202,8 @@ class ObjectGeometry:
     sdf_voxel_m: float
     sdf_values: np.ndarray
     nthreads: int = 0
+    source_faces: int = 0
+    simplification_error_m: float = 0.0
     _scene: object = field(default=None, repr=False)
     _winding: WindingTree | None = field(default=None, repr=False)
     closest_point_queries: int = 0
@@ -277,14 +303,66 @@ class ObjectGeometry:
         self.sdf_far_m = float(self.sdf_values.max())
 
 
+def _distance_to_mesh(mesh: Mesh, points: np.ndarray, nthreads: int) -> np.ndarray:
+    """(N,) unsigned distance (m) of (N, 3) points to ``mesh`` (open3d)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene(nthreads=nthreads)
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
+                        o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+    return scene.compute_distance(o3d.core.Tensor(points.astype(np.float32)), nthreads=nthreads).numpy()
+
+
+def simplify_for_planning(mesh: Mesh, *, config: ObjectGeometryConfig, name: str = "object",
+                          nthreads: int = 0) -> tuple[Mesh, float, str | None]:
+    """The planner's working copy of a repaired mesh: quadric-decimated to about
+    ``config.planning_faces`` faces when it has more (see :class:`ObjectGeometryConfig`).
+
+    Returns ``(mesh, error_m, note)``: the copy (or ``mesh`` itself), the largest vertex distance
+    between the two (both ways), and a line for the repair log (None if unchanged).
+    """
+    import open3d as o3d
+
+    if config.planning_faces <= 0 or len(mesh.faces) <= config.planning_faces:
+        return mesh, 0.0, None
+    o3d_mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices),
+                                         o3d.utility.Vector3iVector(mesh.faces.astype(np.int32)))
+    o3d_mesh = o3d_mesh.simplify_quadric_decimation(int(config.planning_faces))
+    o3d_mesh.remove_unreferenced_vertices()
+    simplified = Mesh(np.asarray(o3d_mesh.vertices), np.asarray(o3d_mesh.triangles))
+    try:
+        simplified, _ = repair_mesh(simplified, config=config, name=name)
+    except PlanningError as error:
+        log.warning("object %r: keeping the full %d-face mesh, its simplification is unusable: %s", name,
+                    len(mesh.faces), error)
+        return mesh, 0.0, None
+    # Both ways: the original's vertices from the copy and the copy's vertices from the original.
+    error_m = float(max(_distance_to_mesh(simplified, mesh.vertices, nthreads).max(),
+                        _distance_to_mesh(mesh, simplified.vertices, nthreads).max()))
+    if error_m > config.max_simplification_error_m:
+        log.warning("object %r: keeping the full %d-face mesh, its %d-face simplification is %.2f mm off "
+                    "(limit %.2f mm)", name, len(mesh.faces), len(simplified.faces), 1000 * error_m,
+                    1000 * config.max_simplification_error_m)
+        return mesh, 0.0, None
+    note = (f"planning on a {len(simplified.faces)}-face simplification of the {len(mesh.faces)}-face mesh "
+            f"(max deviation {1000 * error_m:.2f} mm)")
+    return simplified, error_m, note
+
+
 def prepare_object(mesh: Mesh, *, name: str = "object",
                    config: ObjectGeometryConfig = ObjectGeometryConfig(), nthreads: int = 0) -> ObjectGeometry:
-    """Repair ``mesh`` (or refuse it) and build the query structures for planning."""
+    """Repair ``mesh`` (or refuse it), simplify a large one (the planner's working copy, see
+    :class:`ObjectGeometryConfig`.planning_faces) and build the query structures for planning."""
     import open3d as o3d
     import trimesh
     from scipy import ndimage
 
     repaired, repairs = repair_mesh(mesh, config=config, name=name)
+    source_faces = len(repaired.faces)
+    repaired, simplification_error, note = simplify_for_planning(repaired, config=config, name=name,
+                                                                 nthreads=nthreads)
+    if note is not None:
+        repairs = [*repairs, note]
     for r in repairs:
         log.info("object %r: %s", name, r)
     tm = trimesh.Trimesh(repaired.vertices, repaired.faces, process=False)
@@ -332,4 +410,5 @@ def prepare_object(mesh: Mesh, *, name: str = "object",
                           principal_axes=axes, centroid=centroid, support_z_m=support,
                           min_width_m=min_width_m(repaired.vertices), sdf_origin=lo.astype(np.float64),
                           sdf_voxel_m=float(voxel), sdf_values=np.ascontiguousarray(sdf, dtype=np.float64),
-                          nthreads=nthreads, _scene=scene, _winding=tree)
+                          nthreads=nthreads, source_faces=source_faces,
+                          simplification_error_m=simplification_error, _scene=scene, _winding=tree)
