@@ -560,6 +560,9 @@ class ModelDatabase:
                     f"{path}: folder {path.parent} does not exist; create it first or pick another path")
         else:
             cls._check_header(path)
+            if not readonly and cls._on_readonly_file_system(path):
+                raise DatabaseError(f"{path} is on a read-only file system: velvet can read it (db list/show/export) "
+                                    "but not change it; copy it to a writable folder first")
         try:
             if readonly:
                 connection = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro{cls._immutable_flag(path)}",
@@ -578,6 +581,13 @@ class ModelDatabase:
         return db
 
     @staticmethod
+    def _on_readonly_file_system(path: Path) -> bool:
+        try:
+            return bool(os.statvfs(path).f_flag & os.ST_RDONLY)
+        except (OSError, AttributeError):  # no statvfs (Windows): SQLite's own errors apply
+            return False
+
+    @staticmethod
     def _immutable_flag(path: Path) -> str:
         """``&immutable=1`` for a database on a read-only file system (a CD, a read-only mount, a snapshot).
 
@@ -585,11 +595,7 @@ class ModelDatabase:
         nothing can change such a file, so it is read as immutable. A leftover -wal (changes not yet
         checkpointed) would then be ignored, so that case is refused instead of read stale.
         """
-        try:
-            on_readonly_fs = bool(os.statvfs(path).f_flag & os.ST_RDONLY)
-        except (OSError, AttributeError):
-            return ""
-        if not on_readonly_fs:
+        if not ModelDatabase._on_readonly_file_system(path):
             return ""
         wal = path.with_name(path.name + "-wal")
         if wal.exists() and wal.stat().st_size > 0:

@@ -104,7 +104,7 @@ def database_state(path: Path) -> dict:
 
 def run_velvet(*args, env=None, timeout=300, **kwargs) -> subprocess.CompletedProcess:
     """``velvet ARGS`` as a real process (as a user runs it)."""
-    environment = dict(os.environ, VELVET_PROGRESS="0", **(env or {}))
+    environment = {**os.environ, "VELVET_PROGRESS": "0", **(env or {})}
     return subprocess.run([*VELVET, *map(str, args)], capture_output=True, text=True, env=environment,
                           timeout=timeout, cwd=REPO, **kwargs)
 
