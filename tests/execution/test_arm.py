@@ -9,7 +9,7 @@ import pytest
 
 from velvet.errors import ConfigError
 from velvet.execution.arm import (ARM_JOINT_NAMES, ARM_LINK_NAMES, FLANGE_LINK_NAME, GRIPPER_LINK_NAME, ArmConfig,
-                                  LoadedArm, arm_capsules, arm_urdf_text, load_robot, robot_urdf_text)
+                                  ArmController, LoadedArm, arm_capsules, arm_urdf_text, load_robot, robot_urdf_text)
 from velvet.execution.kinematics import dh_frames, fk_gripper, urdf_link_frames
 from velvet.grasping.gripper import FINGER_NAMES, link_frames
 
@@ -153,3 +153,41 @@ def test_config_rejects_bad_values():
         ArmConfig(dh_d_m=(0.1, 0.2))
     with pytest.raises(ConfigError):
         ArmConfig(joint_lower_rad=(1.0,) * 7, joint_upper_rad=(0.0,) * 7)
+
+
+#: Joint tracking of a timed path under gravity at 240 Hz (measured 0.08 mrad, see ArmControlConfig).
+TRACKING_TOLERANCE_RAD = 1e-3
+TIME_STEP_S = 1.0 / 240.0
+
+
+def test_controller_tracks_a_timed_path_under_gravity():
+    from velvet.execution.motion import time_path
+
+    client = pybullet.connect(pybullet.DIRECT)
+    try:
+        pybullet.setGravity(0.0, 0.0, -9.81, physicsClientId=client)
+        pybullet.setTimeStep(TIME_STEP_S, physicsClientId=client)
+        arm = load_robot(client, config=CONFIG)
+        q0 = np.array([0.0, -0.6, 0.0, -1.6, 0.0, -0.94, 0.0])
+        q1 = q0 + np.array([0.8, 0.3, 0.0, 0.3, 0.0, 0.0, 0.5])
+        q2 = q1 + np.array([-0.2, 0.0, 0.4, 0.0, -0.3, 0.2, 0.0])
+        arm.set_joints(q0)
+        controller = ArmController(arm, time_step_s=TIME_STEP_S)
+        for _ in range(120):  # holding: gravity must not pull the arm away
+            controller.before_step()
+            pybullet.stepSimulation(physicsClientId=client)
+        np.testing.assert_allclose(arm.joint_positions(), q0, atol=TRACKING_TOLERANCE_RAD)
+        times, q = time_path(np.stack([q0, q1, q2]), joint_velocity_rad_s=CONFIG.joint_velocity_rad_s,
+                             joint_acceleration_rad_s2=CONFIG.joint_acceleration_rad_s2, time_step_s=TIME_STEP_S)
+        controller.follow(times, q)
+        worst = 0.0
+        while not controller.done:
+            controller.before_step()
+            pybullet.stepSimulation(physicsClientId=client)
+            worst = max(worst, float(np.abs(arm.joint_positions() - controller.target).max()))
+        assert worst < TRACKING_TOLERANCE_RAD
+        np.testing.assert_allclose(arm.joint_positions(), q2, atol=TRACKING_TOLERANCE_RAD)
+        with pytest.raises(ConfigError):
+            controller.follow(np.array([0.0, 0.0]), np.zeros((2, 7)))
+    finally:
+        pybullet.disconnect(client)

@@ -250,17 +250,23 @@ def test_a_held_object_moves_with_the_gripper_and_is_checked(scene):
         pybullet.removeBody(long, physicsClientId=client)
 
 
-def test_time_path_respects_the_velocity_limit():
-    path = np.array([np.zeros(7), np.r_[1.0, np.zeros(6)], np.r_[1.0, -0.5, np.zeros(5)]])
-    times, q = time_path(path, joint_velocity_rad_s=2.0, time_step_s=0.01)
-    assert times[-1] == pytest.approx(0.5 + 0.25)
-    np.testing.assert_allclose(q[-1], path[-1])
+def test_time_path_respects_the_velocity_and_acceleration_limits():
+    path = np.array([np.zeros(7), np.r_[1.0, np.zeros(6)], np.r_[1.0, -0.02, np.zeros(5)]])
+    dt = 0.001
+    times, q = time_path(path, joint_velocity_rad_s=2.0, joint_acceleration_rad_s2=4.0, time_step_s=dt)
+    # Segment 1: 1 rad at 2 rad/s, 4 rad/s^2: 0.5 s ramps + 0.25 s cruise = 1/2 + 2/4 s. Segment 2:
+    # 0.02 rad never reaches the cruise: a triangle of 2 sqrt(0.02 / 4) s.
+    assert times[-1] == pytest.approx(1.0 / 2.0 + 2.0 / 4.0 + 2.0 * math.sqrt(0.02 / 4.0), abs=1e-12)
+    np.testing.assert_allclose(q[-1], path[-1], atol=1e-12)
     assert np.all(np.diff(times) > 0)
-    assert np.abs(np.diff(q, axis=0)).max() <= 2.0 * 0.01 + 1e-12
-    for waypoint in path:  # the waypoints are on the timed path
+    velocity = np.diff(q, axis=0) / np.diff(times)[:, None]
+    assert np.abs(velocity).max() <= 2.0 + 1e-9
+    acceleration = np.diff(velocity, axis=0) / dt
+    assert np.abs(acceleration).max() <= 4.0 * (1 + 1e-6) + 4.0 * dt  # sampling of the ramps' corners
+    for waypoint in path:  # the waypoints are on the timed path, rest there
         assert np.abs(q - waypoint).sum(axis=1).min() < 1e-12
     with pytest.raises(ConfigError):
-        time_path(path, joint_velocity_rad_s=0.0, time_step_s=0.01)
+        time_path(path, joint_velocity_rad_s=0.0, joint_acceleration_rad_s2=1.0, time_step_s=0.01)
     with pytest.raises(ConfigError):
         MotionConfig(simplify="fast")
 

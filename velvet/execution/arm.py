@@ -58,6 +58,8 @@ __all__ = [
     "robot_urdf_text",
     "load_robot",
     "preserved_arm_state",
+    "ArmControlConfig",
+    "ArmController",
 ]
 
 N_JOINTS = 7
@@ -124,6 +126,8 @@ class ArmConfig:
         joint_effort_nm / joint_velocity_rad_s: motor limits written into the URDF (assumption: the
             LWR 4+ datasheet figures as commonly quoted, 176/100/38 N m; one speed 1.9 rad/s; not
             verified against a KUKA document).
+        joint_acceleration_rad_s2: acceleration used to time paths for execution (assumption: a
+            moderate 4 rad/s^2, which the effort limits sustain with the gripper on the flange).
         base_height_m: height of the fixed base cylinder below joint 2's housing (assumption: the
             LWR's 0.11 m base ring).
         link_radius_m: capsule radius of links 1..7 (approximations of the real outline).
@@ -141,6 +145,7 @@ class ArmConfig:
     link_masses_kg: tuple[float, ...] = (2.35, 2.35, 2.35, 2.35, 2.35, 1.1, 0.25)
     joint_effort_nm: tuple[float, ...] = (176.0, 176.0, 100.0, 100.0, 100.0, 38.0, 38.0)
     joint_velocity_rad_s: float = 1.9
+    joint_acceleration_rad_s2: float = 4.0
     base_height_m: float = 0.11
     link_radius_m: tuple[float, ...] = (0.065, 0.065, 0.065, 0.06, 0.06, 0.055, 0.045)
     T_flange_gripper: np.ndarray = field(default_factory=default_T_flange_gripper)
@@ -453,3 +458,101 @@ def preserved_arm_state(arm: LoadedArm) -> Iterator[None]:
     finally:
         for j, (position, velocity, *_rest) in zip(arm.arm_joints, states):
             p.resetJointState(arm.body, j, position, targetVelocity=velocity, physicsClientId=arm.client)
+
+
+# ------------------------------------------------------------------------------------- control
+
+
+@dataclass(frozen=True)
+class ArmControlConfig:
+    """Joint position control of the arm in the physics simulation.
+
+    Attributes:
+        position_gain / velocity_gain: pybullet POSITION_CONTROL gains (its motor is a velocity
+            constraint: v = position_gain * error / dt + velocity_gain * (target_v - v), capped by
+            the joint's effort). With the velocity feed-forward, 0.3 / 1.0 tracked a trapezoidal
+            path at 1.9 rad/s and 4 rad/s^2 within 0.08 mrad at 240 Hz with the gripper on the
+            flange (without it, velocity_gain 0: 7-9 mrad); tests/execution/test_arm.py keeps 1 mrad.
+        force_scale: fraction of the URDF effort limits (ArmConfig.joint_effort_nm) the motors may use.
+    """
+
+    position_gain: float = 0.3
+    velocity_gain: float = 1.0
+    force_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.position_gain <= 0 or self.velocity_gain < 0 or not 0 < self.force_scale <= 1.0:
+            raise ConfigError("ArmControlConfig: position_gain > 0, velocity_gain >= 0, 0 < force_scale <= 1")
+
+
+class ArmController:
+    """Drives the arm joints along a timed joint trajectory (a simulation controller: the world calls
+    :meth:`before_step` before every physics step; register it with ``world.add_controller``).
+
+    Between trajectories it holds the last commanded configuration (initially the current one).
+    """
+
+    def __init__(self, arm: LoadedArm, *, time_step_s: float, config: ArmControlConfig | None = None) -> None:
+        import pybullet as p
+
+        if time_step_s <= 0:
+            raise ConfigError(f"ArmController: time_step_s must be positive, got {time_step_s}")
+        self.arm = arm
+        self.config = config or ArmControlConfig()
+        self.time_step_s = float(time_step_s)
+        self._p = p
+        self._forces = [self.config.force_scale * f for f in arm.config.joint_effort_nm]
+        self._times = np.zeros(1)
+        self._q = arm.joint_positions()[None]
+        self._velocity = np.zeros((1, N_JOINTS))
+        self._t = 0.0
+
+    def follow(self, times_s: np.ndarray, q: np.ndarray) -> None:
+        """Start following ``q`` (M, 7) rad at ``times_s`` (M,) s (from 0, increasing; e.g. from
+        :func:`velvet.execution.motion.time_path`) now; afterwards hold ``q[-1]``."""
+        times = np.asarray(times_s, dtype=np.float64).reshape(-1)
+        q = np.asarray(q, dtype=np.float64).reshape(len(times), N_JOINTS)
+        if len(times) == 0 or np.any(np.diff(times) <= 0):
+            raise ConfigError("ArmController.follow: times_s must be non-empty and strictly increasing")
+        self._times, self._q = times - times[0], q
+        dt = np.diff(times)[:, None]
+        self._velocity = np.vstack([np.diff(q, axis=0) / dt, np.zeros((1, N_JOINTS))]) if len(times) > 1 \
+            else np.zeros((1, N_JOINTS))
+        self._t = 0.0
+
+    def hold(self, q: np.ndarray | None = None) -> None:
+        """Hold ``q`` (7,) (default: the current joint angles)."""
+        target = self.arm.joint_positions() if q is None else np.asarray(q, dtype=np.float64).reshape(N_JOINTS)
+        self.follow(np.zeros(1), target[None])
+
+    @property
+    def done(self) -> bool:
+        """The trajectory's last point has been commanded."""
+        return self._t >= self._times[-1]
+
+    @property
+    def target(self) -> np.ndarray:
+        """(7,) the trajectory's joint angles at the current time (where the arm should be now)."""
+        return self._sample()[0]
+
+    def _sample(self) -> tuple[np.ndarray, np.ndarray]:
+        t = min(self._t, self._times[-1])
+        k = int(np.searchsorted(self._times, t, side="right")) - 1
+        if k >= len(self._times) - 1:
+            return self._q[-1], np.zeros(N_JOINTS)
+        f = (t - self._times[k]) / (self._times[k + 1] - self._times[k])
+        return self._q[k] + f * (self._q[k + 1] - self._q[k]), self._velocity[k]
+
+    def before_step(self) -> None:
+        # pybullet's motor sets the joint velocity to target_v + gain * (target_q - q) / dt for the
+        # coming step: with the reference at the step's start the arm lands on the reference at its
+        # end (sampling at the end instead runs one step ahead, 8 mrad at 1.9 rad/s and 240 Hz).
+        q, velocity = self._sample()
+        self._t += self.time_step_s
+        arm = self.arm
+        self._p.setJointMotorControlArray(arm.body, list(arm.arm_joints), self._p.POSITION_CONTROL,
+                                          targetPositions=q.tolist(), targetVelocities=velocity.tolist(),
+                                          forces=self._forces,
+                                          positionGains=[self.config.position_gain] * N_JOINTS,
+                                          velocityGains=[self.config.velocity_gain] * N_JOINTS,
+                                          physicsClientId=arm.client)

@@ -406,27 +406,58 @@ def densify_path(path: np.ndarray, *, max_step_rad: float) -> np.ndarray:
     return np.concatenate(out)
 
 
+def _trapezoid(distance: float, velocity: float, acceleration: float) -> float:
+    """Duration of a rest-to-rest move of ``distance`` under velocity and acceleration limits."""
+    if distance * acceleration >= velocity * velocity:
+        return distance / velocity + velocity / acceleration
+    return 2.0 * math.sqrt(distance / acceleration)
+
+
+def _trapezoid_fraction(t: np.ndarray, duration: float, velocity: float, acceleration: float,
+                        distance: float) -> np.ndarray:
+    """Fraction (0..1) of ``distance`` covered at times ``t`` of the trapezoidal profile."""
+    if distance <= 0.0:
+        return np.ones_like(t)
+    peak = min(velocity, math.sqrt(distance * acceleration))  # triangle when the cruise is never reached
+    ramp = peak / acceleration
+    s = np.where(t < ramp, 0.5 * acceleration * t**2,
+                 np.where(t <= duration - ramp, 0.5 * acceleration * ramp**2 + peak * (t - ramp),
+                          distance - 0.5 * acceleration * (duration - t) ** 2))
+    return np.clip(s / distance, 0.0, 1.0)
+
+
 def time_path(path: np.ndarray, *, joint_velocity_rad_s: float | np.ndarray,
-              time_step_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """A (K, 7) joint path timed for execution: each segment at constant joint velocities, as fast as
-    the joint that moves most relative to its velocity limit allows (rad/s, scalar or (7,)).
+              joint_acceleration_rad_s2: float | np.ndarray, time_step_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """A (K, 7) joint path timed for execution: every segment a rest-to-rest move along the straight
+    joint-space line (so exactly the path that was collision-checked), with a trapezoidal velocity
+    profile shared by all joints, scaled to the joint that needs longest under its velocity and
+    acceleration limits (rad/s, rad/s^2; scalars or (7,)).
 
     Returns ``(times_s (M,), q (M, 7))`` sampled every ``time_step_s`` (the simulation's step), the
-    waypoints included; ``times_s[-1]`` is the duration. Velocities jump at waypoints (position
-    control in the simulation follows them; no acceleration limits are modelled).
+    waypoints included; ``times_s[-1]`` is the duration. Stopping at each waypoint costs time but
+    keeps the velocity continuous; shortcut paths have few waypoints.
     """
     path = np.asarray(path, dtype=np.float64)
-    limit = np.broadcast_to(np.asarray(joint_velocity_rad_s, dtype=np.float64), (path.shape[1],))
-    if time_step_s <= 0 or np.any(limit <= 0):
-        raise ConfigError("time_path: time_step_s and joint_velocity_rad_s must be positive")
-    times, qs, t = [np.zeros(1)], [path[:1]], 0.0
+    width = path.shape[1]
+    velocity = np.broadcast_to(np.asarray(joint_velocity_rad_s, dtype=np.float64), (width,))
+    acceleration = np.broadcast_to(np.asarray(joint_acceleration_rad_s2, dtype=np.float64), (width,))
+    if time_step_s <= 0 or np.any(velocity <= 0) or np.any(acceleration <= 0):
+        raise ConfigError("time_path: time_step_s, joint_velocity_rad_s and joint_acceleration_rad_s2 must be "
+                          "positive")
+    times, qs, t0 = [np.zeros(1)], [path[:1]], 0.0
     for a, b in zip(path[:-1], path[1:]):
-        duration = float(np.max(np.abs(b - a) / limit))
+        delta = np.abs(b - a)
+        durations = [_trapezoid(d, v, acc) if d > 0 else 0.0 for d, v, acc in zip(delta, velocity, acceleration)]
+        slowest = int(np.argmax(durations))
+        duration = durations[slowest]
+        if duration <= 0.0:
+            continue
         n = max(1, int(math.ceil(duration / time_step_s)))
-        f = np.arange(1, n + 1) / n
-        times.append(t + f * duration)
+        t = np.arange(1, n + 1) * (duration / n)
+        f = _trapezoid_fraction(t, duration, velocity[slowest], acceleration[slowest], delta[slowest])
+        times.append(t0 + t)
         qs.append(a + f[:, None] * (b - a))
-        t += duration
+        t0 += duration
     return np.concatenate(times), np.concatenate(qs)
 
 
