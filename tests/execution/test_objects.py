@@ -114,3 +114,15 @@ def test_meshes_that_cannot_be_simulated_name_the_object(defect, message):
         with pytest.raises(ObjectModelError, match=message) as info:
             add_object(world, mesh, name=f"crate_{defect}")
     assert f"crate_{defect}" in str(info.value)
+
+
+def test_collision_distances_are_those_of_the_mesh():
+    """No hidden collision margin: a box 5 mm from a wall measures 5 mm."""
+    import pybullet
+
+    mesh, _ = make_object("box_flat")  # x from -0.1 to 0.1
+    with SimWorld(table=False) as world:
+        b = world.bullet
+        wall = b.createMultiBody(0, b.createCollisionShape(pybullet.GEOM_BOX, halfExtents=[0.05, 0.05, 0.05]))
+        obj = add_object(world, mesh, name="box_flat", T_world_object=from_rotvec([0, 0, 0], [0.155, 0.0, 0.0]))
+        assert world.closest_distance(wall, obj.body_id) == pytest.approx(0.005, abs=1e-6)

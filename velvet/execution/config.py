@@ -228,6 +228,10 @@ class ObjectConfig:
             cost grows with them: the 14 cm ball's 8 066-vertex hull ran at 150 steps/s with the
             gripper closed on it, at 32-256 vertices 0.7-2.3k steps/s (no trend under load 8; 256 is
             coacd's own default and puts a 14 cm ball's hull within ~0.5 mm of the sphere).
+        collision_margin_m: Bullet's collision margin of the convex parts. pybullet's default for
+            mesh shapes (1 mm) makes an object 1 mm fatter than its mesh (a box 5 mm from another
+            measured 4 mm; objects floated 0.9 mm above the table), so grasps planned within 2 mm
+            of the surface started "3 mm deep"; 0 keeps the parts exactly the mesh's hulls.
         cache_dir: folder of the decomposition cache (one .npz per mesh hash and settings); None:
             memory only (per process).
     """
@@ -238,6 +242,7 @@ class ObjectConfig:
     coacd_max_hulls: int = -1
     coacd_seed: int = 0
     max_hull_vertices: int = 256
+    collision_margin_m: float = 0.0
     cache_dir: str | None = None
 
     def __post_init__(self) -> None:

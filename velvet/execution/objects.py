@@ -266,6 +266,7 @@ def add_object(world: SimWorld, mesh: Mesh, *, name: str = "object", T_world_obj
                              baseInertialFrameOrientation=to_quat_xyzw(T_inertial).tolist())
     contact = world.contact
     b.changeDynamics(body, -1, localInertiaDiagonal=properties.principal_inertia_kgm2.tolist(),
+                     collisionMargin=config.collision_margin_m,
                      lateralFriction=contact.object_friction, rollingFriction=contact.rolling_friction,
                      spinningFriction=contact.spinning_friction, restitution=contact.restitution,
                      contactStiffness=contact.contact_stiffness_npm, contactDamping=contact.contact_damping_nspm)
