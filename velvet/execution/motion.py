@@ -1,15 +1,18 @@
-"""Collision checking of arm configurations and joint-space motion planning (OMPL RRT-Connect).
+"""Collision checking of arm configurations, joint-space motion planning (OMPL RRT-Connect),
+straight-line gripper moves and path timing.
 
 Collision checking (:class:`CollisionChecker`) runs in two stages per configuration:
-  1. self-collision on bounding shapes in numpy: the arm links' capsules (exact) and one bounding
-     sphere per gripper link, positioned by the DH forward kinematics; every pair of links separated
-     by at least two moving joints is tested (pairs across one joint cannot meet, or only where the
-     joint's own housing makes them touch by design, as in pybullet's and MoveIt's adjacency rule).
-     Pairs of capsules decide here; a pair whose bounding distance is inside the margin but that
-     involves a non-capsule shape (a gripper box, the base or flange cylinder) goes to
-  2. pybullet ``getClosestPoints`` on the explicit client, for those pairs and for the robot against
-     every obstacle body (table, objects, bin) with the obstacle margin. pybullet's query has no side
-     effect on the simulation; the arm's joints are restored after planning.
+  1. self-collision on bounding shapes in one compiled (numba) kernel: the arm links' capsules
+     (exact) and one bounding sphere per gripper link, positioned by the DH forward kinematics; every
+     pair of links separated by at least two moving joints is tested (pairs across one joint cannot
+     meet, or only where the joint's own housing makes them touch by design, as in pybullet's and
+     MoveIt's adjacency rule). Pairs of capsules decide here; a pair whose bounding distance is inside
+     the margin but that involves a non-capsule shape (a gripper box, the base or flange cylinder)
+     goes to
+  2. pybullet ``getClosestPoints`` on the explicit client, for those pairs, for the robot against
+     every obstacle body (table, objects, bin) with the obstacle margin, and for held bodies
+     (``attached``) against the obstacles and the arm. pybullet's query has no side effect on the
+     simulation; the arm's joints (and held bodies) are restored after planning.
 The gripper keeps the joint state it had when the checker was built (the planner moves the arm, not
 the fingers); build a new checker after opening or closing it.
 
@@ -19,7 +22,11 @@ simplifier, and then re-checks the returned path densely (every joint moves at m
 ``recheck_step_rad`` between checked states); a simplified path that fails the re-check falls back to
 the unsimplified one, which is re-checked the same way. OMPL's random seed is set before each plan,
 so a plan is deterministic for a seed (OMPL 2.0.1 keeps one process-wide seed generator: seeding it
-again restarts the same sequence, see ``_seed_ompl``).
+again restarts the same sequence, see ``_seed_ompl``). :func:`plan_to_pose` adds IK (collision-free
+solutions, the gripper's half-turn twin too).
+
+:func:`linear_move` moves the gripper on a straight line (approach, lift); :func:`time_path` times a
+joint path for :class:`velvet.execution.arm.ArmController`.
 """
 
 from __future__ import annotations
@@ -34,11 +41,11 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from ..errors import ConfigError
+from ..errors import ConfigError, VelvetError
+from ..geometry import from_quat_xyzw, to_quat_xyzw
 from ..grasping.gripper import belt_boxes, collision_boxes
 from .arm import (ARM_LINK_NAMES, BASE_LINK_NAME, GRIPPER_LINK_NAME, N_JOINTS, LoadedArm, arm_capsules,
                   preserved_arm_state)
-from ..geometry import from_quat_xyzw, to_quat_xyzw
 from .kinematics import IKConfig, IKResult, dh_frames, fk_gripper, grasp_twins, solve_ik
 
 __all__ = [
@@ -619,6 +626,15 @@ def _path_length(path: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum()) if len(path) > 1 else 0.0
 
 
+def _require_ompl():
+    try:
+        from ompl import base as ob
+        from ompl import geometric as og
+    except ImportError as exc:
+        raise VelvetError("motion planning needs OMPL's Python bindings: pip install ompl==2.0.1") from exc
+    return ob, og
+
+
 def _seed_ompl(seed: int) -> None:
     from ompl import util as ou
 
@@ -643,11 +659,8 @@ def plan_motion(checker: CollisionChecker, q_start: np.ndarray, q_goal: np.ndarr
 
     The arm's joint state in the pybullet client is restored afterwards.
     """
-    from ompl import base as ob
-    from ompl import geometric as og
-
+    ob, og = _require_ompl()
     config = config or MotionConfig()
-    start_time = time.perf_counter()
     arm = checker.arm
     lower, upper = arm.config.lower, arm.config.upper
     q_start = np.asarray(q_start, dtype=np.float64).reshape(N_JOINTS)
