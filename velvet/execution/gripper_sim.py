@@ -174,6 +174,7 @@ class FloatingBase:
                                                            [0, 0, 0], T[:3, 3].tolist(),
                                                            childFrameOrientation=to_quat_xyzw(T).tolist())
         self._target = T.copy()
+        self._quat = None
         self.move_to(T)
 
     @property
@@ -184,10 +185,11 @@ class FloatingBase:
     def move_to(self, T_world_base: np.ndarray) -> None:
         """Command the base pose (reached over the next steps by the constraint)."""
         T = np.asarray(T_world_base, dtype=np.float64)
+        if self._quat is None or not np.array_equal(T[:3, :3], self._target[:3, :3]):
+            self._quat = to_quat_xyzw(T).tolist()  # a translation-only move (lift, shake) reuses it
         self._target = T.copy()
         self._world.bullet.changeConstraint(self.constraint_id, jointChildPivot=T[:3, 3].tolist(),
-                                            jointChildFrameOrientation=to_quat_xyzw(T).tolist(),
-                                            maxForce=self.max_force_n)
+                                            jointChildFrameOrientation=self._quat, maxForce=self.max_force_n)
 
 
 class SimulatedGripper:
