@@ -21,6 +21,9 @@ two-box gate, --plan-seeds seeds each, with velvet's default simplification ("sh
 reduceVertices + ropeShortcutPath) and with OMPL's simplifyMax: success, planning / simplification /
 dense re-check times, collision checks, path lengths before and after simplification.
 
+Top-down reach: gripper poses pointing straight down (palm 0.15 m above the table the base stands on)
+at 0.3-0.8 m from the base, reached by collision-free IK or not.
+
     .venv/bin/python scripts/bench_motion.py --out docs/results/bench_motion.json
 """
 
@@ -233,6 +236,42 @@ def bench_planning(p, seeds: int) -> dict:
     return out
 
 
+def bench_top_down_reach(p, seed: int) -> dict:
+    """Which top-down gripper poses over a table the arm reaches (collision-free IK), with its base on
+    the table top: by horizontal distance from the base, palm centre 0.15 m above the table, 12
+    directions around the base x 2 closing directions each."""
+    from velvet.execution.arm import load_robot
+    from velvet.execution.kinematics import IKConfig, solve_ik
+    from velvet.execution.motion import CollisionChecker
+
+    client = p.connect(p.DIRECT)
+    try:
+        arm = load_robot(client)
+        table = _box(p, client, (1.5, 1.5, 0.02), (0.0, 0.0, -0.02))
+        checker = CollisionChecker(arm, obstacles=[table])
+        rng = np.random.default_rng(seed)
+        palm_height_m = 0.15
+        rows = {}
+        for r in (0.3, 0.4, 0.5, 0.6, 0.7, 0.8):
+            ok, n, times = 0, 0, []
+            for heading in np.linspace(0.0, 2 * math.pi, 12, endpoint=False):
+                for yaw in (heading, heading + math.pi / 2):
+                    x_axis = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+                    y_axis = np.array([0.0, 0.0, -1.0])  # approach straight down
+                    T = np.eye(4)
+                    T[:3, 0], T[:3, 1], T[:3, 2] = x_axis, y_axis, np.cross(x_axis, y_axis)
+                    T[:3, 3] = (r * math.cos(heading), r * math.sin(heading), palm_height_m)
+                    t0 = time.perf_counter()
+                    result = solve_ik(arm, T, rng=rng, is_valid=checker.is_valid, config=IKConfig(restarts=10))
+                    times.append(time.perf_counter() - t0)
+                    ok += result.success
+                    n += 1
+            rows[f"{r:.1f}"] = {"reached": ok, "of": n, "time_s": _stats(times)}
+        return {"palm_height_m": palm_height_m, "by_horizontal_distance_m": rows}
+    finally:
+        p.disconnect(client)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=REPO / "docs" / "results" / "bench_motion.json")
@@ -256,6 +295,7 @@ def main() -> int:
     results["ik"]["load_average_after"] = os.getloadavg()
     results["collision_checks"] = bench_checks(p, args.checks, args.seed)
     results["collision_checks"]["load_average_after"] = os.getloadavg()
+    results["top_down_reach"] = bench_top_down_reach(p, args.seed)
     results["planning"] = bench_planning(p, args.plan_seeds)
     results["planning"]["load_average_after"] = os.getloadavg()
     results["machine"]["load_average_end"] = os.getloadavg()
