@@ -297,3 +297,53 @@ def test_linear_move_keeps_the_gripper_on_the_line_and_stops_at_the_table(scene)
     far[1, 3] += 1.5
     move = linear_move(checker, q, far)
     assert not move.success and move.reason in ("lost_line", "discontinuous") and move.fraction < 1.0
+
+
+def test_lifting_a_held_box_off_the_table_in_simulation():
+    """linear_move + time_path + ArmController with a box fixed to the palm: it rises 10 cm."""
+    from velvet.execution.arm import ArmController
+
+    client = pybullet.connect(pybullet.DIRECT)
+    try:
+        pybullet.setGravity(0.0, 0.0, -9.81, physicsClientId=client)
+        dt = 1.0 / 240.0
+        pybullet.setTimeStep(dt, physicsClientId=client)
+        arm = load_robot(client, config=CONFIG)
+        table = _box(client, (0.8, 0.8, 0.02), (0.3, 0.0, -0.02))
+        q = Q_MIDDLE.copy()
+        arm.set_joints(q)
+        T_world_gripper = arm.T_world_base @ fk_gripper(CONFIG, q)
+        # A 0.3 kg box standing on the table right below the palm, fixed to it (a grasp).
+        half = (0.03, 0.03, 0.05)
+        shape = pybullet.createCollisionShape(pybullet.GEOM_BOX, halfExtents=list(half), physicsClientId=client)
+        position = [T_world_gripper[0, 3], T_world_gripper[1, 3], half[2]]
+        box = pybullet.createMultiBody(0.3, shape, basePosition=position, physicsClientId=client)
+        T_gripper_box = np.linalg.inv(T_world_gripper) @ np.array([*position, 1.0])
+        pybullet.createConstraint(arm.body, arm.gripper_link, box, -1, pybullet.JOINT_FIXED, [0, 0, 0],
+                                  T_gripper_box[:3].tolist(), [0, 0, 0],
+                                  childFrameOrientation=to_quat_xyzw(T_world_gripper).tolist(),  # R_box_gripper
+                                  physicsClientId=client)
+        checker = CollisionChecker(arm, obstacles=[table], attached=[box])
+        assert not checker.is_valid(q)  # the held box stands on the table ...
+        checker = CollisionChecker(arm, obstacles=[table], attached=[box], attached_may_touch=[table])
+        lift = T_world_gripper.copy()
+        lift[2, 3] += 0.10
+        move = linear_move(checker, q, lift)  # ... which the lift may leave
+        assert move.success, move.message
+        controller = ArmController(arm, time_step_s=dt)
+        times, path = time_path(move.path, joint_velocity_rad_s=0.5, joint_acceleration_rad_s2=2.0, time_step_s=dt)
+        controller.follow(times, path)
+        z0 = pybullet.getBasePositionAndOrientation(box, physicsClientId=client)[0][2]
+        while not controller.done:
+            controller.before_step()
+            pybullet.stepSimulation(physicsClientId=client)
+        for _ in range(120):
+            controller.before_step()
+            pybullet.stepSimulation(physicsClientId=client)
+        z1 = pybullet.getBasePositionAndOrientation(box, physicsClientId=client)[0][2]
+        assert z1 - z0 == pytest.approx(0.10, abs=0.005)
+        np.testing.assert_allclose(arm.link_pose(GRIPPER_LINK_NAME)[:3, 3], lift[:3, 3], atol=1e-3)
+        with pytest.raises(ConfigError):
+            time_path(None, joint_velocity_rad_s=1.0, joint_acceleration_rad_s2=1.0, time_step_s=dt)
+    finally:
+        pybullet.disconnect(client)

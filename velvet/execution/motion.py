@@ -229,13 +229,16 @@ class CollisionChecker:
             gripper frame, keeping the pose they have now relative to it, and are checked against the
             obstacles and the arm links (not the gripper's) with the obstacle margin. Checking moves
             them in the client: wrap direct calls in :meth:`preserved_state` (the planner does).
+        attached_may_touch: obstacle bodies the held bodies may touch (the table a grasped object
+            is lifted off: it rests on it at the start of the lift).
 
     Attributes:
         checks: number of configurations checked so far.
     """
 
     def __init__(self, arm: LoadedArm, *, obstacles: Sequence[int] = (), config: CollisionConfig | None = None,
-                 gripper_may_touch: Sequence[int] = (), attached: Sequence[int] = ()) -> None:
+                 gripper_may_touch: Sequence[int] = (), attached: Sequence[int] = (),
+                 attached_may_touch: Sequence[int] = ()) -> None:
         import pybullet as p
 
         self.arm = arm
@@ -243,6 +246,7 @@ class CollisionChecker:
         self.attached = tuple(int(b) for b in attached)
         self.obstacles = tuple(int(b) for b in obstacles if int(b) not in self.attached)
         self.gripper_may_touch = frozenset(int(b) for b in gripper_may_touch)
+        self.attached_may_touch = frozenset(int(b) for b in attached_may_touch)
         self.checks = 0
         cfg = arm.config
         # Shapes: (name, moving joints before the link, frame key, start, end, radius, exact).
@@ -360,6 +364,8 @@ class CollisionChecker:
                                               physicsClientId=arm.client)
         for body in self.attached:
             for other in self.obstacles:
+                if other in self.attached_may_touch:
+                    continue
                 points = p.getClosestPoints(body, other, margin, physicsClientId=arm.client)
                 if points:
                     return Collision("attached", f"body {body}", f"body {other}", float(min(pt[8] for pt in points)))
@@ -444,7 +450,10 @@ def time_path(path: np.ndarray, *, joint_velocity_rad_s: float | np.ndarray,
     waypoints included; ``times_s[-1]`` is the duration. Stopping at each waypoint costs time but
     keeps the velocity continuous; shortcut paths have few waypoints.
     """
-    path = np.asarray(path, dtype=np.float64)
+    path = np.asarray(path, dtype=np.float64) if path is not None else np.zeros((0, 0))
+    if path.ndim != 2 or len(path) == 0:
+        raise ConfigError(f"time_path: needs a (K, joints) path with K >= 1, got shape {path.shape} (a failed "
+                          f"plan has no path: check its success first)")
     width = path.shape[1]
     velocity = np.broadcast_to(np.asarray(joint_velocity_rad_s, dtype=np.float64), (width,))
     acceleration = np.broadcast_to(np.asarray(joint_acceleration_rad_s2, dtype=np.float64), (width,))
