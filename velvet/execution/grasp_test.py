@@ -3,7 +3,7 @@
 :func:`grasp_outcome` builds a fresh :class:`~velvet.execution.world.SimWorld`, puts the object on
 the table as stored (object frame z up, its lowest point on the table top: the planner's support
 plane), lets it settle, places the free-floating gripper at T_world_gripper = T_world_object @
-T_object_gripper opened to the stored alpha (refusing a start deeper than
+T_object_gripper (T_world_object the stored resting pose, see GraspOutcome.settle_m) opened to the stored alpha (refusing a start deeper than
 ``penetration_tolerance_m`` in the object or the table), then runs the gripper's grasp routine
 (close under the contact threshold, optional pull-in, final squeeze), lifts 10 cm, holds 2 s and
 shakes along world x, y and z. The object's motion relative to the gripper from the end of the
@@ -55,6 +55,8 @@ class GraspOutcome:
         start_clearance_m: smallest distance gripper-object / gripper-table at placement (negative:
             penetration).
         object_mass_kg: the simulated object's mass.
+        settle_m / settle_rad: how far the object moved settling on the table before the gripper
+            was placed (relative to its stored resting pose, which the gripper is placed from).
         phase_times_s: simulated duration of each phase that ran.
         sim_time_s / wall_time_s: simulated and wall-clock time of the whole test (world set-up incl.).
         seed: the seed used.
@@ -74,6 +76,8 @@ class GraspOutcome:
     contacts_end: ContactSummary | None
     start_clearance_m: float
     object_mass_kg: float
+    settle_m: float = 0.0
+    settle_rad: float = 0.0
     phase_times_s: dict = field(default_factory=dict)
     sim_time_s: float = 0.0
     wall_time_s: float = 0.0
@@ -189,8 +193,12 @@ def grasp_outcome(mesh: Mesh, T_object_gripper: np.ndarray, alpha_rad: float, *,
     phase_times: dict[str, float] = {}
     with SimWorld(c.world, contact=c.contact, gui=gui) as world:
         obj = add_object(world, mesh, name=name, config=c.objects, visual=gui)
+        T_world_object = obj.pose()  # as stored: the pose the planner's table constraint refers to
         world.step(world.steps_for(c.settle_s))
-        T_world_object = obj.pose()
+        settle = invert(T_world_object) @ obj.pose()
+        # The gripper goes to the stored pose, not the settled one: a round object rocking onto a
+        # facet of its convex hull turns by a few degrees, which would swing the grasp (20 cm
+        # from the centre) into the table; the settling shows up as settle_m / settle_rad instead.
         T_world_gripper = T_world_object @ T_grasp
         gripper, base = add_floating_gripper(world, T_world_gripper, alpha_rad, model=model, config=c.gripper)
         run = _Run(world, obj, gripper, base, c)
@@ -209,7 +217,8 @@ def grasp_outcome(mesh: Mesh, T_object_gripper: np.ndarray, alpha_rad: float, *,
                 alpha_rad=alpha_rad if result is None else result.alpha_rad,
                 distal_rad=gripper.distal_rad if result is None else result.distal_rad,
                 contacts_grasp=contacts_grasp, contacts_end=contacts_end, start_clearance_m=clearance,
-                object_mass_kg=obj.mass.mass_kg, phase_times_s=phase_times, sim_time_s=world.sim_time_s,
+                object_mass_kg=obj.mass.mass_kg, settle_m=float(np.linalg.norm(settle[:3, 3])),
+                settle_rad=rotation_angle(settle[:3, :3]), phase_times_s=phase_times, sim_time_s=world.sim_time_s,
                 wall_time_s=time.perf_counter() - wall_start, seed=seed if rng is None else None)
             log.debug("grasp outcome %s: %s", name, out.reason or "held")
             return out

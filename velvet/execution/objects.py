@@ -37,7 +37,7 @@ log = logging.getLogger(__name__)
 #: Smallest enclosed volume simulated, m^3 (1 cm^3: anything smaller is a degenerate or unit-wrong mesh).
 MIN_VOLUME_M3 = 1e-6
 #: Version of the cached decomposition files (bump when their content changes).
-_DECOMPOSITION_FORMAT = 1
+_DECOMPOSITION_FORMAT = 2
 
 #: Per-process caches (pure functions of the mesh and the settings): convex parts by decomposition
 #: key, (volume, centre of mass, inertia at unit density) by geometry key.
@@ -151,12 +151,12 @@ def convex_parts(mesh: Mesh, *, config: ObjectConfig = ObjectConfig(), name: str
 
 
 def _reduce_hull(points: np.ndarray, max_vertices: int) -> np.ndarray:
-    """At most ``max_vertices`` of a convex part's vertices, spread by farthest-point sampling (their
-    hull lies inside the part, off by about the sampling spacing's sagitta)."""
+    """At most ``max_vertices`` of a convex part's vertices, spread by farthest-point sampling from the
+    lowest one (their hull lies inside the part, off by about the sampling spacing's sagitta)."""
     if len(points) <= max_vertices:
         return points
-    centred = points - points.mean(axis=0)
-    chosen = [int(np.argmax(np.linalg.norm(centred, axis=1)))]
+    # Seed with the lowest point: the part keeps touching the support plane the mesh stands on.
+    chosen = [int(np.argmin(points[:, 2]))]
     distance = np.linalg.norm(points - points[chosen[0]], axis=1)
     for _ in range(max_vertices - 1):
         nxt = int(np.argmax(distance))
