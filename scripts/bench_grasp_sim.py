@@ -21,7 +21,6 @@ import math
 import os
 import statistics
 import time
-from dataclasses import replace
 
 import numpy as np
 import pybullet

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from velvet.datasets.synth.objects import make_object
 from velvet.datasets.synth.sensor import SensorConfig
