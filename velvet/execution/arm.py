@@ -392,9 +392,11 @@ class LoadedArm:
         """Teleport the arm joints to ``q`` (7,) rad (pybullet resetJointState, velocities zero)."""
         import pybullet as p
 
+        q = np.asarray(q, dtype=np.float64)
+        if q.shape != (N_JOINTS,):
+            raise ConfigError(f"LoadedArm.set_joints: needs {N_JOINTS} joint angles, got shape {q.shape}")
         # One call for all seven joints: ~30 us against ~150 us for seven resetJointState calls.
-        p.resetJointStatesMultiDof(self.body, list(self.arm_joints),
-                                   targetValues=[[float(v)] for v in np.asarray(q, dtype=np.float64)],
+        p.resetJointStatesMultiDof(self.body, list(self.arm_joints), targetValues=[[float(v)] for v in q],
                                    physicsClientId=self.client)
 
     def joint_positions(self) -> np.ndarray:

@@ -360,6 +360,8 @@ def solve_ik(arm: LoadedArm, T_world_gripper: np.ndarray, *, rng: np.random.Gene
     dofs = _arm_dof_indices(arm)
     position = T_world_gripper[:3, 3].tolist()
     quat = to_quat_xyzw(T_world_gripper).tolist()
+    if q_seed is not None and np.shape(q_seed) != (N_JOINTS,):
+        raise ConfigError(f"solve_ik: q_seed must be {N_JOINTS} joint angles, got shape {np.shape(q_seed)}")
     first = 0.5 * (lower + upper) if q_seed is None else np.clip(np.asarray(q_seed, dtype=np.float64), lower, upper)
     best = (math.inf, None, math.inf, math.inf)  # (score, q, pos err, rot err)
     iterations = 0
