@@ -9,7 +9,8 @@ import pytest
 
 from velvet.errors import ConfigError
 from velvet.execution.arm import (ARM_JOINT_NAMES, ARM_LINK_NAMES, FLANGE_LINK_NAME, GRIPPER_LINK_NAME, ArmConfig,
-                                  ArmController, LoadedArm, arm_capsules, arm_urdf_text, load_robot, robot_urdf_text)
+                                  ArmController, LoadedArm, RobotLogger, arm_capsules, arm_urdf_text, capsule_mesh,
+                                  load_robot, robot_link_meshes, robot_urdf_text)
 from velvet.execution.kinematics import dh_frames, fk_gripper, urdf_link_frames
 from velvet.grasping.gripper import FINGER_NAMES, link_frames
 
@@ -191,3 +192,36 @@ def test_controller_tracks_a_timed_path_under_gravity():
             controller.follow(np.array([0.0, 0.0]), np.zeros((2, 7)))
     finally:
         pybullet.disconnect(client)
+
+
+def test_capsule_meshes_lie_on_the_capsules():
+    from velvet.execution.motion import segment_distances
+
+    for capsule in arm_capsules(CONFIG):
+        vertices, faces = capsule_mesh(capsule)
+        assert faces.min() >= 0 and faces.max() < len(vertices)
+        p0 = np.broadcast_to(np.array(capsule.start_link), vertices.shape)
+        p1 = np.broadcast_to(np.array(capsule.end_link), vertices.shape)
+        distance = segment_distances(p0, p1, vertices, vertices)
+        if capsule.cylinder:  # rims at the radius, cap centres on the axis
+            assert distance.max() == pytest.approx(capsule.radius_m, abs=1e-12)
+        else:
+            np.testing.assert_allclose(distance, capsule.radius_m, atol=1e-12)
+    meshes = robot_link_meshes(CONFIG)
+    assert {"lwr_base", *ARM_LINK_NAMES, GRIPPER_LINK_NAME, "finger_plus_distal_belt"} <= set(meshes)
+
+
+def test_robot_logger_writes_a_recording(arm, tmp_path):
+    pytest.importorskip("rerun")
+    from velvet.viz import NullRecorder, RerunRecorder
+
+    RobotLogger(NullRecorder(), arm).log()  # a no-op recorder costs nothing and needs no rerun
+    path = tmp_path / "robot.rrd"
+    recorder = RerunRecorder(save_path=path)
+    logger = RobotLogger(recorder, arm)
+    for k in range(3):
+        recorder.set_sim_time(0.1 * k)
+        arm.set_joints(np.full(7, 0.1 * k))
+        logger.log()
+    recorder.close()
+    assert path.stat().st_size > 10_000  # meshes of 18 links and 3 x 18 poses

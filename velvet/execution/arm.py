@@ -60,6 +60,9 @@ __all__ = [
     "preserved_arm_state",
     "ArmControlConfig",
     "ArmController",
+    "capsule_mesh",
+    "robot_link_meshes",
+    "RobotLogger",
 ]
 
 N_JOINTS = 7
@@ -558,3 +561,74 @@ class ArmController:
                                           positionGains=[self.config.position_gain] * N_JOINTS,
                                           velocityGains=[self.config.velocity_gain] * N_JOINTS,
                                           physicsClientId=arm.client)
+
+
+# ----------------------------------------------------------------------------------- rerun logging
+
+
+def capsule_mesh(capsule: Capsule, *, segments: int = 16, rings: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """Triangle mesh of a capsule (or cylinder) in its link frame: ((V, 3) float vertices in metres,
+    (F, 3) int faces), ``segments`` around the axis, ``rings`` per hemispherical cap."""
+    p0, p1 = np.array(capsule.start_link), np.array(capsule.end_link)
+    length = float(np.linalg.norm(p1 - p0))
+    R = _z_to(p1 - p0) if length > 0 else np.eye(3)
+    r = capsule.radius_m
+    if capsule.cylinder:
+        profile = [(0.0, 0.0), (0.0, r), (length, r), (length, 0.0)]  # (z, ring radius), caps closed
+    else:
+        caps = np.linspace(0.0, 0.5 * math.pi, rings + 1)
+        profile = [(-r * math.cos(a), r * math.sin(a)) for a in caps] + \
+                  [(length + r * math.sin(a), r * math.cos(a)) for a in caps]
+    angle = np.linspace(0.0, 2 * math.pi, segments, endpoint=False)
+    ring = np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    local = np.concatenate([np.column_stack([rad * ring, np.full(segments, z)]) for z, rad in profile])
+    faces = []
+    for k in range(len(profile) - 1):
+        a, b = k * segments, (k + 1) * segments
+        for j in range(segments):
+            jn = (j + 1) % segments
+            faces.append((a + j, a + jn, b + jn))
+            faces.append((a + j, b + jn, b + j))
+    return local @ R.T + p0, np.array(faces, dtype=np.int64)
+
+
+def _box_mesh(center: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
+    faces = np.array([[0, 2, 3], [0, 3, 1], [4, 5, 7], [4, 7, 6], [0, 1, 5], [0, 5, 4],
+                      [2, 6, 7], [2, 7, 3], [0, 4, 6], [0, 6, 2], [1, 3, 7], [1, 7, 5]], dtype=np.int64)
+    return corners * half + center, faces
+
+
+def robot_link_meshes(config: ArmConfig) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """``{URDF link name: (vertices (V, 3) m, faces (F, 3))}`` of the robot's collision geometry in
+    each link's frame: the arm's capsules and the gripper's boxes (for logging, not for physics)."""
+    from ..grasping.gripper import belt_boxes, collision_boxes
+
+    meshes = {c.link: capsule_mesh(c) for c in arm_capsules(config)}
+    for box in collision_boxes(config.gripper, include_belts=False) + belt_boxes(config.gripper):
+        meshes[box.link] = _box_mesh(np.array(box.center_link), np.array(box.half_extents))
+    return meshes
+
+
+class RobotLogger:
+    """Logs the robot to a :class:`velvet.viz.Recorder`: each link's mesh once (static, at
+    ``<path>/<link>/mesh``) and its world pose at every :meth:`log` (``<path>/<link>``), on whatever
+    timeline the caller set (``sim_time`` during execution)."""
+
+    def __init__(self, recorder, arm: LoadedArm, *, path: str = "sim/robot") -> None:
+        self.recorder = recorder
+        self.arm = arm
+        self.path = path
+        self._meshes = robot_link_meshes(arm.config) if recorder.enabled else {}
+        self._logged_meshes = False
+
+    def log(self) -> None:
+        """Log the current link poses (and the meshes the first time)."""
+        if not self.recorder.enabled:
+            return
+        for link in self._meshes:
+            self.recorder.transform(f"{self.path}/{link}", self.arm.link_pose(link))
+        if not self._logged_meshes:
+            for link, (vertices, faces) in self._meshes.items():
+                self.recorder.mesh(f"{self.path}/{link}/mesh", vertices, faces, static=True)
+            self._logged_meshes = True
