@@ -6,9 +6,10 @@ issue measured 9 of 24 reachable poses 15-19 cm off from one seed). :func:`solve
   1. rejects targets whose wrist centre lies outside the shell the upper arm and forearm can span
      (certainly unreachable, reported as ``out_of_reach`` without any search);
   2. from the caller's seed (e.g. the current joints) and then from random seeds within the joint
-     limits: iterates pybullet's IK, resetting the joints to each answer (it linearises about the
-     current state), wraps the answer into the joint limits, and refines it by damped least squares
-     on the exact DH forward kinematics (cheap, quadratic near the solution, respects the limits);
+     limits: runs pybullet's IK (optionally iterated, resetting the joints to each answer: it
+     linearises about the current state), wraps the answer into the joint limits, and refines it by
+     damped least squares on the exact DH forward kinematics (cheap, quadratic near the solution,
+     respects the limits by freezing joints pushed against them);
   3. accepts a solution only when the DH forward kinematics puts the gripper within
      ``position_tolerance_m`` / ``orientation_tolerance_rad`` of the target with every joint within
      its limits (and, if given, ``is_valid(q)`` holds, e.g. collision-free);
@@ -184,7 +185,10 @@ class IKConfig:
         position_tolerance_m / orientation_tolerance_rad: acceptance (the issue's 1 mm / 0.5 deg).
         restarts: random seeds tried after the caller's seed (each costs ~2-5 ms when it fails).
         pybullet_rounds: calculateInverseKinematics calls per seed, each started from the previous
-            answer (NOTES.md: iterating it this way reaches sub-mm where it converges).
+            answer (NOTES.md: iterating it this way reaches sub-mm where it converges). One is
+            enough before the DLS refinement: on 200 random reachable poses 1 round reached all 200
+            in 8.4 ms mean (1.2 seeds), 3 rounds all 200 in 13 ms; unreachable poses took 0.15 s
+            against 0.25 s to report.
         pybullet_max_iterations / pybullet_residual: the per-call settings NOTES.md found to work.
         dls_iterations: damped-least-squares steps on the DH kinematics after pybullet.
         dls_damping: damping lambda (m and rad mixed: the arm is ~1 m long, so they weigh alike);
@@ -196,7 +200,7 @@ class IKConfig:
     position_tolerance_m: float = 1e-3
     orientation_tolerance_rad: float = math.radians(0.5)
     restarts: int = 20
-    pybullet_rounds: int = 3
+    pybullet_rounds: int = 1
     pybullet_max_iterations: int = 100
     pybullet_residual: float = 1e-5
     dls_iterations: int = 30
@@ -396,6 +400,8 @@ def solve_ik(arm: LoadedArm, T_world_gripper: np.ndarray, *, rng: np.random.Gene
     seeds = ik.restarts + 1
     elapsed = time.perf_counter() - start
     _, q_best, position_error, orientation_error = best
+    log.debug("IK failed after %d seeds: best %.1f mm / %.2f deg, %d converged but invalid", seeds,
+              1e3 * position_error, math.degrees(orientation_error), rejected)
     if rejected:
         return IKResult(q_best, False, "invalid", position_error, orientation_error, seeds, iterations, elapsed,
                         f"{rejected} of {seeds} seeds reached the pose, every solution was rejected as invalid")
