@@ -124,7 +124,7 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
         box_min, box_max = np.array(args.box[:3]), np.array(args.box[3:])
     else:
         box_min, box_max = _auto_box(dataset, views, config)
-    volume = allocate_volume(box_min, box_max, config=config)
+    volume = allocate_volume(box_min, box_max, config=config, surface="scene")
     log.info("volume %s voxels of %g m over %s .. %s m", volume.dims, config.voxel_size_m,
              np.round(box_min, 3).tolist(), np.round(box_max, 3).tolist())
     fusion = fuse_views(dataset, views, volume, config=config, recorder=recorder)

@@ -33,7 +33,7 @@ from .config import TSDFConfig
 
 log = logging.getLogger(__name__)
 
-__all__ = ["TSDFVolume", "IntegrationStats", "allocate_volume", "volume_memory_bytes", "integrate", "integration_pool",
+__all__ = ["TSDFVolume", "IntegrationStats", "allocate_volume", "volume_memory_bytes", "peak_memory_bytes", "integrate", "integration_pool",
            "sample_sdf", "raycast"]
 
 #: Bytes per voxel: float32 SDF + float32 weight (+ 3 uint8 colour).
@@ -105,17 +105,96 @@ class IntegrationStats:
 
 
 def volume_memory_bytes(dims, *, color: bool) -> int:
-    """Bytes needed by a volume of ``dims`` voxels."""
+    """Bytes of the volume's own arrays for ``dims`` voxels."""
     n = int(np.prod(np.asarray(dims, dtype=np.int64)))
     return n * (_BYTES_PER_VOXEL + (_BYTES_PER_VOXEL_COLOR if color else 0))
 
 
+#: Meshing temporaries per voxel on top of the volume: marching-tetrahedra codes and masks (2 uint8) and the
+#: per-voxel vertex base (int32), plus ~1 B of smaller arrays (16-17 B per voxel in all, measured with the next).
+_MESHING_BYTES_PER_VOXEL = 6
+
+
+@dataclass(frozen=True)
+class SurfaceModel:
+    """How much surface (and so mesh) a volume's box produces, for :func:`peak_memory_bytes`.
+
+    Attributes:
+        faces_per_box_surface_voxel: triangles per voxel-face of the box's surface.
+        bytes_per_face: peak bytes per triangle (marching output, Mesh, clean-up, decimation, PLY copies).
+        baseline_bytes: the process with its libraries loaded, before any volume.
+    """
+
+    faces_per_box_surface_voxel: float
+    bytes_per_face: float
+    baseline_bytes: int
+
+
+#: Profiles measured with peak RSS (ru_maxrss) on synthetic recordings (2 ideal views):
+#: "object": `velvet scan` boxes hug the object: 6.0 triangles per box-surface voxel (box_tall at 1 mm,
+#: 1.34 M raw faces), ~400 B per face (the full mesh is kept beside the decimated one), ~390 MB process
+#: (gtsam, OpenCV, open3d); peaks 538 / 1047 MB at 2 / 1 mm against estimates of 575 / 1150 MB.
+#: "scene": `velvet fuse` boxes span a room or table scene: 0.9 triangles per box-surface voxel, 172-190 B per
+#: face, ~275 MB process; peaks 286 / 1027 / 2009 / 2842 MB at 20 / 4 / 3 / 2.6 mm against 310-2990 MB.
+SURFACE_MODELS = {
+    "object": SurfaceModel(faces_per_box_surface_voxel=7.0, bytes_per_face=400.0, baseline_bytes=400 * 1024**2),
+    "scene": SurfaceModel(faces_per_box_surface_voxel=1.0, bytes_per_face=200.0, baseline_bytes=300 * 1024**2),
+}
+
+
+def peak_memory_bytes(dims, *, color: bool, surface: str = "object") -> int:
+    """Estimated peak memory of fusing and meshing a volume of ``dims`` voxels, bytes (process included).
+
+    The volume's arrays, the meshing temporaries per voxel, and the triangles the surface produces
+    (from the box's surface in voxels and the :data:`SURFACE_MODELS` profile ``surface``), on top of
+    the loaded process.
+    """
+    model = SURFACE_MODELS[surface]
+    nx, ny, nz = (int(d) for d in np.asarray(dims, dtype=np.int64).reshape(3))
+    voxels = nx * ny * nz
+    faces = model.faces_per_box_surface_voxel * 2 * (nx * ny + ny * nz + nx * nz)
+    return int(model.baseline_bytes + volume_memory_bytes(dims, color=color) + _MESHING_BYTES_PER_VOXEL * voxels
+               + model.bytes_per_face * faces)
+
+
+def _volume_dims(extent: np.ndarray, voxel_size_m: float) -> np.ndarray:
+    return np.maximum(2, np.ceil(extent / voxel_size_m).astype(np.int64) + 1)
+
+
+def fitting_voxel_size(extent: np.ndarray, *, limit_bytes: int, color: bool, start_m: float,
+                       surface: str = "object") -> float | None:
+    """The smallest voxel size (rounded up to 0.1 mm) whose :func:`peak_memory_bytes` fits ``limit_bytes``,
+    or None when even one voxel across the box does not fit (the limit is below the process itself)."""
+    step = 1e-4
+
+    def need(voxel_size_m: float) -> int:
+        return peak_memory_bytes(_volume_dims(extent, voxel_size_m), color=color, surface=surface)
+
+    if need(float(extent.max())) > limit_bytes:
+        return None
+    low, high = start_m, max(start_m * 2, step)
+    while need(high) > limit_bytes:
+        low, high = high, high * 2
+    for _ in range(60):  # bisection on a monotone estimate
+        middle = (low + high) / 2
+        if need(middle) > limit_bytes:
+            low = middle
+        else:
+            high = middle
+    size = math.ceil(high / step) * step
+    while need(size) > limit_bytes:  # the rounded suggestion must itself pass
+        size += step
+    return size
+
+
 def allocate_volume(box_min_volume: np.ndarray, box_max_volume: np.ndarray, *, config: TSDFConfig = TSDFConfig(),
-                    T_world_volume: np.ndarray | None = None) -> TSDFVolume:
+                    T_world_volume: np.ndarray | None = None, surface: str = "object") -> TSDFVolume:
     """An empty (unobserved) volume covering the box [box_min, box_max] (volume frame, metres).
 
-    Raises ReconstructionError when the box is empty and ConfigError when the arrays would exceed
-    ``config.max_memory_bytes`` (the message gives the estimate and a voxel size that would fit).
+    Raises ReconstructionError when the box is empty and ConfigError when the estimated peak of fusing
+    and meshing it (:func:`peak_memory_bytes` with the ``surface`` profile: "object" for a box around
+    one object, "scene" for a room or table scene) exceeds ``config.max_memory_bytes``; the message
+    gives the estimate and a voxel size whose estimate fits.
     """
     box_min = np.asarray(box_min_volume, dtype=np.float64).reshape(3)
     box_max = np.asarray(box_max_volume, dtype=np.float64).reshape(3)
@@ -124,14 +203,20 @@ def allocate_volume(box_min_volume: np.ndarray, box_max_volume: np.ndarray, *, c
         raise ReconstructionError(f"TSDF box {box_min.tolist()} .. {box_max.tolist()} m is empty; give a box with "
                                   "max > min on every axis")
     vs = config.voxel_size_m
-    dims = np.maximum(2, np.ceil(extent / vs).astype(np.int64) + 1)
-    need = volume_memory_bytes(dims, color=config.integrate_color)
+    dims = _volume_dims(extent, vs)
+    need = peak_memory_bytes(dims, color=config.integrate_color, surface=surface)
     if need > config.max_memory_bytes:
-        factor = (need / config.max_memory_bytes) ** (1.0 / 3.0)
+        fits = fitting_voxel_size(extent, limit_bytes=config.max_memory_bytes, color=config.integrate_color,
+                                  start_m=vs, surface=surface)
+        advice = (f"use a voxel size of at least {fits * 1000:.1f} mm (--voxel-size {fits:.4f}), a smaller box "
+                  "(--box), or raise the memory limit" if fits is not None else
+                  f"the limit is below what the program itself needs "
+                  f"(~{SURFACE_MODELS[surface].baseline_bytes / 1024**3:.2f} GiB); "
+                  "raise it")
         raise ConfigError(
-            f"TSDF volume of {dims.tolist()} voxels ({extent.round(3).tolist()} m at {vs * 1000:g} mm) needs "
-            f"{need / 1024**3:.2f} GiB, over the limit of {config.max_memory_bytes / 1024**3:.2f} GiB; use a voxel "
-            f"size of at least {vs * factor * 1000:.1f} mm, a smaller box (--box), or raise the memory limit"
+            f"TSDF volume of {dims.tolist()} voxels ({extent.round(3).tolist()} m at {vs * 1000:g} mm) needs about "
+            f"{need / 1024**3:.2f} GiB at its peak (volume, meshing and mesh), over the limit of "
+            f"{config.max_memory_bytes / 1024**3:.2f} GiB; {advice}"
         )
     T = np.eye(4) if T_world_volume is None else np.asarray(T_world_volume, dtype=np.float64)
     shape = tuple(int(n) for n in dims)
