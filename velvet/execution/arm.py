@@ -6,24 +6,30 @@ generated here from the standard DH table in ../shared/NOTES.md (a = 0; d = 0.31
 0, 0.078 m; alpha = +-pi/2 alternating, 0 at the flange; limits +-170 deg on joints 1, 3, 5, 7 and
 +-120 deg on 2, 4, 6; link masses 2.35 kg x 5, 1.1 kg, 0.25 kg).
 
-Frames. Standard DH: ``T_{i-1,i} = Rz(q_i) Tz(d_i) Rx(alpha_i)``; DH frame 0 is the arm base (z up
+Frames. Standard DH: ``T_{i-1,i} = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)``; DH frame 0 is the arm base (z up
 the first joint axis), DH frame 7 the flange (z out of the tool flange). A URDF joint applies its
 fixed origin *before* its rotation, so URDF link ``lwr_link_i`` is DH frame i-1 rotated by q_i
 (``T_base_link_i = T_base_dh_{i-1} Rz(q_i)``; its z is joint i's axis) and joint i+1's origin is
-``Tz(d_i) Rx(alpha_i)`` in it; the fixed ``lwr_flange`` link is DH frame 7. velvet.execution.
+``Tz(d_i) Tx(a_i) Rx(alpha_i)`` in it; the fixed ``lwr_flange`` link is DH frame 7. velvet.execution.
 kinematics computes the same frames from the DH table directly, and tests/execution/test_arm.py
 checks pybullet's link frames against it.
 
 Geometry. The LWR's links are round aluminium tubes with joint housings; each link here is one capsule
 (a cylinder for the base and the flange disc) sized to the real arm's outline, about 0.13 m in diameter
 at the shoulder and 0.11 m at the wrist. These are approximations (no CAD model was available), chosen
-so that the arm can reach every joint limit without self-contact except where the real arm's links
-would meet too. Inertias are those of solid cylinders of the link's mass around the capsule.
+so that links two joints apart do not touch in the stretched pose and the flange disc clears the
+forearm with joint 6 at its +-120 deg limits (both tested); for that the forearm capsule stops 9 cm
+short of the wrist centre, so its last 3.5 cm are covered only by the wrist sphere (link 6). The
+gripper on the flange does fold onto the forearm at large joint-6 angles, as a real 0.18 m palm
+would. Inertias are those of solid cylinders of the link's mass around the capsule.
 
 Gripper. The Velvet Fingers links and joints of :func:`velvet.grasping.gripper.urdf_body_xml` hang
 under the flange through the fixed joint ``palm_mount_joint`` at ``ArmConfig.T_flange_gripper``, keeping
 their names (``palm``, ``finger_plus_proximal_joint``, ...), so the gripper simulation drives them by
 name on the combined body.
+
+Also here: :class:`ArmController` (joint position control along a timed trajectory, a simulation
+controller) and :class:`RobotLogger` (the robot's link meshes and poses to a rerun Recorder).
 """
 
 from __future__ import annotations
