@@ -171,6 +171,17 @@ def test_same_seed_same_path(scene):
     np.testing.assert_array_equal(first.path, again.path)
 
 
+def test_no_path_within_the_time_limit_is_reported(scene):
+    arm, table, wall = scene
+    checker = CollisionChecker(arm, obstacles=[table, wall])
+    # OMPL checks its time limit between RRT-Connect iterations (one iteration may take longer than
+    # the limit): with 0.05 rad steps the first iteration cannot get around the wall, and 0.1 ms
+    # leaves no second one.
+    plan = plan_motion(checker, Q_START, Q_GOAL, seed=0, config=MotionConfig(time_limit_s=1e-4, range_rad=0.05))
+    assert not plan.success and plan.reason == "no_path" and plan.path is None
+    assert plan.planning_time_s < 0.5
+
+
 def test_goal_in_collision_and_unreachable_goals_are_reported(scene):
     arm, table, wall = scene
     checker = CollisionChecker(arm, obstacles=[table, wall])

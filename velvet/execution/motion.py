@@ -563,7 +563,8 @@ class MotionConfig:
     """Joint-space planning with OMPL's RRT-Connect.
 
     Attributes:
-        time_limit_s: planning time budget (RRT-Connect stops at its first solution).
+        time_limit_s: planning time budget (RRT-Connect stops at its first solution; OMPL checks
+            the limit between iterations, so a plan may overrun it by one iteration).
         edge_step_rad: OMPL's motion-check resolution as a joint-space (Euclidean) distance between
             checked states; bounds every joint's step too. 0.02 rad (1.1 deg): with 1 cm margins a
             link 1 m from the joint moves 2 cm between checks at most, and the re-check below catches
