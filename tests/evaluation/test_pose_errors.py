@@ -161,3 +161,18 @@ def test_vsd_of_a_depth_shift_counts_pixels_by_tolerance(drum_scene):
     only_one = union - int(both.sum())
     assert errors[0] == pytest.approx(1.0)
     assert errors[1] == pytest.approx(only_one / union) and 0 < errors[1] < 0.2
+
+
+def test_branch_and_bound_finds_the_brute_force_minimum():
+    from velvet.evaluation.pose_errors import _max_errors
+
+    mesh, _ = make_object("keg")
+    points = mesh.vertices
+    group = symmetry_group(object_symmetries("keg"), points)
+    rng = np.random.default_rng(5)
+    for _ in range(3):
+        T = _pose(rotvec=rng.normal(size=3))
+        T_e = _pose(rotvec=rng.normal(size=3), t=(0.03, 0.0, 0.72))
+        T_e_points = geometry.transform_points(T_e, points)
+        brute = float(_max_errors(T_e_points, points, T, group.transforms, None).min())
+        assert mssd(points, T_e, T, group) == brute

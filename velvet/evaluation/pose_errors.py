@@ -193,18 +193,42 @@ def adds(points_object: np.ndarray, T_estimate: np.ndarray, T_truth: np.ndarray)
     return float(np.mean(distances))
 
 
-def _max_error_over(points_estimate: np.ndarray, points_object: np.ndarray, T_truth: np.ndarray,
-                    candidates: np.ndarray, *, project=None) -> float:
-    best = math.inf
+#: Points of the model used for the lower bounds of the branch and bound in :func:`_max_error_over`.
+_BOUND_POINTS = 256
+
+
+def _max_errors(points_estimate: np.ndarray, points_object: np.ndarray, T_truth: np.ndarray,
+                candidates: np.ndarray, project) -> np.ndarray:
+    """(K,) max over the points of |estimate - T_truth S_k x| for each candidate S_k."""
+    out = np.empty(len(candidates))
     # chunks bound the memory of (K, N, 3) arrays for models with many points and many symmetries
-    chunk = max(1, int(4_000_000 // max(1, len(points_object))))
+    chunk = max(1, int(2_000_000 // max(1, len(points_object))))
+    T_truth = np.asarray(T_truth, dtype=np.float64)
     for start in range(0, len(candidates), chunk):
-        T = np.einsum("ij,kjl->kil", np.asarray(T_truth, dtype=np.float64), candidates[start:start + chunk])
-        truth = np.einsum("kij,nj->kni", T[:, :3, :3], points_object) + T[:, None, :3, 3]
+        T = T_truth @ candidates[start:start + chunk]
+        truth = np.matmul(points_object[None], T[:, :3, :3].transpose(0, 2, 1)) + T[:, None, :3, 3]
         if project is not None:
             truth = project(truth)
-        errors = np.linalg.norm(truth - points_estimate[None], axis=2).max(axis=1)
-        best = min(best, float(errors.min()))
+        diff = truth - points_estimate[None]
+        out[start:start + len(T)] = np.sqrt(np.max(np.sum(diff * diff, axis=2), axis=1))
+    return out
+
+
+def _max_error_over(points_estimate: np.ndarray, points_object: np.ndarray, T_truth: np.ndarray,
+                    candidates: np.ndarray, *, project=None) -> float:
+    """min over candidates of the max point error, exactly, by branch and bound: the max over a subset
+    of the points is a lower bound of the max over all, so candidates are checked in the order of
+    their bounds until the next bound cannot beat the best exact value found."""
+    if len(candidates) == 1 or len(points_object) <= _BOUND_POINTS:
+        return float(_max_errors(points_estimate, points_object, T_truth, candidates, project).min())
+    subset = np.linspace(0, len(points_object) - 1, _BOUND_POINTS).astype(np.int64)
+    bounds = _max_errors(points_estimate[subset], points_object[subset], T_truth, candidates, project)
+    best = math.inf
+    for k in np.argsort(bounds):
+        if bounds[k] >= best:
+            break
+        best = min(best, float(_max_errors(points_estimate, points_object, T_truth, candidates[k:k + 1],
+                                           project)[0]))
     return best
 
 
