@@ -107,6 +107,11 @@ class MeshConfig:
             (eval_scan) this leaves small handles near the unseen underside (genus 17) at Chamfer 0.197 mm,
             F@2mm 0.991, while 2.0 (~5 measurements at 0.7 m with inverse-square weights) gives genus 0 but
             Chamfer 0.916 mm, F@2mm 0.900 (below the 0.95 goal): the sparse rim is replaced by the extrusion.
+        carve_views: when closing, the unobserved voxels are decided by space carving against this many of
+            the fused depth images (spread over the sequence): seen through by a view = outside, looked at
+            but never seen through = inside (see meshing.fill_unobserved). 0 = the column rule alone (the
+            side of the nearest observed voxel above), which leaves a tall object whose top no view saw
+            hollow inside (a shell with handles: measured genus 31 on a 0.55 m tower).
         max_hole_vertices: other boundary loops (patches no view saw) of at most this many vertices are
             closed by a fan; 120 vertices at ~1.5 mm spacing is a hole of up to ~5 cm across. 0 = none.
     """
@@ -119,6 +124,7 @@ class MeshConfig:
     target_faces: int = PLANNER_TARGET_FACES
     close_bottom: bool = True
     fill_min_weight: float = 0.0
+    carve_views: int = 20
     max_hole_vertices: int = 120
 
     def __post_init__(self) -> None:
@@ -127,8 +133,8 @@ class MeshConfig:
                               f"{self.taubin_lambda}, {self.taubin_mu}")
         if self.fill_min_weight < 0:
             raise ConfigError(f"MeshConfig: fill_min_weight must be >= 0, got {self.fill_min_weight}")
-        if self.taubin_iterations < 0 or self.target_faces < 0:
-            raise ConfigError("MeshConfig: taubin_iterations and target_faces must be >= 0")
+        if self.taubin_iterations < 0 or self.target_faces < 0 or self.carve_views < 0:
+            raise ConfigError("MeshConfig: taubin_iterations, target_faces and carve_views must be >= 0")
 
 
 @dataclass(frozen=True)

@@ -41,8 +41,14 @@ _OBJECT_MAX_HEIGHT_M = 0.6
 _BOX_PIXEL_STRIDE = 4
 #: Views used to find the box (spread over the sequence).
 _BOX_VIEWS = 12
-#: The object lies within this fraction of the markers' median distance from their centre.
+#: The object is the blob with most points within this fraction of the markers' median distance from
+#: their centre (it may extend beyond: the box grows to the whole blob).
 _MARKER_RADIUS_FRACTION = 0.85
+#: A blob wider than this (m) is not a table-top object (the scan refuses rather than fusing a room).
+_MAX_OBJECT_EXTENT_M = 1.0
+#: What the views see of the support: these percentiles of all back-projected points in the plane; an
+#: object reaching beyond them may continue out of view.
+_SEEN_PERCENTILES = (0.1, 99.9)
 #: Cell of the occupancy grid (m) whose connected components separate the object from clutter.
 _BOX_GRID_M = 0.01
 #: Robust extent of the object's points: percentiles (ignores the odd flying pixel).
@@ -233,11 +239,16 @@ class BoxEstimate:
 
 def find_object_box(dataset, views: Sequence[tuple[int, np.ndarray]], T_world_support: np.ndarray, *,
                     marker_centres_support: np.ndarray | None, config: TSDFConfig = TSDFConfig()) -> BoxEstimate:
-    """The box around the object on the support: points above the plane near the markers' centre.
+    """The box around the object on the support: the blob of points above the plane at the markers' centre.
 
     Back-projects a few views, keeps points between _OBJECT_MIN_HEIGHT_M and _OBJECT_MAX_HEIGHT_M above the
-    plane and (when marker centres are given) within the markers' ring, takes the connected blob of an
-    occupancy grid that is nearest the centre, and pads its robust extent by ``config.box_padding_m``.
+    plane, labels the connected blobs of an occupancy grid in the plane and takes the blob with most points
+    inside the markers' ring (within _MARKER_RADIUS_FRACTION of their median distance from their centre;
+    the one nearest the centre when none has). The box is that blob's whole robust extent, padded by
+    ``config.box_padding_m``: an object that reaches into or over the marker ring is bounded where it
+    ends, not where the ring starts. Raises ReconstructionError when the blob is wider than
+    _MAX_OBJECT_EXTENT_M (not a table-top object: clutter or the scene joined to it) or reaches the edge of
+    what the views see (it may go on beyond: give a box).
     """
     picks = [views[i] for i in np.unique(np.linspace(0, len(views) - 1, min(_BOX_VIEWS, len(views))).astype(int))]
     T_support_world = geometry.invert(T_world_support)
@@ -247,43 +258,55 @@ def find_object_box(dataset, views: Sequence[tuple[int, np.ndarray]], T_world_su
         depth = np.where((depth >= config.depth_min_m) & (depth <= config.depth_max_m), depth, 0.0)
         points_camera = dataset.camera.backproject_depth(depth, stride=_BOX_PIXEL_STRIDE)[0]
         clouds.append(geometry.transform_points(T_support_world @ T_world_camera, points_camera))
-    points = np.concatenate(clouds) if clouds else np.zeros((0, 3))
-    keep = (points[:, 2] > _OBJECT_MIN_HEIGHT_M) & (points[:, 2] < _OBJECT_MAX_HEIGHT_M)
+    seen = np.concatenate(clouds) if clouds else np.zeros((0, 3))
+    points = seen[(seen[:, 2] > _OBJECT_MIN_HEIGHT_M) & (seen[:, 2] < _OBJECT_MAX_HEIGHT_M)]
     centre = np.zeros(2)
+    radius = np.inf
     if marker_centres_support is not None and len(marker_centres_support):
         centre = marker_centres_support[:, :2].mean(axis=0)
-        radius = _MARKER_RADIUS_FRACTION * np.median(np.linalg.norm(marker_centres_support[:, :2] - centre, axis=1))
-        if radius > 0:
-            keep &= np.linalg.norm(points[:, :2] - centre, axis=1) < radius
-    points = points[keep]
-    if len(points) == 0:
+        ring = _MARKER_RADIUS_FRACTION * np.median(np.linalg.norm(marker_centres_support[:, :2] - centre, axis=1))
+        radius = ring if ring > 0 else np.inf
+    near = np.linalg.norm(points[:, :2] - centre, axis=1) < radius
+    if not near.any():
         raise ReconstructionError(
             f"{dataset.root}: no depth point lies above the marker plane near the markers' centre, so there is "
             "no object to bound; check that the object stands among the markers, or give a box (--box)"
         )
-    # connected blobs of an occupancy grid in the plane: keep the one nearest the centre
+    # connected blobs of an occupancy grid in the plane (over all points: the object may leave the ring)
     lo = points[:, :2].min(axis=0)
     cells = np.floor((points[:, :2] - lo) / _BOX_GRID_M).astype(int)
     grid = np.zeros(cells.max(axis=0) + 1, dtype=bool)
     grid[cells[:, 0], cells[:, 1]] = True
     labels, n = ndimage.label(ndimage.binary_closing(grid, iterations=1) | grid)
     point_label = labels[cells[:, 0], cells[:, 1]]
-    if n > 1:
-        best, best_d = 1, np.inf
-        for label in range(1, n + 1):
-            member = points[point_label == label, :2]
-            if len(member) < 0.01 * len(points):
-                continue
-            d = np.linalg.norm(np.median(member, axis=0) - centre)
-            if d < best_d:
-                best, best_d = label, d
-        points = points[point_label == best]
-    low = np.percentile(points, _BOX_PERCENTILES[0], axis=0)
-    high = np.percentile(points, _BOX_PERCENTILES[1], axis=0)
+    inner = np.bincount(point_label[near], minlength=n + 1)
+    inner[0] = 0
+    best = int(np.argmax(inner))
+    object_points = points[point_label == best]
+    low = np.percentile(object_points, _BOX_PERCENTILES[0], axis=0)
+    high = np.percentile(object_points, _BOX_PERCENTILES[1], axis=0)
+    extent = high[:2] - low[:2]
+    if np.any(extent > _MAX_OBJECT_EXTENT_M):
+        raise ReconstructionError(
+            f"{dataset.root}: the blob above the marker plane at the markers' centre spans "
+            f"{extent[0]:.2f} x {extent[1]:.2f} m, more than a table-top object ({_MAX_OBJECT_EXTENT_M:g} m): "
+            "something joins the object to the scene around it; clear the table or give a box (--box)")
+    # the object must end inside what the views saw of the support (else it may go on out of view)
+    seen_lo = np.percentile(seen[:, :2], _SEEN_PERCENTILES[0], axis=0)
+    seen_hi = np.percentile(seen[:, :2], _SEEN_PERCENTILES[1], axis=0)
+    if np.any(low[:2] < seen_lo) or np.any(high[:2] > seen_hi):
+        raise ReconstructionError(
+            f"{dataset.root}: the object reaches the edge of what the views see of the table (object "
+            f"{np.round(low[:2], 3).tolist()} .. {np.round(high[:2], 3).tolist()} m, seen "
+            f"{np.round(seen_lo, 3).tolist()} .. {np.round(seen_hi, 3).tolist()} m in the marker plane); it may "
+            "go on beyond: record views that show all of it, or give a box (--box)")
+    if np.any(np.linalg.norm(object_points[:, :2] - centre, axis=1) >= radius):
+        log.info("the object reaches beyond %.0f%% of the marker ring (%.3f m from its centre): the box grows "
+                 "to %.3f x %.3f m", 100 * _MARKER_RADIUS_FRACTION, radius, extent[0], extent[1])
     pad = config.box_padding_m
     box_min = np.array([low[0] - pad, low[1] - pad, config.support_clearance_m])
     box_max = np.array([high[0] + pad, high[1] + pad, high[2] + pad])
-    return BoxEstimate(box_min, box_max, len(points), len(picks))
+    return BoxEstimate(box_min, box_max, len(object_points), len(picks))
 
 
 def object_frame(mesh_support: Mesh) -> np.ndarray:

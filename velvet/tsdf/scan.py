@@ -17,7 +17,7 @@ from ..errors import ReconstructionError
 from ..mesh import Mesh
 from ..viz import NullRecorder, Recorder
 from .config import TSDFConfig
-from .meshing import MeshResult, extract_mesh
+from .meshing import MeshResult, extract_mesh, visibility
 from .pipeline import BoxEstimate, FusionResult, find_object_box, fuse_views, object_frame, support_frame
 from .volume import allocate_volume, volume_memory_bytes
 
@@ -115,7 +115,16 @@ def scan_object(dataset, views: list[tuple[int, np.ndarray]], *, T_world_marker:
     fusion = fuse_views(dataset, views, volume, config=config, recorder=recorder)
     t2 = time.perf_counter()
     # the support plane is z = 0 of the volume frame (auto box: the marker plane; user box: world z = 0)
-    meshing = extract_mesh(volume, config=config.mesh, support_z=0.0, threads=config.threads)
+    flags = None
+    if config.mesh.close_bottom and config.mesh.carve_views > 0:
+        fused = sorted(fusion.T_world_camera.items())
+        picks = [fused[i] for i in np.unique(np.linspace(0, len(fused) - 1,
+                                                         min(config.mesh.carve_views, len(fused))).astype(int))]
+        flags = visibility(volume, (dataset.read_depth(i) for i, _ in picks), dataset.camera,
+                           [T for _, T in picks], min_weight=max(config.mesh.min_weight, config.mesh.fill_min_weight),
+                           depth_range_m=(config.depth_min_m, config.depth_max_m)).flags
+    t_carve = time.perf_counter()
+    meshing = extract_mesh(volume, config=config.mesh, support_z=0.0, threads=config.threads, visibility_flags=flags)
     T_support_object = object_frame(meshing.mesh)  # of the stored mesh: its xy bounds are centred
     mesh_object = meshing.mesh.transformed(geometry.invert(T_support_object))
     full_object = (mesh_object if meshing.full_mesh is None or meshing.full_mesh is meshing.mesh
@@ -124,7 +133,7 @@ def scan_object(dataset, views: list[tuple[int, np.ndarray]], *, T_world_marker:
     T_world_object = T_world_support @ T_support_object
     recorder.mesh("world/tsdf/mesh", *(lambda m: (m.vertices, m.faces))(mesh_object.transformed(T_world_object)),
                   vertex_colors=mesh_object.vertex_colors, static=True)
-    timings = {"box": t1 - t0, "fusion": t2 - t1, "meshing": t3 - t2,
+    timings = {"box": t1 - t0, "fusion": t2 - t1, "meshing": t3 - t2, "meshing_carving": t_carve - t2,
                **{f"fusion_{k}": v for k, v in fusion.timings_s.items()},
                **{f"meshing_{k}": v for k, v in meshing.timings_s.items()}}
     return ScanResult(mesh=mesh_object, T_world_object=T_world_object, T_world_support=T_world_support,
