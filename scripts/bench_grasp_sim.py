@@ -9,7 +9,10 @@ Measured in one run:
   iterations and the mesh's full convex hull (8 066 vertices) as the collision shape;
 - the same pinch with pull-in on (its routine runs until one of the 2015 driver's stop criteria);
 - belt speed: a box pressed onto the open finger's proximal belt rides it for 0.5 s (the set-up of
-  tests/execution/test_gripper_sim.py); its speed along the phalanx vs the 60 mm/s belt speed.
+  tests/execution/test_gripper_sim.py); its speed along the phalanx vs the 60 mm/s belt speed;
+- with --planned N: N mixed grasps planned (velvet.grasping.planner, seed 0) on the ball and the flat
+  box, each tested: how many hold per flavour, and the failure reasons (a first look for issue 15;
+  scripts/eval_grasps.py is the planner's evaluation).
 
     .venv/bin/python scripts/bench_grasp_sim.py --out docs/results/bench_grasp_sim.json
 """
@@ -100,10 +103,38 @@ def belt_speed(duration_s: float = 0.5, press_n: float = 10.0) -> dict:
             "speed_per_50ms_min_max_mps": [min(samples), max(samples)]}
 
 
+def planned(names: list[str], count: int) -> dict:
+    from velvet.grasping.planner import plan_grasps
+
+    out = {}
+    for name in names:
+        mesh, _ = make_object(name)
+        started = time.perf_counter()
+        result = plan_grasps(mesh, "mixed", rng=np.random.default_rng(0), count=count, name=name, nthreads=1)
+        plan_s = time.perf_counter() - started
+        per_flavour: dict = {}
+        for grasp in sorted(result.grasps, key=lambda g: g.energy):
+            outcome = grasp_outcome(mesh, grasp.T_object_gripper, grasp.alpha_rad, name=name)
+            entry = per_flavour.setdefault(grasp.flavour, {"tested": 0, "held": 0, "reasons": {}, "sim_s": 0.0,
+                                                           "wall_s": 0.0})
+            entry["tested"] += 1
+            entry["held"] += int(outcome.success)
+            entry["sim_s"] += outcome.sim_time_s
+            entry["wall_s"] += outcome.wall_time_s
+            if not outcome.success:
+                key = outcome.reason.split(" during ")[-1] if "slipped" in outcome.reason or "rotated" in outcome.reason \
+                    else outcome.reason
+                key = f"slipped/rotated during {key}" if key in ("lift", "hold", "shake") else key
+                entry["reasons"][key] = entry["reasons"].get(key, 0) + 1
+        out[name] = {"planning_s": plan_s, "flavours": per_flavour}
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", required=True)
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--planned", type=int, default=0, help="also test this many planned grasps per object")
     args = parser.parse_args()
     mesh, _ = make_object("ball")
     alpha, tip = 0.9, 0.09
@@ -116,6 +147,7 @@ def main() -> None:
     naive = run_outcomes(mesh, T, alpha, naive_config, 1)
     pull_in = run_outcomes(mesh, T, alpha, GraspTestConfig(pull_in=True), 1)
     belt = belt_speed()
+    planned_result = planned(["ball", "box_flat"], args.planned) if args.planned else None
     result = {
         "what": "grasp-outcome test of a hand-placed pinch on the 14 cm ball (alpha 0.9, fingertips 2 cm above "
                 "its centre) and belt speed on a pressed box",
@@ -124,6 +156,7 @@ def main() -> None:
         "pybullet_defaults_full_hull_50_iterations": naive,
         "ours_with_pull_in": pull_in,
         "belt": belt,
+        "planned_grasps_seed0": planned_result,
         "load_average_before": list(load_before), "load_average_after": list(os.getloadavg()),
         "cpu_count": os.cpu_count(), "total_wall_s": time.perf_counter() - started,
     }
