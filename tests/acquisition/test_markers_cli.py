@@ -134,8 +134,9 @@ def test_wrong_marker_length_is_rejected_per_observation(recordings, tmp_path, c
     assert cli.main(["markers", str(data), "--out", str(tmp_path / "map.json")]) == 2
     err = capsys.readouterr().err
     assert "wrong marker length" in err
-    # and it says what the depth measured: the printed 60 mm
-    assert re.search(r"makes it (59|60|61)\.\d mm", err)
+    # and it says what the depth measured: the printed 60 mm (a 20 % error is beyond what depth
+    # self-calibration accepts as a sensor's scale error, so it is refused as such)
+    assert re.search(r"makes (it|a 48\.0 mm marker) (59|60|61)\.\d mm", err)
 
 
 def test_register_against_missing_or_foreign_map(recordings, tmp_path, capsys):

@@ -63,8 +63,21 @@ NOISE_BLOCKS_PER_SIDE = 4
 NOISE_MIN_BLOCK_SIDE = 3
 #: Range of the estimated sigma scale that is used (outside: clipped, and logged).
 SIGMA_SCALE_RANGE = (0.5, 10.0)
+#: The offset is fitted only when it is this many standard errors from 0 (else scale alone).
+OFFSET_SIGNIFICANCE_SIGMAS = 3.0
+#: Markers whose shortest image side is under this many pixels are not used for the calibration
+#: (their edge-fitted size is biased by ~+0.05 % in range on the synthetic renders, which the 98 %
+#: scale/offset correlation turns into ~1 mm of offset).
+CALIBRATION_MIN_SIDE_PX = 30.0
+#: Rounds of the search for markers of another size than the rest.
+OFF_SIZE_ROUNDS = 3
 #: Observations whose depth range is this close to the sensor's range limits are not used (m).
 RANGE_LIMIT_MARGIN_M = 0.05
+#: Median of chi-square with 2 degrees of freedom (2 ln 2).
+CHI2_2DOF_MEDIAN = 2.0 * np.log(2.0)
+#: Search range and steps of the tilt information factor.
+TILT_FACTOR_RANGE = (0.25, 4000.0)
+TILT_BISECTION_STEPS = 30
 #: Observations needed for a noise estimate.
 NOISE_MIN_OBSERVATIONS = 5
 #: A marker's size is flagged when its implied length is this many standard errors off and ...
@@ -86,7 +99,11 @@ class DepthCorrection:
         correlation: correlation coefficient of the two estimates.
         observations: observations the estimate is made from (after the robust weighting, the ones
             with full weight are most of them).
-        residual_relative_sigma: robust standard deviation of the relative size residuals.
+        residual_relative_sigma: robust standard deviation of the relative size residuals (at 1 m).
+        offset_fitted: False when the offset was not significant (|offset| under
+            OFFSET_SIGNIFICANCE_SIGMAS standard errors) and the scale was fitted alone (offset 0).
+        excluded_marker_ids: markers left out because their size disagrees with the others'
+            (a wrong length in markers.json; the size check then names them).
         applied: whether the correction was applied to the depth (False: estimated and reported only).
     """
 
@@ -97,6 +114,8 @@ class DepthCorrection:
     correlation: float = 0.0
     observations: int = 0
     residual_relative_sigma: float = 0.0
+    offset_fitted: bool = True
+    excluded_marker_ids: tuple[int, ...] = ()
     applied: bool = False
 
     def apply(self, depth_m: np.ndarray) -> np.ndarray:
@@ -112,8 +131,9 @@ class DepthCorrection:
         return self.scale == 1.0 and self.offset_m == 0.0
 
     def describe(self) -> str:
-        return (f"depth scale {self.scale:.4f} +- {self.scale_sigma:.4f}, offset {self.offset_m * 1000:+.2f} +- "
-                f"{self.offset_sigma_m * 1000:.2f} mm (from {self.observations} marker observations)")
+        offset = (f"offset {self.offset_m * 1000:+.2f} +- {self.offset_sigma_m * 1000:.2f} mm" if self.offset_fitted
+                  else "offset 0 (not significant)")
+        return f"depth scale {self.scale:.4f} +- {self.scale_sigma:.4f}, {offset} (from {self.observations} marker observations)"
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -130,11 +150,16 @@ class DepthNoiseEstimate:
         sigma_scale: per-pixel noise standard deviation over sigma_z(z) (robust, median over markers).
         correlation_factor: variance inflation of block sums of neighbouring samples (1 = independent).
         observations: markers it is pooled from.
+        tilt_factor: the factor on the configured depth-plane covariance that makes the depth tilts
+            consistent with the corners-only tilts (chi-square), or None: what the plane fit over a
+            whole marker really loses to correlated noise, including correlations longer than the
+            blocks of correlation_factor.
     """
 
     sigma_scale: float
     correlation_factor: float
     observations: int
+    tilt_factor: float | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -218,7 +243,37 @@ def estimate_depth_noise(observations: Sequence) -> DepthNoiseEstimate | None:
         return None
     sigma_scale = float(np.sqrt(np.median(stats[:, 0])))
     correlation = float(stats[:, 1].sum() / stats[:, 2].sum())
-    return DepthNoiseEstimate(sigma_scale, correlation, int(len(stats)))
+    tilt = tilt_information_factor([o.tilt_check for o in observations if o.tilt_check is not None])
+    return DepthNoiseEstimate(sigma_scale, correlation, int(len(stats)), tilt_factor=tilt)
+
+
+def tilt_information_factor(checks: Sequence) -> float | None:
+    """The factor k on the depth plane's tilt covariance (as the config models it) that makes the
+    corners-only tilts agree with the depth tilts as chi-square(2) says: median of
+    delta^T (C + k D)^-1 delta = the chi-square(2) median (robust to flips and occluders).
+    None with too few checks; k is searched in TILT_FACTOR_RANGE (log bisection)."""
+    if len(checks) < NOISE_MIN_OBSERVATIONS:
+        return None
+    deltas = np.array([c[0] for c in checks])
+    corner = np.array([c[1] for c in checks])
+    depth = np.array([c[2] for c in checks])
+
+    def median_chi2(k):
+        cov = corner + k * depth
+        return float(np.median(np.einsum("ni,ni->n", deltas, np.linalg.solve(cov, deltas[:, :, None])[:, :, 0])))
+
+    lo, hi = TILT_FACTOR_RANGE
+    if median_chi2(lo) <= CHI2_2DOF_MEDIAN:
+        return lo
+    if median_chi2(hi) >= CHI2_2DOF_MEDIAN:
+        return hi
+    for _ in range(TILT_BISECTION_STEPS):
+        mid = np.sqrt(lo * hi)
+        if median_chi2(mid) > CHI2_2DOF_MEDIAN:
+            lo = mid
+        else:
+            hi = mid
+    return float(np.sqrt(lo * hi))
 
 
 def noise_adjusted_config(config: AcquisitionConfig, noise: DepthNoiseEstimate | None) -> AcquisitionConfig:
@@ -229,9 +284,22 @@ def noise_adjusted_config(config: AcquisitionConfig, noise: DepthNoiseEstimate |
     scale = float(np.clip(noise.sigma_scale, *SIGMA_SCALE_RANGE))
     if scale != noise.sigma_scale:
         log.warning("estimated depth sigma scale %.2f clipped to %.2f", noise.sigma_scale, scale)
+    factor = noise.correlation_factor
+    if noise.tilt_factor is not None:
+        # the tilt test measures the whole inflation against the configured model: split it into the
+        # sigma scale (already applied through sigma_z) and the rest, and keep the larger evidence
+        factor = max(factor, noise.tilt_factor * config.depth_correlation_factor / scale ** 2)
     return replace(config, depth_sigma_constant_m=config.depth_sigma_constant_m * scale,
                    depth_sigma_quadratic_m_per_m2=config.depth_sigma_quadratic_m_per_m2 * scale,
-                   depth_correlation_factor=max(1.0, noise.correlation_factor))
+                   depth_correlation_factor=max(1.0, factor))
+
+
+def _side_of(obs) -> float:
+    """Shortest image side (px) of an observation (MarkerObservation) or a rejected one."""
+    if hasattr(obs, "corners_px"):
+        c = obs.corners_px
+        return float(np.min(np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1)))
+    return float(obs.side_px)
 
 
 def _ranges(observations: Sequence, config: AcquisitionConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
@@ -240,16 +308,21 @@ def _ranges(observations: Sequence, config: AcquisitionConfig) -> tuple[np.ndarr
     near = config.depth_min_range_m + RANGE_LIMIT_MARGIN_M
     far = config.depth_max_range_m - RANGE_LIMIT_MARGIN_M
     rows = [(o.size_range_m, o.depth_range_m, o.marker_id, o) for o in observations
-            if np.isfinite(o.size_range_m) and np.isfinite(o.depth_range_m) and near <= o.depth_range_m <= far]
+            if np.isfinite(o.size_range_m) and np.isfinite(o.depth_range_m) and near <= o.depth_range_m <= far
+            and _side_of(o) >= CALIBRATION_MIN_SIDE_PX]
     if not rows:
         return np.zeros(0), np.zeros(0), np.zeros(0, np.int64), []
     size, depth, ids, obs = zip(*rows)
     return np.array(size), np.array(depth), np.array(ids), list(obs)
 
 
-def _robust_line(x: np.ndarray, y: np.ndarray):
-    """Huber IRLS of y = a + b x with errors sigma ~ x^2 (a relative size error ~ 1 / pixel size ~ x);
-    returns (a, b, cov (2, 2), sigma of the relative residual at x = 1 m, weights)."""
+def _robust_line(x: np.ndarray, y: np.ndarray, *, intercept: bool = True):
+    """Huber IRLS of y = a + b x (a = 0 without ``intercept``) with errors sigma ~ x^2 (a relative
+    size error ~ 1 / pixel size ~ x); returns (a, b, cov (2, 2), sigma of the relative residual at
+    x = 1 m, weights)."""
+    if not intercept:
+        a, b, cov, scale, w = _robust_line_through_origin(x, y)
+        return a, b, cov, scale, w
     A = np.column_stack([np.ones_like(x), x])
     base = 1.0 / x ** 4
     w = base.copy()
@@ -267,15 +340,65 @@ def _robust_line(x: np.ndarray, y: np.ndarray):
     return beta[0], beta[1], cov, scale, w / base
 
 
+def _robust_line_through_origin(x: np.ndarray, y: np.ndarray):
+    base = 1.0 / x ** 4
+    w = base.copy()
+    b, scale = 1.0, 1.0
+    for _ in range(IRLS_ROUNDS):
+        b = float(np.sum(w * x * y) / np.sum(w * x * x))
+        rel = (y - b * x) / x ** 2
+        scale = max(MAD_TO_SIGMA * float(np.median(np.abs(rel - np.median(rel)))), 1e-9)
+        t = np.abs(rel) / scale
+        w = base * np.where(t <= HUBER_K, 1.0, HUBER_K / np.maximum(t, 1e-12))
+    cov = np.zeros((2, 2))
+    cov[1, 1] = scale ** 2 / float(np.sum(w * x * x))
+    return 0.0, b, cov, scale, w / base
+
+
+def _off_size_markers(size: np.ndarray, depth: np.ndarray, ids: np.ndarray) -> set[int]:
+    """Marker ids whose observations agree among themselves on a size different from the others'
+    (a wrong length in markers.json): left out of the calibration, so that one misprinted or
+    mis-measured marker cannot pass its error on to the depth of the whole recording. Scale-only
+    fits (robust, and the offset cannot bend around a marker), at most half of the markers."""
+    excluded: set[int] = set()
+    markers = sorted(set(ids.tolist()))
+    for _ in range(OFF_SIZE_ROUNDS):
+        keep = ~np.isin(ids, sorted(excluded))
+        _a, b, _cov, _scale, _w = _robust_line(depth[keep], size[keep], intercept=False)
+        ratio = size / (b * depth) - 1.0  # relative size error of each observation
+        spread = MAD_TO_SIGMA * float(np.median(np.abs(ratio[keep] - np.median(ratio[keep]))))
+        found = set()
+        for m in markers:
+            r = ratio[ids == m]
+            if len(r) >= SIZE_CHECK_MIN_VIEWS and abs(float(np.median(r))) > max(
+                    SIZE_CHECK_SIGMAS * 1.2533 * spread / np.sqrt(len(r)), SIZE_CHECK_MIN_RELATIVE):
+                found.add(m)
+        if len(found) > len(markers) // 2 or found == excluded:
+            break
+        excluded = found
+    return excluded
+
+
 def estimate_depth_correction(observations: Sequence, config: AcquisitionConfig) -> DepthCorrection | None:
     """Depth scale and offset of a recording from its observations (module docstring); None when too
     few observations have both a size range and a depth range, or they span too little range."""
-    size, depth, _ids, _obs = _ranges(observations, config)
+    size, depth, ids, _obs = _ranges(observations, config)
+    if len(size) < config.depth_calibration_min_observations:
+        return None
+    excluded = _off_size_markers(size, depth, ids)
+    keep = ~np.isin(ids, sorted(excluded))
+    size, depth = size[keep], depth[keep]
     if len(size) < config.depth_calibration_min_observations:
         return None
     a, b, cov, rel_sigma, weights = _robust_line(depth, size)
     if not b > 0:
         return None
+    # the offset only where the data supports it: scale and offset are ~98 % correlated over the
+    # 0.5-1.2 m of a marker recording, so an insignificant offset would trade a few tenths of a
+    # millimetre of range-dependent size bias (edges of markers under ~30 px) for a 0.2 % scale error
+    offset_fitted = abs(-a / b) > OFFSET_SIGNIFICANCE_SIGMAS * np.sqrt(cov[0, 0]) / b
+    if not offset_fitted:
+        a, b, cov, rel_sigma, weights = _robust_line(depth, size, intercept=False)
     scale = 1.0 / b
     offset = -a / b
     J = np.array([[0.0, -1.0 / b ** 2], [-1.0 / b, a / b ** 2]])  # d(scale, offset) / d(a, b)
@@ -284,7 +407,8 @@ def estimate_depth_correction(observations: Sequence, config: AcquisitionConfig)
     corr = float(c[0, 1] / (sig[0] * sig[1])) if sig[0] > 0 and sig[1] > 0 else 0.0
     return DepthCorrection(scale=float(scale), offset_m=float(offset), scale_sigma=float(sig[0]),
                            offset_sigma_m=float(sig[1]), correlation=corr, observations=int(len(size)),
-                           residual_relative_sigma=float(rel_sigma), applied=False)
+                           residual_relative_sigma=float(rel_sigma), offset_fitted=bool(offset_fitted),
+                           excluded_marker_ids=tuple(sorted(excluded)), applied=False)
 
 
 def marker_size_check(observations: Sequence, correction: DepthCorrection | None, lengths_m: dict[int, float],

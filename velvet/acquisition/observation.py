@@ -114,6 +114,8 @@ class MarkerObservation:
         depth_range_m: z of the depth plane along the ray through that centre (NaN without depth).
         depth_noise: (residual variance / sigma_z^2, sum of squared block sums, sum of squares) of
             the depth over the marker (velvet.acquisition.calibration), or None.
+        tilt_check: (tilt difference (2,), corner covariance, depth covariance) of the corners-only
+            pose against the depth plane (see _tilt_check), or None.
     """
 
     view: int
@@ -133,6 +135,7 @@ class MarkerObservation:
     size_range_m: float = float("nan")
     depth_range_m: float = float("nan")
     depth_noise: tuple[float, float, float] | None = None
+    tilt_check: tuple | None = None
 
 
 @dataclass(frozen=True)
@@ -142,12 +145,19 @@ class RejectedObservation:
     Attributes:
         corner_scale: for a size mismatch, the fitted relative size error (the marker looks
             1 + corner_scale times its markers.json length at the depth-measured range), else None.
+        size_range_m, depth_range_m: as in MarkerObservation (NaN where not known): the depth
+            self-calibration uses rejected observations too (a depth scale error is what gets a
+            marker's size refused).
+        side_px: shortest image side of the marker's quad, pixels.
     """
 
     view: int
     marker_id: int
     reason: str
     corner_scale: float | None = None
+    size_range_m: float = float("nan")
+    depth_range_m: float = float("nan")
+    side_px: float = float("nan")
 
 
 def _compiled():
@@ -374,10 +384,16 @@ def observe_marker(detection: MarkerDetection, *, view: int, length_m: float, ca
         if plane is not None:
             chosen = int(np.argmin([_direction_chi2(_plane_of(T), plane) for T in candidates]))
     depth_used = plane is not None
+    size_range, depth_range = _size_and_depth_range(detection, camera, length_m, plane)
+    side = float(np.min(np.linalg.norm(np.roll(corners_px, -1, axis=0) - corners_px, axis=1)))
+
+    def rejected(reason: str, corner_scale: float | None = None) -> RejectedObservation:
+        return RejectedObservation(view, detection.marker_id, reason, corner_scale, size_range, depth_range, side)
+
     T, scale, covariance = _refine(candidates[chosen], corners_marker, corners_px, plane, config.corner_sigma_px,
                                    camera, fit_scale=depth_used and config.fit_corner_scale)
     if covariance is None:
-        return RejectedObservation(view, detection.marker_id, "pose covariance is singular (degenerate geometry)")
+        return rejected("pose covariance is singular (degenerate geometry)")
     rms = corner_residual_rms_px(T, corners_px, length_m, camera)
     if depth_used:
         # consistency of corners and depth after the joint fit
@@ -385,33 +401,29 @@ def observe_marker(detection: MarkerDetection, *, view: int, length_m: float, ca
         offset = float(np.mean(plane.z - _plane_depths(T, plane.rays)))  # inliers only: the mean is robust here
         plane_chi2 = _plane_chi2(_plane_of(T), plane)
         if plane_chi2 > config.depth_plane_chi2 and normal_angle > config.flip_max_normal_angle_deg:
-            return RejectedObservation(
-                view, detection.marker_id,
+            return rejected(
                 f"inconsistent with depth: marker normal {normal_angle:.1f} deg from the depth plane "
                 f"(limit {config.flip_max_normal_angle_deg} deg; occluded marker or bad depth)")
         if plane_chi2 > config.depth_plane_chi2 and abs(offset) > config.depth_max_offset_m:
-            return RejectedObservation(
-                view, detection.marker_id,
+            return rejected(
                 f"inconsistent with depth: marker {offset * 1000:.1f} mm off the depth plane along the ray "
                 f"(limit {config.depth_max_offset_m * 1000:.0f} mm)")
         if abs(scale) > config.max_corner_scale_error:
-            return RejectedObservation(
-                view, detection.marker_id,
+            return rejected(
                 f"corners and depth disagree: at the depth-measured range the marker looks {100 * scale:+.1f} % "
                 f"larger than its {length_m * 1000:.1f} mm in markers.json (limit "
                 f"{100 * config.max_corner_scale_error:.0f} %); wrong marker length, or a bad detection",
-                corner_scale=float(scale))
+                float(scale))
         if rms > config.max_corner_rms_px:
-            return RejectedObservation(
-                view, detection.marker_id,
+            return rejected(
                 f"corners and depth disagree: {rms:.2f} px corner RMS at the depth-fitted pose (limit "
                 f"{config.max_corner_rms_px} px; wrong marker length in markers.json, or a bad detection)")
-    size_range, depth_range = _size_and_depth_range(detection, camera, length_m, plane)
-    depth_noise = None
+    depth_noise = tilt_check = None
     if depth_used and config.estimate_depth_noise:
         from .calibration import depth_noise_statistics
 
         depth_noise = depth_noise_statistics(corners_px, length_m, depth_m, camera, config)
+        tilt_check = _tilt_check(candidates[chosen], corners_marker, corners_px, plane, config.corner_sigma_px, camera)
     floor = np.array([config.covariance_floor_rotation_rad] * 3 + [config.covariance_floor_translation_m] * 3)
     covariance = 0.5 * (covariance + covariance.T) + np.diag(floor**2)
     ambiguous = (not depth_used) and errors[1] < AMBIGUOUS_REPROJECTION_RATIO * max(errors[0], 1e-12)
@@ -421,9 +433,33 @@ def observe_marker(detection: MarkerDetection, *, view: int, length_m: float, ca
         flip_ambiguous=bool(ambiguous), normal_angle_deg=normal_angle,
         depth_points=0 if plane is None else int(len(plane.z)),
         reprojection_rms_px=rms, corner_scale=float(scale), size_range_m=size_range, depth_range_m=depth_range,
-        depth_noise=depth_noise,
+        depth_noise=depth_noise, tilt_check=tilt_check,
     )
 
+
+def _tilt_check(T0, corners_marker, corners_px, plane, sigma_px, camera):
+    """The tilt of the corners-only pose against the depth plane's normal, with both covariances:
+    (delta (2,), corner covariance (2, 2), depth covariance (2, 2)), rad, about the marker's x and y
+    axes; None if the corners-only fit fails. Two independent measurements of one tilt, so
+    delta^T (C + k D)^-1 delta is chi-square(2) when the depth information is right up to a factor
+    k - how velvet.acquisition.calibration.estimate_depth_noise measures k."""
+    T_c, _scale, cov_c = _refine(T0, corners_marker, corners_px, None, sigma_px, camera, fit_scale=False)
+    if cov_c is None:
+        return None
+    R = T_c[:3, :3]
+    n_c = R[:, 2]
+    n_d = plane.normal
+    omega = R.T @ np.cross(n_c, n_d)  # rotation taking the corners' normal to the depth's, marker frame
+    norm_p = float(np.linalg.norm(plane.p))
+    try:
+        cov_p = np.linalg.inv(plane.information)
+    except np.linalg.LinAlgError:
+        return None
+    J = (np.eye(3) - np.outer(n_d, n_d)) / norm_p  # d(normal)/d(p) up to sign
+    cov_n = J @ cov_p @ J.T
+    cross = geometry.skew(n_c)
+    cov_omega = R.T @ cross @ cov_n @ cross.T @ R
+    return omega[:2], cov_c[:2, :2], cov_omega[:2, :2]
 
 def _size_and_depth_range(detection: MarkerDetection, camera: PinholeCamera, length_m: float,
                           plane: "_DepthPlane | None") -> tuple[float, float]:

@@ -31,6 +31,9 @@ log = logging.getLogger(__name__)
 
 __all__ = ["ObservationSet", "collect_observations", "build_marker_map", "register_views", "log_registration"]
 
+#: Corner-size check of the first pass of calibrated_observations: wide enough for any depth scale
+#: that is not refused (depth_scale_min/max 0.9-1.1) plus the corners' blur shrink.
+FIRST_PASS_MAX_CORNER_SCALE_ERROR = 0.25
 #: Colours of the rerun overlays (RGB): accepted detection outlines, rejected ones.
 _GOOD_RGB = (40, 220, 40)
 _BAD_RGB = (230, 40, 40)
@@ -294,7 +297,11 @@ def calibrated_observations(dataset, *, config: AcquisitionConfig = AcquisitionC
     """
     from .calibration import estimate_depth_correction, estimate_depth_noise, noise_adjusted_config
 
-    first = collect_observations(dataset, config=config, recorder=recorder)
+    # the first pass only feeds the estimates: a depth scale error must not get its observations
+    # rejected as a wrong marker size before it is measured
+    first_config = (replace(config, max_corner_scale_error=FIRST_PASS_MAX_CORNER_SCALE_ERROR)
+                    if config.calibrate_depth and config.use_depth else config)
+    first = collect_observations(dataset, config=first_config, recorder=recorder)
     report: dict = {"enabled": config.calibrate_depth, "noise_estimation": config.estimate_depth_noise,
                     "warnings": []}
     correction = noise = None
@@ -306,35 +313,46 @@ def calibrated_observations(dataset, *, config: AcquisitionConfig = AcquisitionC
         report["depth_correlation_factor_used"] = final_config.depth_correlation_factor
         report["depth_sigma_scale_used"] = final_config.depth_sigma_constant_m / config.depth_sigma_constant_m
     if config.calibrate_depth and config.use_depth:
-        correction = estimate_depth_correction(first.observations, config)
+        correction = estimate_depth_correction(first.observations + first.rejected, config)
         if correction is None:
             report["warnings"].append("depth not self-calibrated: too few marker observations with both edge-fitted "
                                       f"corners and depth (need {config.depth_calibration_min_observations})")
             log.warning("%s: %s", dataset.root, report["warnings"][-1])
         else:
-            _judge_correction(dataset, correction, config, report)
+            lengths = sorted({round(o.length_m, 9) for o in first.observations + first.rejected
+                              if hasattr(o, "length_m")}) or sorted({round(v, 9) for v in
+                                                                      _marker_spec(dataset).marker_lengths_m.values()})
+            _judge_correction(dataset, correction, config, report, lengths)
             correction = replace(correction, applied=True)
             log.info("%s: %s", dataset.root, correction.describe())
         report["depth_correction"] = None if correction is None else correction.to_dict()
-    if correction is None and final_config is config:
+    if correction is None and final_config is config and first_config is config:
         return CalibratedObservations(first, config, None, noise, report)
     second = reobserve(dataset, first, config=final_config, depth_correction=correction)
     return CalibratedObservations(second, final_config, correction, noise, report)
 
 
-def _judge_correction(dataset, correction: DepthCorrection, config: AcquisitionConfig, report: dict) -> None:
+def _implied_lengths(lengths: list[float], scale: float) -> str:
+    return ", ".join(f"a {1000 * L:.1f} mm marker {1000 * L * scale:.1f} mm" for L in lengths[:3])
+
+
+def _judge_correction(dataset, correction: DepthCorrection, config: AcquisitionConfig, report: dict,
+                      lengths: list[float]) -> None:
     scale, offset = correction.scale, correction.offset_m
     if not config.depth_scale_min <= scale <= config.depth_scale_max or abs(offset) > config.depth_offset_max_m:
         raise AcquisitionError(
             f"{dataset.root}: implausible depth self-calibration, {correction.describe()}: beyond depth scale "
             f"{config.depth_scale_min}-{config.depth_scale_max} / offset +-{config.depth_offset_max_m * 1000:.0f} mm. "
-            f"If the depth is right, every marker is {100 * (1 / scale - 1):+.1f} % off its length in markers.json; "
-            "check marker_length_m (measure the printed black square) and the depth units")
+            f"A wrong marker length in markers.json, or wrong depth units: if the depth is right, every marker is "
+            f"{100 * (1 / scale - 1):+.1f} % off its length in markers.json (the depth-measured range makes "
+            f"{_implied_lengths(lengths, scale)}); measure the printed black square and fix marker_length_m, "
+            "or check depth_scale in camera.json")
     if abs(scale - 1) > config.depth_scale_warn or abs(offset) > config.depth_offset_warn_m:
         message = (f"large depth error measured: {correction.describe()} (warning limits +-"
                    f"{100 * config.depth_scale_warn:.1f} %, +-{config.depth_offset_warn_m * 1000:.0f} mm); the depth is "
                    f"corrected. If the sensor is in fact right, the markers are {100 * (1 / scale - 1):+.1f} % off their "
-                   "markers.json length - measure one")
+                   f"markers.json length (the depth-measured range makes {_implied_lengths(lengths, scale)}) - "
+                   "measure one")
         report["warnings"].append(message)
         log.warning("%s: %s", dataset.root, message)
 
@@ -431,8 +449,8 @@ def _check_marker_sizes(calibrated: CalibratedObservations, dataset, spec) -> No
     if not calibrated.config.use_depth:
         return
     lengths = {o.marker_id: o.length_m for o in calibrated.observations.observations}
-    flagged = marker_size_check(calibrated.observations.observations, calibrated.depth_correction, lengths,
-                                calibrated.config)
+    # the final observations were made on the corrected depth already (or there is no correction)
+    flagged = marker_size_check(calibrated.observations.observations, None, lengths, calibrated.config)
     calibrated.report["marker_size_check"] = flagged
     if flagged:
         raise AcquisitionError(
