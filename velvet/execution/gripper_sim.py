@@ -243,6 +243,7 @@ class SimulatedGripper:
         self._belt_travel = np.zeros(4)  # accumulated surface travel incl. resets, m (joint direction)
         self._belt_previous = np.array([b.getJointState(body_id, j)[0] for j in self._belts])
         self._motor_torque = 0.0
+        self._motors_dirty = True
         self.set_belts(BeltMode.HOLD)
         world.add_controller(self)
 
@@ -294,6 +295,7 @@ class SimulatedGripper:
         """Close (positive speed) or open (negative) under a torque limit per proximal joint, N m."""
         self._closing_torque = float(torque_nm)
         self._closing_velocity = self.config.closing_speed_radps if speed_radps is None else float(speed_radps)
+        self._motors_dirty = True
 
     def hold_opening(self) -> None:
         """Stop the fingers where they are (velocity 0 under the contact threshold)."""
@@ -308,6 +310,7 @@ class SimulatedGripper:
             self._belt_velocity[i] = speed if mode is BeltMode.DRIVE else 0.0
             if mode is BeltMode.HOLD:
                 self._belt_hold[i] = self._b.getJointState(self.body_id, self._belts[i])[0]
+        self._motors_dirty = True
 
     # -- sensors ----------------------------------------------------------------------------------
     @property
@@ -352,34 +355,39 @@ class SimulatedGripper:
     def before_step(self) -> None:
         b, c, body = self._b, self.config, self.body_id
         prox = b.getJointStates(body, self._proximal)
-        self._motor_torque = float(np.mean([s[3] for s in prox]))
-        for j in self._proximal:
-            b.setJointMotorControl2(body, j, b.VELOCITY_CONTROL, targetVelocity=self._closing_velocity,
-                                    force=self._closing_torque)
+        self._motor_torque = 0.5 * (prox[0][3] + prox[1][3])
+        # Velocity and position motors keep their command until it changes: send them only then.
+        if self._motors_dirty:
+            n = len(self._proximal)
+            b.setJointMotorControlArray(body, self._proximal, b.VELOCITY_CONTROL,
+                                        targetVelocities=[self._closing_velocity] * n,
+                                        forces=[self._closing_torque] * n)
+            for i, j in enumerate(self._belts):
+                mode = self._belt_modes[i]
+                if mode is BeltMode.DRIVE:
+                    b.setJointMotorControl2(body, j, b.VELOCITY_CONTROL, targetVelocity=self._belt_velocity[i],
+                                            force=c.belt_force_n)
+                elif mode is BeltMode.HOLD:
+                    b.setJointMotorControl2(body, j, b.POSITION_CONTROL, targetPosition=self._belt_hold[i],
+                                            targetVelocity=0.0, force=c.belt_hold_force_n)
+                else:
+                    b.setJointMotorControl2(body, j, b.VELOCITY_CONTROL, targetVelocity=0.0, force=0.0)
+            self._motors_dirty = False
         tendon = c.distal_transmission * max(self._motor_torque, 0.0)
         distal = b.getJointStates(body, self._distal)
         torques = [tendon - c.distal_stiffness_nm_per_rad * (s[0] - c.distal_rest_rad) - c.distal_damping_nms * s[1]
                    for s in distal]
-        b.setJointMotorControlArray(body, self._distal, b.TORQUE_CONTROL, forces=torques)
+        b.setJointMotorControlArray(body, self._distal, b.TORQUE_CONTROL, forces=torques)  # applies once
         belts = b.getJointStates(body, self._belts)
-        for i, (j, state) in enumerate(zip(self._belts, belts)):
-            q, dq = state[0], state[1]
+        for i, state in enumerate(belts):
+            q = state[0]
             self._belt_travel[i] += q - self._belt_previous[i]
-            mode = self._belt_modes[i]
-            if mode is not BeltMode.HOLD and abs(q) >= c.belt_reset_m:
+            if self._belt_modes[i] is not BeltMode.HOLD and abs(q) >= c.belt_reset_m:
                 # Put the link back by one reset step keeping its velocity: the surface runs on, the
                 # link never reaches its +-belt_travel_m limit.
                 q -= math.copysign(c.belt_reset_m, q)
-                b.resetJointState(body, j, q, dq)
+                b.resetJointState(body, self._belts[i], q, state[1])
             self._belt_previous[i] = q
-            if mode is BeltMode.DRIVE:
-                b.setJointMotorControl2(body, j, b.VELOCITY_CONTROL, targetVelocity=self._belt_velocity[i],
-                                        force=c.belt_force_n)
-            elif mode is BeltMode.HOLD:
-                b.setJointMotorControl2(body, j, b.POSITION_CONTROL, targetPosition=self._belt_hold[i],
-                                        targetVelocity=0.0, force=c.belt_hold_force_n)
-            else:
-                b.setJointMotorControl2(body, j, b.VELOCITY_CONTROL, targetVelocity=0.0, force=0.0)
 
     # -- routines ---------------------------------------------------------------------------------
     def close(self, *, torque_nm: float | None = None, max_time_s: float = 4.0) -> CloseResult:
