@@ -84,3 +84,12 @@ def test_an_object_that_cannot_be_simulated_is_named():
     open_box = Mesh(box.vertices, box.faces[2:])
     with pytest.raises(ObjectModelError, match="'crate'"):
         grasp_outcome(open_box, np.eye(4), 0.5, name="crate")
+
+
+def test_bad_grasp_parameters_are_refused(ball):
+    from velvet.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="alpha_rad 2.0"):
+        grasp_outcome(ball, _from_above(PINCH_TIP_HEIGHT_M, PINCH_ALPHA), 2.0, name="ball")
+    with pytest.raises(ConfigError, match="rigid"):
+        grasp_outcome(ball, 2.0 * np.eye(4), PINCH_ALPHA, name="ball")

@@ -20,7 +20,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from ..geometry import from_rotvec, invert, rotation_angle
+from ..errors import ConfigError
+from ..geometry import from_rotvec, invert, is_transform, rotation_angle
 from ..grasping.gripper import VelvetFingersModel
 from ..mesh import Mesh
 from .config import GraspTestConfig
@@ -185,10 +186,18 @@ def grasp_outcome(mesh: Mesh, T_object_gripper: np.ndarray, alpha_rad: float, *,
 
     Raises:
         ObjectModelError: the mesh cannot be simulated (names ``name``).
+        ConfigError: the pose is not a rigid transform or alpha is outside the opening range.
     """
     wall_start = time.perf_counter()
+    T_in = np.asarray(T_object_gripper, dtype=np.float64)
+    if T_in.shape != (4, 4) or not is_transform(T_in):
+        raise ConfigError(f"grasp_outcome ({name!r}): T_object_gripper must be a rigid (4, 4) transform, got "
+                          f"{np.array2string(T_in, precision=4)}")
+    if not model.alpha_min_rad <= alpha_rad <= model.alpha_max_rad:
+        raise ConfigError(f"grasp_outcome ({name!r}): alpha_rad {alpha_rad} is outside the gripper's opening range "
+                          f"[{model.alpha_min_rad}, {model.alpha_max_rad:.4f}] rad")
     generator = rng if rng is not None else np.random.default_rng(seed)
-    T_grasp = _perturb(np.asarray(T_object_gripper, dtype=np.float64), config, generator)
+    T_grasp = _perturb(T_in, config, generator)
     c = config
     phase_times: dict[str, float] = {}
     with SimWorld(c.world, contact=c.contact, gui=gui) as world:
