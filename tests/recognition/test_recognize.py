@@ -54,7 +54,7 @@ def test_occluded_object_is_found_next_to_an_occluder(box_tall, box_tall_object)
     mesh, texture, _ = box_tall
     drum_mesh, drum_texture = make_object("drum")
     T_world_object = yaw_pose(0.0, 0.08, 15.0)
-    T_world_camera = camera_pose([0.0, 0.0, 0.1], distance_m=0.85, elevation_deg=35.0, azimuth_deg=-90.0)
+    T_world_camera = camera_pose([0.0, 0.0, 0.1], distance_m=0.7, elevation_deg=35.0, azimuth_deg=-90.0)
     # the drum stands between the camera (at -y) and the box, hiding the box's lower part
     frame = render_frame([(mesh, texture, T_world_object), (drum_mesh, drum_texture, yaw_pose(0.0, -0.12, 0.0))],
                          T_world_camera, rng=np.random.default_rng(3))

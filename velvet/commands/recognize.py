@@ -31,7 +31,8 @@ def register(subparsers, parents) -> None:
     parser = subparsers.add_parser(
         "recognize", parents=parents, help=COMMANDS["recognize"],
         description=(
-            "Recognise database objects in every frame of SCENE (a recorded dataset or a BOP scene folder): "
+            "Recognise database objects in every frame of SCENE (a recorded dataset, a BOP scene folder or a BOP "
+            "split folder of scenes): "
             "depth/normal-aware patches, keypoints matched to the feature graphs, pose hypotheses from "
             "pairwise-consistent matches of a patch and its neighbours, point-to-plane ICP on the depth, "
             "verification by rendering the model at the pose, non-maximum suppression. Writes the BOP results "
@@ -44,7 +45,8 @@ def register(subparsers, parents) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="example: velvet recognize out/clutter/test/000006 --db out/velvet.db --out out/results.csv",
     )
-    parser.add_argument("scene", type=Path, help="recorded dataset folder or BOP scene folder (scene_camera.json)")
+    parser.add_argument("scene", type=Path, help="recorded dataset folder, BOP scene folder (scene_camera.json) or a "
+                                                 "BOP split folder holding scene folders (e.g. DATASET/test)")
     parser.add_argument("--db", type=Path, required=True, metavar="DB", help="the model database file")
     parser.add_argument("--out", type=Path, required=True, metavar="RESULTS.csv", help="BOP results CSV to write")
     parser.add_argument("--json", type=Path, default=None, metavar="FILE.json",
@@ -53,7 +55,7 @@ def register(subparsers, parents) -> None:
                         help="recognise only these database objects (default: all)")
     parser.add_argument("--obj-ids", default=None, metavar="NAME=ID,...", help="BOP obj_id of each database object")
     parser.add_argument("--scene-id", type=int, default=None,
-                        help="scene_id written to the CSV (default: the BOP scene folder's number, else 0)")
+                        help="scene_id written to the CSV (default: each BOP scene folder's number, else 0)")
     parser.add_argument("--frames", default=None, metavar="A:B[:STEP]",
                         help="only these frames (a Python-style slice of the frame list)")
     parser.add_argument("--detector", choices=DETECTORS, default=None,
@@ -100,24 +102,33 @@ def _parse_frames(text: str | None) -> slice:
 
 
 def _open_scene(path: Path):
-    """(frames: list of (im_id, loader), scene_id) of a BOP scene or a recorded dataset."""
+    """([(scene_id, im_id, loader)], kind) of a BOP scene, a BOP split folder (scenes as sub-folders) or a
+    recorded dataset."""
     from ..datasets import open_dataset
     from ..datasets.bop import read_bop_scene
 
+    def bop_frames(scene_dir: Path):
+        scene = read_bop_scene(scene_dir)
+        scene_id = int(scene_dir.name) if scene_dir.name.isdigit() else RECORDED_SCENE_ID
+        return [(scene_id, im_id, (lambda i=im_id: scene.frame(i))) for im_id in scene.image_ids]
+
     if (path / "scene_camera.json").exists():
-        scene = read_bop_scene(path)
-        scene_id = int(path.name) if path.name.isdigit() else RECORDED_SCENE_ID
-        return [(im_id, (lambda i=im_id: scene.frame(i))) for im_id in scene.image_ids], scene_id, "bop"
+        return bop_frames(path), "bop"
     if not path.exists():
-        raise DatasetError(f"{path}: not found; give a recorded dataset (camera.json, color/, depth/) or a BOP "
-                           "scene folder (scene_camera.json, rgb/, depth/)")
+        raise DatasetError(f"{path}: not found; give a recorded dataset (camera.json, color/, depth/), a BOP scene "
+                           "folder (scene_camera.json, rgb/, depth/) or a BOP split folder of scenes")
+    scene_dirs = sorted(p for p in path.iterdir() if p.is_dir() and (p / "scene_camera.json").exists()) \
+        if path.is_dir() and not (path / "camera.json").exists() else []
+    if scene_dirs:
+        return [f for scene_dir in scene_dirs for f in bop_frames(scene_dir)], "bop split"
     dataset = open_dataset(path)
-    return [(i, (lambda i=i: dataset[i])) for i in range(len(dataset))], RECORDED_SCENE_ID, "recorded"
+    return [(RECORDED_SCENE_ID, i, (lambda i=i: dataset[i])) for i in range(len(dataset))], "recorded"
 
 
 def _scenes_json_ids(scene_dir: Path) -> dict[str, int] | None:
     """Generator object name -> obj_id from the scenes.json `velvet synth clutter` writes beside test/."""
-    for candidate in (scene_dir.parent.parent / "scenes.json", scene_dir.parent / "scenes.json"):
+    for candidate in (scene_dir / "scenes.json", scene_dir.parent / "scenes.json",
+                      scene_dir.parent.parent / "scenes.json"):
         if candidate.exists():
             try:
                 objects = json.loads(candidate.read_text())["objects"]
@@ -169,8 +180,9 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
     if not args.db.exists():
         raise RecognitionError(f"{args.db}: no such database; scan objects with `velvet scan` and train them with "
                                "`velvet train --db DB --all`")
-    frames, scene_id, scene_kind = _open_scene(args.scene)
-    scene_id = args.scene_id if args.scene_id is not None else scene_id
+    frames, scene_kind = _open_scene(args.scene)
+    if args.scene_id is not None:
+        frames = [(args.scene_id, im_id, load) for _, im_id, load in frames]
     frames = frames[frame_slice]
     if not frames:
         raise ConfigError(f"--frames {args.frames} selects no frame of {args.scene}")
@@ -184,31 +196,32 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
         raise ConfigError(f"--detector {args.detector}: the models were trained with {library.detector}; retrain "
                           f"them with `velvet train --detector {args.detector}` or drop the option")
     config = RecognitionConfig(features=FeatureConfig(detector=library.detector))
-    check_frame(frames[0][1](), source=f"{args.scene}: frame {frames[0][0]}")
+    check_frame(frames[0][2](), source=f"{args.scene}: frame {frames[0][1]}")
     rows, results = [], []
     started = time.perf_counter()
-    for im_id, load in track(frames, description="recognising", total=len(frames), unit="frame"):
+    for scene_id, im_id, load in track(frames, description="recognising", total=len(frames), unit="frame"):
         frame = load()
         t0 = time.perf_counter()
         result = recognize(frame, library, config=config, recorder=recorder)
         seconds = time.perf_counter() - t0
-        results.append((im_id, result, seconds))
+        results.append((scene_id, im_id, result, seconds))
         for detection in result.detections:
             rows.append(BopResult(scene_id=scene_id, im_id=int(im_id), obj_id=ids[detection.name],
                                   score=float(detection.score), R=detection.T_camera_object[:3, :3],
                                   t_m=detection.T_camera_object[:3, 3], time_s=seconds))
     total = time.perf_counter() - started
-    stage_names = sorted({k for _, r, _ in results for k in r.timings_s})
-    mean_timings = {k: float(np.mean([r.timings_s.get(k, 0.0) for _, r, _ in results])) for k in stage_names}
+    stage_names = sorted({k for _, _, r, _ in results for k in r.timings_s})
+    mean_timings = {k: float(np.mean([r.timings_s.get(k, 0.0) for _, _, r, _ in results])) for k in stage_names}
     report = {
-        "format": REPORT_FORMAT, "scene": str(args.scene), "scene_kind": scene_kind, "scene_id": scene_id,
+        "format": REPORT_FORMAT, "scene": str(args.scene), "scene_kind": scene_kind,
         "db": str(args.db), "results_csv": str(args.out), "obj_ids": ids, "obj_id_source": id_source,
         "pose_frame": "database object frame (T_camera_object of the stored mesh)",
         "detector": library.detector, "frames": len(results), "seconds": total,
         "mean_timings_s": mean_timings, "config": to_jsonable(config),
-        "images": [{"im_id": int(im_id), "seconds": seconds, "counts": r.counts, "timings_s": r.timings_s,
+        "images": [{"scene_id": scene_id, "im_id": int(im_id), "seconds": seconds, "counts": r.counts,
+                    "timings_s": r.timings_s,
                     "detections": [{**d.to_dict(), "obj_id": ids[d.name]} for d in r.detections]}
-                   for im_id, r, seconds in results],
+                   for scene_id, im_id, r, seconds in results],
     }
     with StagedOutputs() as staged:
         staged.add(json_path, json_bytes(report))

@@ -25,14 +25,16 @@ class FeatureConfig:
         orb_fast_threshold: FAST threshold of ORB (OpenCV default 20).
         image_scale: detect on the image resized by this factor (keypoints are mapped back). SIFT's first
             octave doubles the image it is given, so 0.5 starts its pyramid at the camera's own resolution:
-            about a quarter of the cost, losing only keypoints finer than the sensor resolves anyway.
+            about a quarter of the cost, losing only the finest-scale keypoints. Measured on 25 synth clutter
+            frames with the five scanned objects (scripts/bench_recognition.py): the same 75/75 true
+            positives and no false positive as 1.0, feature stage median 0.11 s instead of 0.36 s (load ~15).
     """
 
     detector: str = "sift"
     max_features: int = 1500
     sift_contrast_threshold: float = 0.03
     orb_fast_threshold: int = 12
-    image_scale: float = 1.0
+    image_scale: float = 0.5
 
     def __post_init__(self) -> None:
         if not 0.1 <= self.image_scale <= 1.0:
@@ -145,11 +147,13 @@ class MatchingConfig:
         ratio: Lowe's ratio test against the nearest descriptor of another node.
         neighbours: nearest descriptors fetched per query (several can belong to one node).
         flann_checks: leaves FLANN visits per query (speed/accuracy trade-off).
+        index_seed: seed of FLANN's random trees / hash tables (same seed, same matches).
     """
 
     ratio: float = 0.85
     neighbours: int = 4
     flann_checks: int = 48
+    index_seed: int = 0
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,12 @@ __all__ = ["ObjectModel", "ModelLibrary", "load_models", "symmetry_transforms"]
 #: FLANN kd-trees of the SIFT index (OpenCV's usual 4-5: more trees, better recall, slower build).
 _FLANN_TREES = 4
 _FLANN_KDTREE = 1
+#: FLANN's LSH index for ORB's binary descriptors (OpenCV's recommended 6 tables, 12-bit keys, probe level 1):
+#: 0.15 s instead of 0.8 s for brute-force Hamming on 1500 x 17000 descriptors at load ~12 (measured).
+_FLANN_LSH = 6
+_LSH_TABLES = 6
+_LSH_KEY_BITS = 12
+_LSH_PROBE_LEVEL = 1
 #: Angular step (rad) with which a continuous symmetry is sampled into discrete ones for de-duplication.
 _CONTINUOUS_SYMMETRY_STEP_RAD = np.radians(10.0)
 
@@ -117,6 +123,7 @@ class ModelLibrary:
         objects: the models.
         detector: the detector every model uses.
         descriptors: (M, D) all descriptors; descriptor_object, descriptor_node: (M,) int32 owners.
+        (the index: a FLANN kd-forest for SIFT, FLANN LSH for ORB)
         config: matching options the index was built with.
     """
 
@@ -139,6 +146,7 @@ class ModelLibrary:
             raise RecognitionError(f"the models use different detectors ({listing}); retrain them with one "
                                    "`velvet train --detector`")
         detector = detectors.pop()
+        _seed_flann(config.index_seed)
         descriptors = np.concatenate([o.features.descriptors for o in objects])
         owner = np.concatenate([np.full(len(o.features.descriptors), k, np.int32) for k, o in enumerate(objects)])
         node = np.concatenate([o.features.descriptor_node for o in objects]).astype(np.int32)
@@ -146,9 +154,9 @@ class ModelLibrary:
             index = cv2.flann_Index(np.ascontiguousarray(descriptors, np.float32),
                                     {"algorithm": _FLANN_KDTREE, "trees": _FLANN_TREES})
         else:
-            index = cv2.BFMatcher(cv2.NORM_HAMMING)
-            index.add([np.ascontiguousarray(descriptors, np.uint8)])
-            index.train()
+            index = cv2.flann_Index(np.ascontiguousarray(descriptors, np.uint8),
+                                    {"algorithm": _FLANN_LSH, "table_number": _LSH_TABLES, "key_size": _LSH_KEY_BITS,
+                                     "multi_probe_level": _LSH_PROBE_LEVEL})
         return cls(objects, detector, descriptors, owner, node, config, index)
 
     def knn(self, query: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -160,13 +168,17 @@ class ModelLibrary:
             indices, dist2 = self._index.knnSearch(np.ascontiguousarray(query, np.float32), k,
                                                    params={"checks": self.config.flann_checks})
             return indices.astype(np.int64), np.sqrt(np.maximum(dist2.astype(np.float64), 0.0))
-        matches = self._index.knnMatch(np.ascontiguousarray(query, np.uint8), k=k)
-        indices = np.full((len(query), k), -1, np.int64)
-        dists = np.full((len(query), k), np.inf)
-        for i, row in enumerate(matches):
-            for j, m in enumerate(row):
-                indices[i, j], dists[i, j] = m.trainIdx, m.distance
+        indices, bits = self._index.knnSearch(np.ascontiguousarray(query, np.uint8), k,
+                                              params={"checks": self.config.flann_checks})
+        indices = indices.astype(np.int64)
+        dists = np.where(indices >= 0, bits.astype(np.float64), np.inf)  # LSH may find fewer than k
         return indices, dists
+
+
+def _seed_flann(seed: int) -> None:
+    """Seed OpenCV's RNG (cv::theRNG, per thread), the random source of its FLANN (random kd-tree split
+    dimensions, LSH tables): the same models then give the same index and the same matches in every run."""
+    cv2.setRNGSeed(int(seed))
 
 
 def load_models(db, names: Sequence[str] | None = None, *, refinement: RefinementConfig = RefinementConfig(),

@@ -77,7 +77,8 @@ class _NodeBuilder:
         if self.binary:
             d = np.unpackbits(np.bitwise_xor(stored, descriptor[None]), axis=1).sum(axis=1).min()
             return float(d) / self.config.merge_max_hamming_bits
-        return float(np.linalg.norm(stored - descriptor[None], axis=1).min()) / self.config.merge_max_descriptor_distance
+        distance = float(np.linalg.norm(stored - descriptor[None], axis=1).min())
+        return distance / self.config.merge_max_descriptor_distance
 
     def add_view(self, view_id: int, points: np.ndarray, covariances: np.ndarray, descriptors: np.ndarray) -> None:
         from scipy.spatial import cKDTree
