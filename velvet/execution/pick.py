@@ -1,0 +1,889 @@
+"""The paper's online stage (its Fig. 4): look, recognise, rank the stored grasps, plan, grasp, pull in, lift, bin.
+
+:class:`PickSession` runs on a :class:`~velvet.execution.scene.Cell` (table, arm + Velvet Fingers, wrist
+camera, objects) and a model database's objects (meshes, grasps, feature models):
+
+1. **Look**: the arm moves to the look pose (the wrist camera 0.72 m from the table centre, looking down
+   at 56 deg: the Xtion measures from 0.5 m), the camera renders an RGB-D frame with the sensor model, and
+   :func:`velvet.recognition.recognize` finds the objects in it. The pipeline only ever uses these
+   detections for object poses, never the simulator's true poses.
+2. **Rank**: the detected object's stored grasps in the detected pose (T_world_gripper = T_world_camera @
+   T_camera_object @ T_object_gripper), each replaced by its half-turn twin when that needs the smaller
+   wrist rotation, ordered by the paper's score (energy / max energy + 1 - cos of the wrist rotation).
+3. **First feasible**: IK verified by forward kinematics (collision-free, the fingers at the grasp's
+   opening; the gripper may touch the target object and the table there), a pre-grasp pose
+   ``pregrasp_distance_m`` back along the approach (collision-free with the full margin), the straight
+   approach between them (dense checks), and an RRT-Connect joint path to the pre-grasp re-checked
+   densely. Every rejected candidate keeps its reason.
+4. **Execute**: follow the path, approach, close under the current threshold, pull in (triggered
+   automatically from the belt and closing currents, velvet.execution.gripper_sim), squeeze, lift 10 cm
+   on a straight line, hold 2 s, verify (the object still touches the fingers, is above the table and did
+   not slide in the fingers), carry it over the bin area beside the table and open: it falls off the
+   table. Then look again, until nothing is detected.
+
+Where the simulation stands in for robot sensors (documented, not perception): the collision checker
+uses the simulated bodies as its obstacle map (a real cell would use the depth image or the detected
+models), the gripper's "object at the palm" pull-in criterion reads the palm's distance to the detected
+object's simulated body, and the verification after the hold reads the simulated contacts and pose
+(the real gripper would report the finger angles and currents). Which simulated body a detection is
+("the body nearest to the detected pose") is decided once per detection for these sensors and for the
+report; a detection with no body near it is a false detection and is reported as such.
+
+All timings are wall-clock seconds per stage (perception, ranking, ik, planning, execution) plus the
+simulated time; the rerun recorder gets everything on the ``sim_time`` timeline.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
+from typing import Iterator, Sequence
+
+import numpy as np
+
+from ..errors import ConfigError, VelvetError
+from ..geometry import from_rotvec, invert, look_at, make_transform, rotation_angle
+from ..grasping.ranking import ranking_scores
+from ..viz import NullRecorder, Recorder
+from .arm import RobotLogger
+from .config import BeltMode
+from .kinematics import IKConfig, fk_gripper, grasp_twins, solve_ik
+from .motion import CollisionChecker, CollisionConfig, MotionConfig, linear_move, plan_motion, time_path
+from .scene import Cell
+
+__all__ = ["PickError", "PickConfig", "ClearConfig", "Candidate", "Rejection", "Attempt", "LookResult",
+           "PickResult", "ClearResult", "ObjectData", "PickSession", "STAGES", "REASONS", "perturb_pose",
+           "load_table_objects", "open_session"]
+
+log = logging.getLogger(__name__)
+
+#: Stages of the per-stage wall-time breakdown.
+STAGES = ("perception", "ranking", "ik", "planning", "execution")
+#: Reasons a grasp candidate or an attempt is given up (JSON reports use these words).
+REASONS = ("no_ik", "goal_in_collision", "pregrasp_no_ik", "pregrasp_in_collision", "approach_blocked",
+           "no_path", "start_in_collision", "recheck_failed", "closed_on_nothing", "no_contact", "lift_blocked",
+           "slipped", "dropped", "no_bin_path")
+#: A detection is matched to the simulated body whose origin is nearest, within this distance (for the
+#: simulated sensors and the report; farther: a false detection).
+BODY_MATCH_M = 0.05
+#: An object counts as placed when it ended this far below the table top (it fell off into the bin area).
+PLACED_BELOW_TABLE_M = 0.05
+#: Where placed objects are parked (far below everything; static), metres.
+PARK_Z_M = -5.0
+#: Fingers count as at their commanded opening within this, rad.
+OPENING_TOLERANCE_RAD = 0.01
+#: Opening the fingers gives up after this (they open at 1 rad/s over at most pi/2), s.
+MAX_OPEN_S = 3.0
+
+
+class PickError(VelvetError):
+    """The pick or clear run cannot start for this input (no grasps, no feature model, nothing to place)."""
+
+
+@dataclass(frozen=True)
+class PickConfig:
+    """One pick: look, recognise, rank, plan, grasp, verify, bin.
+
+    Attributes:
+        pull_in: run the pull-in after contact (the paper's strategy).
+        flavour: use only grasps of this flavour (``"pinch"`` / ``"envelope"``), None: all.
+        max_candidates: grasps tried per object per look, in ranked order (each costs an IK search).
+        pose_noise_m / pose_noise_rad: the executor's grasp pose is perturbed by exactly this much (a
+            translation of this length and a rotation of this angle about random directions in the gripper
+            frame, drawn per candidate): issue 11's 1 cm / 5 deg experiments. 0: the ranked pose.
+        pregrasp_distance_m: the pre-grasp pose is this far back along the approach (-y).
+        lift_m: lift on a straight line (issue 11: 10 cm).
+        hold_s: hold still after the lift (issue 11: 2 s).
+        max_close_s: closing gives up after this (a stall is normally found within ~1.5 s).
+        max_slip_m: verification: the object may move at most this relative to the gripper from the end
+            of the grasp to the end of the hold (farther: it slipped).
+        min_clearance_m: verification: the object must be this far above the table after the hold.
+        pull_in_timeout_s: the pull-in gives up after this (the gripper's own default is NOTES.md's 15 s;
+            top-down pinches of boxes standing on the table never reach the palm, stall or wrap, so every
+            pull-in ran the full 15 s: 3 s of belt travel at 60 mm/s is 18 cm, more than a phalanx).
+        release_s: time to let a released object fall before checking where it is.
+        look_eye_m / look_target_m: the wrist camera's look pose: eye and target relative to the table
+            centre on the table top (0.72 m from the target, 56 deg down: within the Xtion's 0.5-3.5 m).
+        settle_s: simulated time the arm rests at the look pose before the capture (it stops swinging).
+        ik: IK tolerances and restarts.
+        motion: RRT-Connect settings.
+        collision: clearance margins.
+        linear_step_m: Cartesian step of the straight approach and lift.
+        recognition: recognition settings (None: RecognitionConfig()).
+    """
+
+    pull_in: bool = True
+    flavour: str | None = None
+    max_candidates: int = 12
+    pose_noise_m: float = 0.0
+    pose_noise_rad: float = 0.0
+    pregrasp_distance_m: float = 0.10
+    lift_m: float = 0.10
+    hold_s: float = 2.0
+    max_close_s: float = 4.0
+    max_slip_m: float = 0.02
+    min_clearance_m: float = 0.03
+    pull_in_timeout_s: float = 3.0
+    release_s: float = 1.0
+    look_eye_m: tuple[float, float, float] = (-0.35, 0.0, 0.60)
+    look_target_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    settle_s: float = 0.3
+    ik: IKConfig = field(default_factory=IKConfig)
+    motion: MotionConfig = field(default_factory=lambda: MotionConfig(time_limit_s=3.0))
+    collision: CollisionConfig = field(default_factory=CollisionConfig)
+    linear_step_m: float = 0.01
+    recognition: object | None = None
+
+    def __post_init__(self) -> None:
+        if self.flavour not in (None, "pinch", "envelope"):
+            raise ConfigError(f"PickConfig.flavour: {self.flavour!r} is not pinch, envelope or None")
+        if self.max_candidates < 1:
+            raise ConfigError(f"PickConfig.max_candidates must be >= 1, got {self.max_candidates}")
+        for name in ("pose_noise_m", "pose_noise_rad", "lift_m", "hold_s", "release_s", "settle_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"PickConfig.{name} must be a finite number >= 0, got {value}")
+        if not self.pregrasp_distance_m > 0 or not self.linear_step_m > 0:
+            raise ConfigError("PickConfig: pregrasp_distance_m and linear_step_m must be > 0")
+
+
+@dataclass(frozen=True)
+class ClearConfig:
+    """Clearing a table: pick what is seen, look again, until nothing is seen.
+
+    Attributes:
+        pick: the settings of each pick.
+        max_looks: looks before the run stops (a safety bound: each look is followed by one attempt).
+        max_attempts_per_object: attempts on one object before it is left on the table.
+    """
+
+    pick: PickConfig = field(default_factory=PickConfig)
+    max_looks: int = 12
+    max_attempts_per_object: int = 3
+
+    def __post_init__(self) -> None:
+        if self.max_looks < 1 or self.max_attempts_per_object < 1:
+            raise ConfigError("ClearConfig: max_looks and max_attempts_per_object must be >= 1")
+
+
+@dataclass(frozen=True, eq=False)
+class ObjectData:
+    """What the pipeline knows about a database object: its grasps and its recognition model.
+
+    Attributes:
+        name: database name.
+        grasp_ids: (N,) database ids of its grasps.
+        T_object_gripper: (N, 4, 4) the grasps' gripper poses in the object frame.
+        alpha_rad / energy: (N,) opening angles and energies.
+        flavours: (N,) flavour of each grasp.
+    """
+
+    name: str
+    grasp_ids: np.ndarray
+    T_object_gripper: np.ndarray
+    alpha_rad: np.ndarray
+    energy: np.ndarray
+    flavours: tuple[str, ...]
+
+    @classmethod
+    def from_db(cls, db, name: str, *, flavour: str | None = None) -> "ObjectData":
+        """Raises PickError when the object has no grasps (of ``flavour``), saying how to plan them."""
+        grasps = db.grasps(name, flavour=flavour)
+        if not grasps:
+            which = f"{flavour} grasps" if flavour else "grasps"
+            raise PickError(f"{db.path}: object {name!r} has no {which}; plan them with "
+                            f"`velvet plan --db {db.path} --object {name}`"
+                            + (f" --flavor {flavour}" if flavour else ""))
+        return cls(name, np.array([g.id for g in grasps]), np.stack([g.T_object_gripper for g in grasps]),
+                   np.array([g.alpha_rad for g in grasps]), np.array([g.energy for g in grasps]),
+                   tuple(g.flavour for g in grasps))
+
+
+@dataclass(frozen=True)
+class Rejection:
+    """A grasp candidate (or an attempt) given up.
+
+    Attributes:
+        object_name: the detected object.
+        grasp_id: the database grasp id.
+        rank: its position in the ranked list (0 = first).
+        reason: one of :data:`REASONS`.
+        message: one line for people.
+    """
+
+    object_name: str
+    grasp_id: int
+    rank: int
+    reason: str
+    message: str
+
+
+@dataclass(frozen=True, eq=False)
+class Candidate:
+    """A ranked grasp in the detected pose.
+
+    Attributes:
+        index: index into the object's :class:`ObjectData` arrays.
+        grasp_id: database id.
+        T_world_gripper: (4, 4) target gripper pose (the twin with the smaller wrist rotation, perturbed
+            by the configured pose noise).
+        alpha_rad: opening angle.
+        score: the paper's ranking score.
+        twin: the half-turn twin was taken.
+    """
+
+    index: int
+    grasp_id: int
+    T_world_gripper: np.ndarray
+    alpha_rad: float
+    score: float
+    twin: bool
+
+
+@dataclass(frozen=True)
+class Attempt:
+    """One executed grasp.
+
+    Attributes:
+        object_name: the object (as detected).
+        grasp_id: the grasp executed.
+        success: the object was lifted, held through the hold, carried and released over the bin area and
+            ended off the table.
+        reason: why not (one of :data:`REASONS`), None on success.
+        message: one line for people.
+        pull_in: the pull-in's stop reason (None: no pull-in ran).
+        slip_m: object motion relative to the gripper from the end of the grasp to the end of the hold.
+        position_error_m: distance of the detected object's origin to the simulated one at the look
+            (evaluation only: the pipeline never uses the simulated pose).
+    """
+
+    object_name: str
+    grasp_id: int
+    success: bool
+    reason: str | None
+    message: str
+    pull_in: str | None
+    slip_m: float
+    position_error_m: float
+
+
+@dataclass(frozen=True, eq=False)
+class LookResult:
+    """One capture and its recognition.
+
+    Attributes:
+        detections: the recognition result's detections.
+        T_world_camera: (4, 4) the camera pose at capture.
+        frame: the wrist camera frame.
+        wall_s: wall time of capture + recognition.
+    """
+
+    detections: tuple
+    T_world_camera: np.ndarray
+    frame: object
+    wall_s: float
+
+
+@dataclass(frozen=True)
+class PickResult:
+    """Outcome of picking one detected object (all candidates tried until one was executed).
+
+    Attributes:
+        object_name: the object.
+        attempt: the executed attempt (None: no feasible candidate).
+        rejected: candidates given up before execution, in ranked order.
+        timings_s: wall seconds per stage of :data:`STAGES`.
+        sim_time_s: simulated seconds spent.
+        wall_s: wall seconds of the whole pick (perception to release).
+    """
+
+    object_name: str
+    attempt: Attempt | None
+    rejected: tuple[Rejection, ...]
+    timings_s: dict
+    sim_time_s: float
+    wall_s: float
+
+    @property
+    def success(self) -> bool:
+        return self.attempt is not None and self.attempt.success
+
+
+@dataclass(frozen=True)
+class ClearResult:
+    """Outcome of a clear (or single-object pick) run.
+
+    Attributes:
+        picks: every pick, in order.
+        looks: captures made.
+        retrieved: objects placed in the bin area (simulated truth, for the report).
+        remaining: objects still on the table at the end (simulated truth).
+        never_detected: objects on the table that no look detected (recognition misses).
+        false_detections: detections with no simulated body near them (name, look index).
+        attempts / successes / drops: executed attempts, successful ones, and those that lost the object
+            after it was lifted (slipped, dropped).
+        nothing_to_do: the first look found nothing (an empty table).
+        timings_s: wall seconds per stage over the run.
+        sim_time_s / wall_s: simulated and wall time of the run.
+        stop_reason: why the run stopped (``"clear"``: nothing detected; ``"max_looks"``; ``"gave_up"``: every
+            detected object failed ``max_attempts_per_object`` times or had no feasible grasp).
+    """
+
+    picks: tuple[PickResult, ...]
+    looks: int
+    retrieved: tuple[str, ...]
+    remaining: tuple[str, ...]
+    never_detected: tuple[str, ...]
+    false_detections: tuple
+    attempts: int
+    successes: int
+    drops: int
+    nothing_to_do: bool
+    timings_s: dict
+    sim_time_s: float
+    wall_s: float
+    stop_reason: str
+
+    def report(self) -> dict:
+        """JSON-ready summary: attempts, successes, drops, every rejected grasp's reason, timings."""
+        return {
+            "attempts": self.attempts, "successes": self.successes, "drops": self.drops, "looks": self.looks,
+            "retrieved": list(self.retrieved), "remaining": list(self.remaining),
+            "never_detected": list(self.never_detected),
+            "false_detections": [{"name": n, "look": k} for n, k in self.false_detections],
+            "nothing_to_do": self.nothing_to_do, "stop_reason": self.stop_reason,
+            "timings_s": {k: round(v, 4) for k, v in self.timings_s.items()},
+            "sim_time_s": round(self.sim_time_s, 4), "wall_s": round(self.wall_s, 4),
+            "realtime_factor": round(self.sim_time_s / self.wall_s, 4) if self.wall_s > 0 else None,
+            "picks": [{
+                "object": p.object_name, "success": p.success,
+                "attempt": None if p.attempt is None else {
+                    "grasp_id": p.attempt.grasp_id, "success": p.attempt.success, "reason": p.attempt.reason,
+                    "message": p.attempt.message, "pull_in": p.attempt.pull_in,
+                    "slip_m": None if not math.isfinite(p.attempt.slip_m) else round(p.attempt.slip_m, 5),
+                    "detection_position_error_m": round(p.attempt.position_error_m, 5)},
+                "rejected": [{"grasp_id": r.grasp_id, "rank": r.rank, "reason": r.reason, "message": r.message}
+                             for r in p.rejected],
+                "timings_s": {k: round(v, 4) for k, v in p.timings_s.items()},
+                "sim_time_s": round(p.sim_time_s, 4), "wall_s": round(p.wall_s, 4)} for p in self.picks],
+        }
+
+
+def _random_unit(rng: np.random.Generator) -> np.ndarray:
+    v = rng.normal(size=3)
+    return v / np.linalg.norm(v)
+
+
+def perturb_pose(T_world_gripper: np.ndarray, *, distance_m: float, angle_rad: float,
+                 rng: np.random.Generator) -> np.ndarray:
+    """(4, 4) ``T_world_gripper`` moved by exactly ``distance_m`` and turned by exactly ``angle_rad``
+    about random directions of the gripper frame."""
+    if distance_m == 0 and angle_rad == 0:
+        return np.asarray(T_world_gripper, dtype=np.float64)
+    offset = distance_m * _random_unit(rng)
+    turn = angle_rad * _random_unit(rng)
+    return np.asarray(T_world_gripper, dtype=np.float64) @ from_rotvec(turn, offset)
+
+
+class PickSession:
+    """The pipeline on one cell (see the module docstring).
+
+    Args:
+        cell: the cell with its objects on the table.
+        objects: {name: ObjectData} of the database objects recognition may report.
+        library: the recognition ModelLibrary of those objects (None: no models, every look finds nothing).
+        config: pick settings.
+        rng: randomness (IK restarts, planner seeds, pose noise, sensor noise).
+        recorder: rerun sink (``sim_time`` timeline).
+    """
+
+    def __init__(self, cell: Cell, objects: dict[str, ObjectData], library, *, config: PickConfig = PickConfig(),
+                 rng: np.random.Generator, recorder: Recorder = NullRecorder()):
+        self.cell, self.objects, self.library, self.config, self.rng = cell, objects, library, config, rng
+        self.recorder = recorder
+        self.world, self.arm, self.gripper, self.controller = cell.world, cell.arm, cell.gripper, cell.controller
+        self.timings = {stage: 0.0 for stage in STAGES}
+        self.robot_logger = RobotLogger(recorder, self.arm)
+        self.placed: list[str] = []
+        self._log_every = self.world.steps_for(0.1)
+        self._plan_seed = int(rng.integers(0, 2**31 - 1))
+        top = self.world.table_top_z_m
+        eye = np.array(config.look_eye_m) + [0.0, 0.0, top]
+        target = np.array(config.look_target_m) + [0.0, 0.0, top]
+        T_world_camera = look_at(eye, target)
+        self.T_look = T_world_camera @ invert(cell.config.camera.camera_pose())
+        ik = solve_ik(self.arm, self.T_look, rng=rng, config=config.ik)
+        if not ik.success:
+            raise PickError(f"the look pose (camera at {eye.round(3).tolist()} m looking at "
+                            f"{target.round(3).tolist()} m) is not reachable: {ik.message}; move the arm base "
+                            "(CellConfig.base_xy_m) or the look pose (PickConfig.look_eye_m)")
+        self.q_look = ik.q
+        self.arm.set_joints(self.q_look)
+        self.controller.hold(self.q_look)
+        bx, by = cell.config.bin_xy_m
+        R_down = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # approach (+y) = world -z
+        self.T_bin = make_transform(R_down, [bx, by, top + cell.config.bin_height_m])
+        ik = solve_ik(self.arm, self.T_bin, rng=rng, config=config.ik, q_seed=self.q_look)
+        if not ik.success:
+            raise PickError(f"the bin drop pose above {cell.config.bin_xy_m} m is not reachable: {ik.message}; "
+                            "move CellConfig.bin_xy_m")
+        self.q_bin = ik.q
+
+    # -- simulation helpers ------------------------------------------------------------------------
+    def _step(self, n: int) -> None:
+        for _ in range(n):
+            self.world.step()
+            if self.world.steps % self._log_every == 0:
+                self._log_state()
+
+    def _log_state(self) -> None:
+        rec = self.recorder
+        if not rec.enabled:
+            return
+        rec.set_sim_time(self.world.sim_time_s)
+        self.robot_logger.log()
+        g = self.gripper
+        rec.scalar("plots/gripper/alpha_rad", g.alpha_rad)
+        plus, minus = g.distal_rad
+        rec.scalar("plots/gripper/distal_plus_rad", plus)
+        rec.scalar("plots/gripper/distal_minus_rad", minus)
+        rec.scalar("plots/gripper/closing_torque_nm", g.motor_torque_nm)
+        for k, (travel, force) in enumerate(zip(g.belt_travel_m, g.belt_forces_n())):
+            rec.scalar(f"plots/belts/{k}/travel_m", float(travel))
+            rec.scalar(f"plots/belts/{k}/force_n", float(force))
+        for name, obj in self.cell.objects.items():
+            if name not in self.placed:
+                rec.transform(f"sim/objects/{name}", obj.pose())
+
+    def _follow(self, path: np.ndarray) -> None:
+        t0 = time.perf_counter()
+        arm_cfg = self.arm.config
+        times, q = time_path(path, joint_velocity_rad_s=arm_cfg.joint_velocity_rad_s,
+                             joint_acceleration_rad_s2=arm_cfg.joint_acceleration_rad_s2,
+                             time_step_s=self.world.time_step_s)
+        self.controller.follow(times, q)
+        while not self.controller.done:
+            self._step(1)
+        self._step(self.world.steps_for(0.1))  # settle on the last point
+        self.timings["execution"] += time.perf_counter() - t0
+
+    def _drive_opening(self, alpha_rad: float) -> None:
+        """Open (or close freely) the fingers to ``alpha_rad`` with the closing motor, then hold."""
+        g = self.gripper
+        speed = g.config.closing_speed_radps
+        direction = 1.0 if alpha_rad > g.alpha_rad else -1.0
+        start = self.world.sim_time_s
+        check = self.world.steps_for(0.01)
+        g.set_belts(BeltMode.HOLD)
+        g.set_closing(g.config.contact_torque_nm, speed_radps=direction * speed)
+        while (alpha_rad - g.alpha_rad) * direction > OPENING_TOLERANCE_RAD and \
+                self.world.sim_time_s - start < MAX_OPEN_S:
+            self._step(check)
+        g.hold_opening()
+
+    @contextmanager
+    def _fingers_at(self, alpha_rad: float) -> Iterator[None]:
+        """Teleport the fingers to ``alpha_rad`` (distal extended) for collision checks, restored on exit
+        (the world is not stepped meanwhile, so the simulation never sees it)."""
+        b, body = self.world.bullet, self.arm.body
+        joints = [*self.gripper.proximal_joints, *self.gripper.distal_joints, *self.gripper.belt_joints]
+        saved = [b.getJointState(body, j)[:2] for j in joints]
+        try:
+            for j in self.gripper.proximal_joints:
+                b.resetJointState(body, j, alpha_rad, 0.0)
+            for j in self.gripper.distal_joints:
+                b.resetJointState(body, j, 0.0, 0.0)
+            yield
+        finally:
+            for j, (q, dq) in zip(joints, saved):
+                b.resetJointState(body, j, q, dq)
+
+    def _bodies(self, *, without: Sequence[int] = ()) -> list[int]:
+        on_table = [o.body_id for n, o in self.cell.objects.items() if n not in self.placed]
+        return [self.cell.table_id] + [b for b in on_table if b not in without]
+
+    def _checker(self, **kwargs) -> CollisionChecker:
+        return CollisionChecker(self.arm, config=self.config.collision, **kwargs)
+
+    def _current_R(self) -> np.ndarray:
+        return self.arm.T_world_base[:3, :3] @ fk_gripper(self.arm.config, self.arm.joint_positions())[:3, :3]
+
+    def _plan_seed_next(self) -> int:
+        self._plan_seed = (self._plan_seed * 1103515245 + 12345) % (2**31 - 1)
+        return self._plan_seed
+
+    def _plan_and_follow(self, checker: CollisionChecker, q_goal: np.ndarray):
+        t0 = time.perf_counter()
+        plan = plan_motion(checker, self.arm.joint_positions(), q_goal, seed=self._plan_seed_next(),
+                           config=self.config.motion)
+        self.timings["planning"] += time.perf_counter() - t0
+        if plan.success:
+            self._follow(plan.path)
+        return plan
+
+    # -- perception ------------------------------------------------------------------------------
+    def look(self) -> LookResult:
+        """Go to the look pose, capture, recognise."""
+        from ..camera import RGBDFrame
+        from ..recognition import RecognitionConfig
+
+        if np.abs(self.arm.joint_positions() - self.q_look).max() > 1e-3:
+            plan = self._plan_and_follow(self._checker(obstacles=self._bodies()), self.q_look)
+            if not plan.success:  # e.g. the arm ended next to an object: rise straight up first
+                log.warning("no path back to the look pose (%s); moving there directly", plan.message)
+                self._follow(np.array([self.arm.joint_positions(), self.q_look]))
+        self._step(self.world.steps_for(self.config.settle_s))
+        t0 = time.perf_counter()
+        on_table = [n for n in self.cell.objects if n not in self.placed]
+        frame = self.cell.camera(on_table).capture(rng=self.rng)
+        rgbd = RGBDFrame(frame.color, frame.depth_m, frame.camera, T_world_camera=frame.T_world_camera)
+        config = self.config.recognition if self.config.recognition is not None else RecognitionConfig()
+        # an empty request (nothing on the table to know) has no models to match: nothing is found
+        detections = self._recognize(rgbd, config) if self.library is not None else ()
+        wall = time.perf_counter() - t0
+        self.timings["perception"] += wall
+        if self.recorder.enabled:
+            rec = self.recorder
+            rec.set_sim_time(self.world.sim_time_s)
+            rec.camera("world/wrist_camera", frame.camera, frame.T_world_camera, color=frame.color,
+                       depth_m=frame.depth_m)
+            for d in detections:
+                model = next(o for o in self.library.objects if o.name == d.name)
+                mesh = model.mesh.transformed(frame.T_world_camera @ d.T_camera_object)
+                rec.mesh(f"world/objects/{d.name}/detected", mesh.vertices, mesh.faces,
+                         vertex_colors=mesh.vertex_colors)
+                rec.text(f"world/objects/{d.name}/score", f"{d.score:.3f}")
+        log.info("look: %s", ", ".join(f"{d.name} ({d.score:.2f})" for d in detections) or "nothing")
+        return LookResult(tuple(detections), frame.T_world_camera, frame, wall)
+
+    def _recognize(self, rgbd, config) -> tuple:
+        from ..recognition import recognize
+        from ..recognition.features import detect_features
+
+        try:
+            return recognize(rgbd, self.library, config=config).detections
+        except ValueError:
+            # velvet.recognition (as of this writing) fails on a frame without a single keypoint on depth
+            # (a bare table): that frame shows no object
+            mask = np.isfinite(rgbd.depth_m) & (rgbd.depth_m > 0)
+            features = replace(config.features, detector=self.library.detector)
+            if len(detect_features(rgbd.color, config=features, mask=mask)) == 0:
+                return ()
+            raise
+
+    def match_body(self, name: str, T_world_object: np.ndarray) -> tuple[str | None, float]:
+        """The simulated object a detection is (for the simulated sensors and the report): the named object
+        when it is on the table within :data:`BODY_MATCH_M` of the detected origin, else None."""
+        obj = self.cell.objects.get(name)
+        if obj is None or name in self.placed:
+            return None, math.inf
+        error = float(np.linalg.norm(obj.pose()[:3, 3] - T_world_object[:3, 3]))
+        return (name if error <= BODY_MATCH_M else None), error
+
+    # -- ranking ---------------------------------------------------------------------------------
+    def rank(self, name: str, T_world_object: np.ndarray) -> list[Candidate]:
+        """The object's stored grasps in the detected pose, twins folded, ranked by the paper's score."""
+        t0 = time.perf_counter()
+        data = self.objects[name]
+        R_current = self._current_R()
+        targets = T_world_object[None] @ data.T_object_gripper
+        chosen, twin = [], []
+        for T in targets:
+            first = grasp_twins(T, R_current)[0]
+            chosen.append(first)
+            twin.append(not np.array_equal(first, T))
+        chosen = np.array(chosen)
+        scores = ranking_scores(data.energy, chosen, R_current)
+        order = np.argsort(scores, kind="stable")[: self.config.max_candidates]
+        c = self.config
+        candidates = [Candidate(int(i), int(data.grasp_ids[i]),
+                                perturb_pose(chosen[i], distance_m=c.pose_noise_m, angle_rad=c.pose_noise_rad,
+                                             rng=self.rng),
+                                float(data.alpha_rad[i]), float(scores[i]), twin[i]) for i in order]
+        self.timings["ranking"] += time.perf_counter() - t0
+        if self.recorder.enabled and candidates:
+            rec = self.recorder
+            rec.set_sim_time(self.world.sim_time_s)
+            origins = np.array([cand.T_world_gripper[:3, 3] for cand in candidates])
+            approach = np.array([cand.T_world_gripper[:3, 1] * 0.05 for cand in candidates])
+            rec.arrows(f"world/objects/{name}/candidate_grasps", origins - approach, approach,
+                       colors=np.tile([200, 200, 0], (len(candidates), 1)))
+        return candidates
+
+    # -- feasibility -----------------------------------------------------------------------------
+    def feasible(self, name: str, body: int | None, candidate: Candidate, rank: int):
+        """(plan to the pre-grasp, approach path) or a Rejection."""
+        c = self.config
+        q_now = self.arm.joint_positions()
+        T_pre = candidate.T_world_gripper @ make_transform(None, [0.0, -c.pregrasp_distance_m, 0.0])
+        touch = [self.cell.table_id] + ([body] if body is not None else [])
+
+        def reject(reason: str, message: str) -> Rejection:
+            log.info("%s grasp %d (rank %d) rejected: %s: %s", name, candidate.grasp_id, rank, reason, message)
+            return Rejection(name, candidate.grasp_id, rank, reason, message)
+
+        with self._fingers_at(candidate.alpha_rad):
+            grasp_checker = self._checker(obstacles=self._bodies(), gripper_may_touch=touch)
+            free_checker = self._checker(obstacles=self._bodies())
+            t0 = time.perf_counter()
+            with grasp_checker.preserved_state():
+                ik = solve_ik(self.arm, candidate.T_world_gripper, rng=self.rng, config=c.ik, q_seed=q_now,
+                              is_valid=grasp_checker.is_valid)
+            if not ik.success:
+                self.timings["ik"] += time.perf_counter() - t0
+                reason = "goal_in_collision" if ik.reason == "invalid" else "no_ik"
+                return reject(reason, ik.message)
+            with free_checker.preserved_state():
+                ik_pre = solve_ik(self.arm, T_pre, rng=self.rng, config=c.ik, q_seed=ik.q,
+                                  is_valid=free_checker.is_valid)
+            self.timings["ik"] += time.perf_counter() - t0
+            if not ik_pre.success:
+                reason = "pregrasp_in_collision" if ik_pre.reason == "invalid" else "pregrasp_no_ik"
+                return reject(reason, "pre-grasp pose: " + ik_pre.message)
+            t0 = time.perf_counter()
+            approach = linear_move(grasp_checker, ik_pre.q, candidate.T_world_gripper, step_m=c.linear_step_m,
+                                   ik=c.ik)
+            if not approach.success:
+                self.timings["planning"] += time.perf_counter() - t0
+                return reject("approach_blocked", "approach: " + approach.message)
+            plan = plan_motion(free_checker, q_now, ik_pre.q, seed=self._plan_seed_next(), config=c.motion)
+            self.timings["planning"] += time.perf_counter() - t0
+            if not plan.success:
+                reason = plan.reason if plan.reason in REASONS else "no_path"
+                return reject(reason, "path to the pre-grasp: " + plan.message)
+        return plan, approach
+
+    # -- execution -------------------------------------------------------------------------------
+    def _release(self) -> None:
+        self._drive_opening(self.arm.config.gripper.alpha_min_rad)
+
+    def _retreat(self) -> None:
+        """After a failed grasp: open, and rise straight back (or as far as possible)."""
+        self._release()
+        T_now = self.arm.T_world_base @ fk_gripper(self.arm.config, self.arm.joint_positions())
+        T_up = T_now.copy()
+        T_up[2, 3] += self.config.pregrasp_distance_m
+        move = linear_move(self._checker(obstacles=[self.cell.table_id]), self.arm.joint_positions(), T_up,
+                           step_m=self.config.linear_step_m, ik=self.config.ik)
+        if move.success:
+            self._follow(move.path)
+
+    def execute(self, name: str, body_name: str | None, candidate: Candidate, plan, approach,
+                position_error_m: float) -> Attempt:
+        """Run a feasible candidate: path, approach, grasp, lift, hold, verify, bin."""
+        c = self.config
+        obj = self.cell.objects[body_name] if body_name is not None else None
+        body = None if obj is None else obj.body_id
+
+        def attempt(success, reason, message, pull=None, slip=math.nan):
+            log.info("%s grasp %d: %s", name, candidate.grasp_id, message)
+            return Attempt(name, candidate.grasp_id, success, reason, message, pull, slip, position_error_m)
+
+        self._drive_opening(candidate.alpha_rad)
+        self._follow(plan.path)
+        self._follow(approach.path)
+        if self.recorder.enabled:
+            self.recorder.set_sim_time(self.world.sim_time_s)
+            T = candidate.T_world_gripper
+            self.recorder.arrows(f"world/objects/{name}/chosen_grasp", T[:3, 3][None] - 0.08 * T[:3, 1][None],
+                                 0.08 * T[:3, 1][None], colors=np.array([[0, 220, 0]]))
+        t0 = time.perf_counter()
+        g = self.gripper
+        closed = g.close(max_time_s=c.max_close_s)
+        pulled = None
+        if closed.contact and c.pull_in:
+            pulled = g.pull_in(object_body=body, timeout_s=c.pull_in_timeout_s)
+        if closed.contact:
+            g.squeeze()
+        self.timings["execution"] += time.perf_counter() - t0
+        self._log_state()
+        pull = None if pulled is None else pulled.stop_reason
+        if not closed.contact:
+            self._retreat()
+            why = "fingers fully closed" if closed.fully_closed else "no stall at the current threshold"
+            return attempt(False, "closed_on_nothing", f"closed on nothing ({why})")
+        if obj is None or g.contacts_with(body).points == 0:
+            self._retreat()
+            return attempt(False, "no_contact", "the fingers stalled without touching the object", pull)
+        T_gripper_object = invert(g.T_world_gripper()) @ obj.pose()
+        others = self._bodies(without=[body])
+        lift_checker = self._checker(obstacles=others, attached=[body], attached_may_touch=[self.cell.table_id])
+        T_now = self.arm.T_world_base @ fk_gripper(self.arm.config, self.arm.joint_positions())
+        T_up = T_now.copy()
+        T_up[2, 3] += c.lift_m
+        t0 = time.perf_counter()
+        lift = linear_move(lift_checker, self.arm.joint_positions(), T_up, step_m=c.linear_step_m, ik=c.ik)
+        self.timings["planning"] += time.perf_counter() - t0
+        if not lift.success:
+            self._retreat()
+            return attempt(False, "lift_blocked", "lift: " + lift.message, pull)
+        self._follow(lift.path)
+        t0 = time.perf_counter()
+        self._step(self.world.steps_for(c.hold_s))
+        self.timings["execution"] += time.perf_counter() - t0
+
+        def slip() -> float:
+            T = invert(T_gripper_object) @ (invert(g.T_world_gripper()) @ obj.pose())
+            return float(np.linalg.norm(T_gripper_object[:3, :3] @ T[:3, 3]))
+
+        clearance = float(self.world.bullet.getAABB(body)[0][2] - self.world.table_top_z_m)
+        slip_m = slip()
+        if g.contacts_with(body).points == 0 or clearance < c.min_clearance_m:
+            self._retreat()
+            return attempt(False, "dropped", f"dropped during lift/hold ({clearance * 1e3:.0f} mm above the table)",
+                           pull, slip_m)
+        if slip_m > c.max_slip_m:
+            self._retreat()
+            return attempt(False, "slipped", f"slipped {slip_m * 1e3:.0f} mm in the fingers during lift/hold",
+                           pull, slip_m)
+        carry_checker = self._checker(obstacles=others, attached=[body])
+        plan = self._plan_and_follow(carry_checker, self.q_bin)
+        if not plan.success:
+            self._release()
+            return attempt(False, "no_bin_path", "no path to the bin area with the object: " + plan.message,
+                           pull, slip_m)
+        held = g.contacts_with(body).points > 0
+        self._release()
+        self._step(self.world.steps_for(c.release_s))
+        z = float(obj.pose()[2, 3])
+        if not held or z > self.world.table_top_z_m - PLACED_BELOW_TABLE_M:
+            landed = "on the table" if z > self.world.table_top_z_m - PLACED_BELOW_TABLE_M else "off the table"
+            return attempt(False, "dropped", f"lost on the way to the bin area (landed {landed})", pull, slip_m)
+        self._park(body_name)
+        return attempt(True, None, f"placed in the bin area (slip {slip_m * 1e3:.1f} mm"
+                                   + (f", pull-in stopped: {pull})" if pull else ")"), pull, slip_m)
+
+    def _park(self, name: str) -> None:
+        """Take a placed object out of the simulation (static, far below)."""
+        obj = self.cell.objects[name]
+        T = make_transform(None, [0.0, 0.0, PARK_Z_M - 2.0 * len(self.placed)])
+        obj.set_pose(T)
+        self.world.bullet.changeDynamics(obj.body_id, -1, mass=0.0)
+        self.placed.append(name)
+
+    def pick(self, name: str, T_world_object: np.ndarray, *, wall_start: float | None = None) -> PickResult:
+        """Try the ranked grasps of the detected ``name`` at ``T_world_object`` until one is executed."""
+        start = time.perf_counter() if wall_start is None else wall_start
+        sim_start = self.world.sim_time_s
+        timings0 = dict(self.timings)
+        body_name, error = self.match_body(name, T_world_object)
+        body = None if body_name is None else self.cell.objects[body_name].body_id
+        rejected: list[Rejection] = []
+        executed = None
+        for rank, candidate in enumerate(self.rank(name, T_world_object)):
+            outcome = self.feasible(name, body, candidate, rank)
+            if isinstance(outcome, Rejection):
+                rejected.append(outcome)
+                continue
+            plan, approach = outcome
+            executed = self.execute(name, body_name, candidate, plan, approach, error)
+            break
+        timings = {k: self.timings[k] - timings0[k] for k in STAGES}
+        return PickResult(name, executed, tuple(rejected), timings, self.world.sim_time_s - sim_start,
+                          time.perf_counter() - start)
+
+    # -- the whole table -------------------------------------------------------------------------
+    def clear(self, *, config: ClearConfig = ClearConfig(), only: str | None = None) -> ClearResult:
+        """Look, pick the best-scored detection that has not failed too often, repeat until nothing is seen
+        (``only``: pick just that object, once it is held or given up the run ends)."""
+        wall0 = time.perf_counter()
+        sim0 = self.world.sim_time_s
+        picks: list[PickResult] = []
+        failures: dict[str, int] = {}
+        detected: set[str] = set()
+        false_detections = []
+        looks = 0
+        nothing_to_do = False
+        stop = "max_looks"
+        while looks < config.max_looks:
+            t_look = time.perf_counter()
+            sim_look = self.world.sim_time_s
+            timings_look = dict(self.timings)
+            seen = self.look()
+            looks += 1
+            choices = []
+            for d in seen.detections:
+                T_world_object = seen.T_world_camera @ d.T_camera_object
+                body_name, _ = self.match_body(d.name, T_world_object)
+                if body_name is None:
+                    false_detections.append((d.name, looks - 1))
+                detected.add(d.name)
+                if only is not None and d.name != only:
+                    continue
+                if failures.get(d.name, 0) < config.max_attempts_per_object:
+                    choices.append((d, T_world_object))
+            if not seen.detections:
+                nothing_to_do = looks == 1
+                stop = "clear"
+                break
+            if not choices:
+                stop = "clear" if only is not None and only in self.placed else "gave_up"
+                break
+            detection, T_world_object = choices[0]
+            result = self.pick(detection.name, T_world_object, wall_start=t_look)
+            # a pick's figures run from its look on (perception to release)
+            result = replace(result, timings_s={k: self.timings[k] - timings_look[k] for k in STAGES},
+                             sim_time_s=self.world.sim_time_s - sim_look)
+            picks.append(result)
+            if not result.success:
+                failures[detection.name] = failures.get(detection.name, 0) + 1
+                if result.attempt is None:  # nothing feasible from here: this look will not change
+                    failures[detection.name] = config.max_attempts_per_object
+            elif only is not None:
+                stop = "clear"
+                break
+        attempts = [p.attempt for p in picks if p.attempt is not None]
+        on_table = [n for n in self.cell.objects if n not in self.placed]
+        timings = dict(self.timings)
+        return ClearResult(
+            picks=tuple(picks), looks=looks, retrieved=tuple(self.placed), remaining=tuple(on_table),
+            never_detected=tuple(n for n in on_table if n not in detected), false_detections=tuple(false_detections),
+            attempts=len(attempts), successes=sum(a.success for a in attempts),
+            drops=sum(a.reason in ("slipped", "dropped") for a in attempts), nothing_to_do=nothing_to_do,
+            timings_s=timings, sim_time_s=self.world.sim_time_s - sim0, wall_s=time.perf_counter() - wall0,
+            stop_reason=stop)
+
+
+# ------------------------------------------------------------------------------ set-up from a database
+
+
+def load_table_objects(db, names: Sequence[str]):
+    """[TableObject] of database objects (mesh and wrist-camera texture)."""
+    from .scene import TableObject, object_appearance
+
+    out = []
+    for name in names:
+        record = db.get_object(name)  # unknown name -> DatabaseError listing the names
+        out.append(TableObject(name, record.mesh, object_appearance(name, record.mesh, record.provenance)))
+    return out
+
+
+def open_session(db, names: Sequence[str], poses: Sequence[np.ndarray], *, config: PickConfig = PickConfig(),
+                 cell_config=None, rng: np.random.Generator, recorder: Recorder = NullRecorder(),
+                 gui: bool = False, table_objects=None) -> PickSession:
+    """A cell with the database objects ``names`` at ``poses`` and a session on it (close ``session.cell``).
+
+    Checks before anything is simulated: every object has grasps (of ``config.flavour``; else PickError
+    saying ``velvet plan``) and a feature model (else RecognitionError saying ``velvet train``). A mesh that
+    cannot be simulated raises ObjectModelError naming the object.
+    """
+    from ..recognition import ModelLibrary, load_models
+    from .scene import CellConfig, build_cell
+
+    names = list(names)
+    objects = {name: ObjectData.from_db(db, name, flavour=config.flavour) for name in names}
+    library = ModelLibrary.build(load_models(db, names)) if names else None
+    table_objects = load_table_objects(db, names) if table_objects is None else table_objects
+    cell = build_cell(cell_config or CellConfig(), gui=gui)
+    try:
+        for table_object, T in zip(table_objects, poses):
+            cell.add(table_object, T)
+        cell.world.step(cell.world.steps_for(0.2))  # the objects settle on the table
+        return PickSession(cell, objects, library, config=config, rng=rng, recorder=recorder)
+    except Exception:
+        cell.close()
+        raise
+

@@ -1,0 +1,224 @@
+"""The pick cell: the table, the KUKA arm with the Velvet Fingers and a wrist camera, database objects, a bin area.
+
+:func:`build_cell` puts everything into one :class:`~velvet.execution.world.SimWorld`: the arm's base
+stands on the table at its near edge (``CellConfig.base_xy_m``), so the objects in the middle of the
+table are 0.4-0.7 m from the base, where top-down grasps are reachable (docs/results/bench_motion.json:
+24/24 poses at 0.4-0.7 m, 0/24 at 0.3 and 0.8 m). The bin area lies beside the table: an object
+released above it falls off the table's side and counts as placed.
+
+:func:`seeded_table` draws non-overlapping resting poses (bounding circles in the table plane) for a
+seeded cluttered table. :func:`object_appearance` finds the texture a database object is rendered with
+in the wrist camera: the synthetic generator's texture when the stored mesh is the generator's mesh
+(the objects of the tests and of scripts/eval_execution.py), else the mesh's vertex colours.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from ..errors import ConfigError, VelvetError
+from ..geometry import from_rotvec, make_transform
+from ..mesh import Mesh
+from .arm import ArmConfig, ArmController, LoadedArm, robot_urdf_text
+from .camera import WristCamera, WristCameraConfig
+from .config import GripperSimConfig, ObjectConfig, WorldConfig
+from .gripper_sim import GripperJoints, SimulatedGripper
+from .objects import SimObject, add_object
+from .world import SimWorld
+
+__all__ = ["CellConfig", "Cell", "TableObject", "build_cell", "seeded_table", "object_appearance",
+           "SceneError"]
+
+log = logging.getLogger(__name__)
+
+#: Draws of a random position per object before a seeded table is declared too full.
+PLACEMENT_TRIES = 200
+
+
+class SceneError(VelvetError):
+    """The requested table cannot be set up (objects do not fit, unknown objects)."""
+
+
+@dataclass(frozen=True)
+class CellConfig:
+    """The pick cell's layout (world frame: z up, the table top at ``world.table_height_m``).
+
+    Attributes:
+        base_xy_m: the arm base on the table top, at the table's near edge (the table is 1.2 m long
+            along x, centred at the origin): objects at x in [-0.15, 0.15] are then 0.4-0.7 m away.
+        base_yaw_rad: the base's rotation about z (0: the arm's x axis along the table).
+        region_x_m / region_y_m: where seeded objects are placed (their centres), metres.
+        clearance_m: least gap between two objects' bounding circles on a seeded table (room for a
+            finger between them: a finger is ~2 cm thick).
+        bin_xy_m: the drop point beside the table (y beyond the table's 0.4 m half width), metres.
+        bin_height_m: palm height above the table top when releasing over the bin area.
+        world / gripper / objects: simulation settings.
+        arm: the arm and its gripper mount.
+        camera: the wrist camera.
+    """
+
+    base_xy_m: tuple[float, float] = (-0.55, 0.0)
+    base_yaw_rad: float = 0.0
+    region_x_m: tuple[float, float] = (-0.12, 0.12)
+    region_y_m: tuple[float, float] = (-0.2, 0.2)
+    clearance_m: float = 0.04
+    bin_xy_m: tuple[float, float] = (-0.35, 0.55)
+    bin_height_m: float = 0.30
+    world: WorldConfig = field(default_factory=WorldConfig)
+    gripper: GripperSimConfig = field(default_factory=GripperSimConfig)
+    objects: ObjectConfig = field(default_factory=ObjectConfig)
+    arm: ArmConfig = field(default_factory=ArmConfig)
+    camera: WristCameraConfig = field(default_factory=WristCameraConfig)
+
+    def __post_init__(self) -> None:
+        if self.region_x_m[0] > self.region_x_m[1] or self.region_y_m[0] > self.region_y_m[1]:
+            raise ConfigError("CellConfig: region_x_m / region_y_m must be (low, high)")
+        if self.clearance_m < 0:
+            raise ConfigError(f"CellConfig: clearance_m must be >= 0, got {self.clearance_m}")
+
+    def T_world_base(self) -> np.ndarray:
+        """(4, 4) the arm base (DH frame 0) on the table top."""
+        return make_transform(from_rotvec(np.array([0.0, 0.0, self.base_yaw_rad]))[:3, :3],
+                              [self.base_xy_m[0], self.base_xy_m[1], self.world.table_height_m])
+
+
+@dataclass(frozen=True, eq=False)
+class TableObject:
+    """A database object to put on the table.
+
+    Attributes:
+        name: its database name.
+        mesh: its stored mesh (object frame, z up, resting on its lowest point).
+        texture: a velvet.render Texture of the mesh's faces for the wrist camera (None: vertex colours).
+    """
+
+    name: str
+    mesh: Mesh
+    texture: object | None = None
+
+
+class Cell:
+    """The built cell (see :func:`build_cell`); close it (or use it as a context manager).
+
+    Attributes:
+        world: the simulation.
+        arm: the arm + gripper body.
+        gripper: the simulated Velvet Fingers on the flange.
+        controller: the arm's joint trajectory controller (registered with the world).
+        objects: {name: SimObject} of the objects put on the table.
+        config: the layout.
+    """
+
+    def __init__(self, world: SimWorld, arm: LoadedArm, gripper: SimulatedGripper, controller: ArmController,
+                 config: CellConfig):
+        self.world, self.arm, self.gripper, self.controller, self.config = world, arm, gripper, controller, config
+        self.objects: dict[str, SimObject] = {}
+        self._textures: dict[str, object] = {}
+
+    def __enter__(self) -> "Cell":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self.world.close()
+
+    def add(self, table_object: TableObject, T_world_object: np.ndarray) -> SimObject:
+        """Put ``table_object`` at ``T_world_object`` (4, 4)."""
+        if table_object.name in self.objects:
+            raise SceneError(f"object {table_object.name!r} is on the table already (each name once)")
+        obj = add_object(self.world, table_object.mesh, name=table_object.name, T_world_object=T_world_object,
+                         config=self.config.objects, visual=False)
+        self.objects[table_object.name] = obj
+        self._textures[table_object.name] = table_object.texture
+        return obj
+
+    def camera(self, names: Sequence[str] | None = None) -> WristCamera:
+        """A wrist camera rendering the objects ``names`` (default: all on the table)."""
+        camera = WristCamera(self.world, self.gripper, config=self.config.camera)
+        for name in (self.objects if names is None else names):
+            camera.add_object(self.objects[name], texture=self._textures[name])
+        return camera
+
+    @property
+    def table_id(self) -> int:
+        return int(self.world.table_id)
+
+
+def build_cell(config: CellConfig = CellConfig(), *, gui: bool = False) -> Cell:
+    """The table, the arm at ``config.base_xy_m`` with its gripper fully open, nothing on the table yet."""
+    import pybullet
+
+    world = SimWorld(config.world, gui=gui)
+    try:
+        T_world_base = config.T_world_base()
+        body = world.load_urdf_text(robot_urdf_text(config.arm), T_world_base=T_world_base, fixed_base=True,
+                                    name="robot", flags=pybullet.URDF_USE_INERTIA_FROM_FILE)
+        arm = LoadedArm.attach(world.client_id, body, config=config.arm, T_world_base=T_world_base)
+        gripper = SimulatedGripper(world, body, model=config.arm.gripper, config=config.gripper,
+                                   joints=GripperJoints.for_prefix())
+        gripper.reset(config.arm.gripper.alpha_min_rad)
+        controller = ArmController(arm, time_step_s=world.time_step_s)
+        world.add_controller(controller)
+    except Exception:
+        world.close()
+        raise
+    return Cell(world, arm, gripper, controller, config)
+
+
+def _footprint_radius(mesh: Mesh) -> tuple[float, np.ndarray]:
+    """Radius of the mesh's bounding circle in the xy plane about its xy bounding-box centre, and that centre."""
+    lo, hi = mesh.bounds()
+    centre = 0.5 * (lo[:2] + hi[:2])
+    return float(np.linalg.norm(mesh.vertices[:, :2] - centre, axis=1).max()), centre
+
+
+def seeded_table(meshes: Sequence[tuple[str, Mesh]], *, rng: np.random.Generator, config: CellConfig = CellConfig()
+                 ) -> list[np.ndarray]:
+    """Resting poses T_world_object (4, 4) of ``meshes`` [(name, mesh)] standing upright as stored, at random
+    positions in the placement region with random yaw, bounding circles at least ``config.clearance_m``
+    apart. Raises SceneError when they do not fit."""
+    placed: list[tuple[np.ndarray, float]] = []
+    poses = []
+    top = config.world.table_height_m
+    for name, mesh in meshes:
+        radius, centre_object = _footprint_radius(mesh)
+        for _ in range(PLACEMENT_TRIES):
+            xy = np.array([rng.uniform(*config.region_x_m), rng.uniform(*config.region_y_m)])
+            if all(np.linalg.norm(xy - other) >= radius + other_radius + config.clearance_m
+                   for other, other_radius in placed):
+                break
+        else:
+            raise SceneError(f"object {name!r} does not fit on the table beside the {len(placed)} placed before it "
+                             f"(region x {config.region_x_m} m, y {config.region_y_m} m, clearance "
+                             f"{config.clearance_m} m): use fewer objects")
+        yaw = rng.uniform(-math.pi, math.pi)
+        R = from_rotvec(np.array([0.0, 0.0, yaw]))[:3, :3]
+        # the footprint centre goes to xy; the lowest point onto the table top
+        translation = np.array([xy[0], xy[1], top - mesh.vertices[:, 2].min()])
+        translation[:2] -= R[:2, :2] @ centre_object
+        poses.append(make_transform(R, translation))
+        placed.append((xy, radius))
+    return poses
+
+
+def object_appearance(name: str, mesh: Mesh, provenance: dict | None = None):
+    """The texture the wrist camera renders a database object with: the synthetic generator's texture
+    when the stored mesh is the generator's mesh of that name (``provenance["synth_model"]`` or the object's
+    own name), else None (the mesh's vertex colours)."""
+    from ..datasets.synth.objects import make_object, object_names
+
+    candidate = (provenance or {}).get("synth_model", name)
+    if candidate not in object_names():
+        return None
+    generated, texture = make_object(candidate)
+    if generated.vertices.shape == mesh.vertices.shape and generated.faces.shape == mesh.faces.shape and \
+            np.array_equal(generated.faces, mesh.faces) and np.allclose(generated.vertices, mesh.vertices, atol=1e-9):
+        return texture
+    return None
