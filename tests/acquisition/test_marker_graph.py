@@ -212,3 +212,56 @@ def test_marker_map_round_trip_and_bad_files(tmp_path):
     (tmp_path / "ref.json").write_text(__import__("json").dumps(data))
     with pytest.raises(AcquisitionError, match="reference_id 99"):
         MarkerMap.load(tmp_path / "ref.json")
+
+
+def test_marker_left_in_too_few_views_after_outlier_rejection_leaves_the_map():
+    """A marker seen in two views, one of them inconsistent: once that observation is dropped the
+    marker rests on a single view, below min_views_per_marker, and is counted as such."""
+    rng = np.random.default_rng(31)
+    markers = ms.marker_layout(9, rng)
+    cameras = ms.camera_poses(16, rng)
+    extra_id = 20
+    T_extra = geometry.from_rotvec([0, 0, 0.5], [0.02, 0.01, 0.0])
+    obs = ms.simulate_observations(markers, cameras, rng)
+    moved = geometry.compose(geometry.from_rotvec([0, 0, 0.6], [0.04, -0.03, 0.0]), T_extra)
+    extra = ms.simulate_observations({extra_id: T_extra}, cameras[:1], rng) + [
+        dataclasses.replace(o, view=1) for o in ms.simulate_observations({extra_id: moved}, [cameras[1]], rng)]
+    assert {o.view for o in extra} == {0, 1}
+    reg = _solve(obs + extra, cameras)
+    assert extra_id not in reg.marker_map.T_world_marker
+    assert extra_id in reg.report["single_view_markers"]
+
+
+def test_fixed_map_of_another_layout_is_refused_with_the_evidence():
+    markers, cameras, obs = _scene(32, n_markers=9, n_views=12)
+    built = _solve(obs, cameras)
+    rng = np.random.default_rng(33)
+    other_layout = ms.marker_layout(9, rng, spacing_m=0.1)  # same ids, other places
+    cameras2 = ms.camera_poses(8, rng)
+    obs2 = ms.simulate_observations(other_layout, cameras2, rng)
+    with pytest.raises(AcquisitionError, match=r"does not fit this recording: \d+ of \d+ observations"):
+        register_with_map(obs2, built.marker_map, frames=range(8), camera=ms.SIM_CAMERA)
+
+
+#: Map NEES (mean of xi^T Sigma^-1 xi over non-reference markers, 6 dof) over held-out simulated
+#: recordings whose noise is the model's: within the 95 % band of chi-square(6 n) / n.
+NEES_SEEDS = (41, 42, 43, 44, 45, 46)
+
+
+def test_map_nees_is_within_its_chi_square_band_on_held_out_recordings():
+    from scipy.stats import chi2
+
+    nees = []
+    for seed in NEES_SEEDS:
+        markers, cameras, obs = _scene(seed, n_markers=6, n_views=10)
+        reg = _solve(obs, cameras)
+        m = reg.marker_map
+        T_truth_world = markers[m.reference_id]
+        for k, T in m.T_world_marker.items():
+            if k == m.reference_id:
+                continue
+            xi = geometry.log_se3(geometry.invert(T) @ geometry.invert(T_truth_world) @ markers[k])
+            nees.append(float(xi @ np.linalg.solve(m.covariance[k], xi)))
+    n = len(nees)
+    low, high = chi2.ppf([0.025, 0.975], 6 * n) / n
+    assert low <= np.mean(nees) <= high, (np.mean(nees), low, high)

@@ -43,7 +43,7 @@ from .config import AcquisitionConfig
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DepthCorrection", "DepthNoiseEstimate", "depth_noise_statistics", "estimate_depth_correction",
+__all__ = ["DepthCorrection", "DepthCorrectedDataset", "corrected_dataset", "load_depth_correction", "DepthNoiseEstimate", "depth_noise_statistics", "estimate_depth_correction",
            "estimate_depth_noise", "noise_adjusted_config", "marker_size_check", "IDENTITY_CORRECTION"]
 
 #: Huber threshold on the normalised residuals (95 % efficiency at the Gaussian).
@@ -140,6 +140,83 @@ class DepthCorrection:
 
 
 IDENTITY_CORRECTION = DepthCorrection()
+
+
+class DepthCorrectedDataset:
+    """A dataset whose depth reads through a DepthCorrection (``read_depth`` and frames); every
+    other attribute is the wrapped dataset's. What ``velvet scan`` / ``velvet fuse`` integrate, so
+    the mesh is fused with the depth the marker poses were computed with."""
+
+    def __init__(self, dataset, correction: DepthCorrection) -> None:
+        self._dataset = dataset
+        self._correction = correction
+
+    @property
+    def depth_correction(self) -> DepthCorrection:
+        return self._correction
+
+    def read_depth(self, index: int) -> np.ndarray:
+        return self._correction.apply(self._dataset.read_depth(index))
+
+    def __len__(self) -> int:
+        return len(self._dataset)
+
+    def __getitem__(self, index: int):
+        frame = self._dataset[index]
+        return replace(frame, depth_m=self._correction.apply(frame.depth_m))
+
+    def __iter__(self):
+        for i in range(len(self)):
+            yield self[i]
+
+    def __getattr__(self, name: str):
+        return getattr(self._dataset, name)
+
+
+def corrected_dataset(dataset, correction: DepthCorrection | None):
+    """``dataset`` reading corrected depth, or ``dataset`` itself without an applied correction."""
+    if correction is None or not correction.applied or correction.is_identity:
+        return dataset
+    return DepthCorrectedDataset(dataset, correction)
+
+
+def load_depth_correction(path) -> DepthCorrection:
+    """The depth correction of a ``velvet markers`` report (or registration report, or a scan
+    report), or of a JSON object {"scale": s, "offset_m": o}; raises ConfigError naming the file."""
+    import json
+    from pathlib import Path
+
+    from ..errors import ConfigError
+
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: depth correction file not found (give the report `velvet markers` wrote)") from None
+    except (OSError, json.JSONDecodeError) as error:
+        raise ConfigError(f"{path}: not a readable JSON file ({error})") from None
+    found = None
+    for candidate in (data.get("registration", {}) if isinstance(data, dict) else {}, data):
+        if isinstance(candidate, dict) and isinstance(candidate.get("depth_calibration"), dict):
+            found = candidate["depth_calibration"].get("depth_correction")
+            break
+    if found is None and isinstance(data, dict) and "scale" in data:
+        found = data
+    if not isinstance(found, dict) or "scale" not in found:
+        raise ConfigError(f"{path}: no depth correction in it (expected a velvet markers report with "
+                          "depth_calibration.depth_correction, or {\"scale\": ..., \"offset_m\": ...})")
+    known = {f for f in DepthCorrection.__dataclass_fields__}
+    try:
+        values = {k: v for k, v in found.items() if k in known}
+        if "excluded_marker_ids" in values:
+            values["excluded_marker_ids"] = tuple(values["excluded_marker_ids"])
+        correction = DepthCorrection(**values)
+        scale, offset = float(correction.scale), float(correction.offset_m)
+    except (TypeError, ValueError) as error:
+        raise ConfigError(f"{path}: malformed depth correction ({error})") from None
+    if not (np.isfinite(scale) and scale > 0 and np.isfinite(offset)):
+        raise ConfigError(f"{path}: depth correction scale {scale} / offset {offset} m is not usable")
+    return replace(correction, applied=bool(found.get("applied", True)))
 
 
 @dataclass(frozen=True)

@@ -312,6 +312,15 @@ def solve_marker_graph(observations: Sequence[MarkerObservation], *, frames: Seq
             dropped.append((active[i], _row(residuals, i),
                             _reason(residuals, i, config, " (moved marker, misread id or bad detection)")))
         active = [o for i, o in enumerate(active) if i not in bad]
+        # dropping can leave a marker in fewer views than min_views_per_marker: it leaves the map too
+        views_left = defaultdict(set)
+        for o in active:
+            views_left[o.marker_id].add(o.view)
+        too_few = sorted(m for m, vs in views_left.items()
+                         if len(vs) < config.min_views_per_marker and m != reference_id)
+        if too_few:
+            single_view = sorted(set(single_view) | set(too_few))
+            active = [o for o in active if o.marker_id not in too_few]
         # dropping can disconnect parts of the graph: keep the reference's component
         comps = _components(active)
         keep = next((c for c in comps if reference_id in c[1]), None)
@@ -359,7 +368,20 @@ def solve_marker_graph(observations: Sequence[MarkerObservation], *, frames: Seq
     report = _graph_report(observations, active, residuals, dropped, solution, marker_map, views, config,
                            single_view=single_view, other_components=other_components, rounds=rounds)
     report["variance_factor"] = variance_factor
+    report["outliers_kept"] = _kept_outliers(active, residuals, config, "marker graph")
     return Registration(marker_map, views, dict(sorted(unregistered.items())), report)
+
+
+def _kept_outliers(active, residuals: dict, config: AcquisitionConfig, what: str) -> list[dict]:
+    """Observations still beyond the outlier test when the rounds ran out: kept in the solution, and
+    reported (and logged) per view rather than silently."""
+    rows = [{"view": active[i].view, "marker_id": active[i].marker_id, **_row(residuals, i)}
+            for i in _outliers(residuals, config)]
+    if rows:
+        views = sorted({r["view"] for r in rows})
+        log.warning("%s: %d observation(s) in view(s) %s are still inconsistent after %d outlier rounds and were "
+                    "kept (see outliers_kept in the report)", what, len(rows), views[:10], config.max_outlier_rounds)
+    return rows
 
 
 def _variance_factor(active, solution, config: AcquisitionConfig) -> float:
@@ -489,6 +511,7 @@ def register_with_map(observations: Sequence[MarkerObservation], marker_map: Mar
         bad = set(outliers.tolist())
         active = [o for i, o in enumerate(active) if i not in bad]
     residuals = _map_residuals(active, views, marker_map, camera) if active else None
+    _check_map_fits(observations, dropped, marker_map, config)
     by_view = defaultdict(list)
     for i, o in enumerate(active):
         by_view[o.view].append(i)
@@ -523,5 +546,40 @@ def register_with_map(observations: Sequence[MarkerObservation], marker_map: Mar
                                  for o, r, reason in dropped]
         + [{"view": o.view, "marker_id": o.marker_id, "reason": "marker not in the map"} for o in not_in_map],
         "views_registered": len(registered),
+        "outliers_kept": _kept_outliers(active, residuals, config, "view registration") if active else [],
+        "views_from_one_marker": sorted(v.index for v in registered if len(v.marker_ids) == 1),
     }
     return Registration(marker_map, registered, dict(sorted(unregistered.items())), report)
+
+
+#: A fixed map is refused when more than this share of the observations of its markers is
+#: inconsistent with it (a moved marker or two cost a few percent; another layout most of them) ...
+MAP_MISFIT_MAX_DROPPED_FRACTION = 0.25
+#: ... counted over at least this many observations of map markers.
+MAP_MISFIT_MIN_OBSERVATIONS = 8
+
+
+def _check_map_fits(observations, dropped, marker_map: MarkerMap, config: AcquisitionConfig) -> None:
+    """Refuse a fixed map that does not fit the recording, with the evidence: the share of its
+    markers' observations that contradict it, and by how much. Only views that see two or more map
+    markers can contradict the map (one observation alone always fits it), so the share is counted
+    over those views' observations."""
+    per_view = defaultdict(int)
+    for o in observations:
+        if o.marker_id in marker_map.T_world_marker:
+            per_view[o.view] += 1
+    checkable = sum(n for n in per_view.values() if n >= 2)
+    dropped = [d for d in dropped if per_view[d[0].view] >= 2]
+    if checkable < MAP_MISFIT_MIN_OBSERVATIONS or len(dropped) <= MAP_MISFIT_MAX_DROPPED_FRACTION * checkable:
+        return
+    in_map = checkable
+    offsets = np.array([r["translation_mm"] for _, r, _ in dropped])
+    angles = np.array([r["rotation_deg"] for _, r, _ in dropped])
+    views = sorted({o.view for o, _, _ in dropped})
+    markers = sorted({o.marker_id for o, _, _ in dropped})
+    raise AcquisitionError(
+        f"the marker map does not fit this recording: {len(dropped)} of {in_map} observations of map markers (in views "
+        f"that see two or more) are inconsistent with it (chi-square beyond {config.outlier_chi2}; median {np.median(offsets):.1f} mm / "
+        f"{np.median(angles):.1f} deg off where the map puts them), in {len(views)} view(s), markers {markers[:12]}. "
+        "The markers are not laid out as in the map: use the map built from this table's own training recording, "
+        "or build one from this recording (velvet markers DATASET --out map.json)")

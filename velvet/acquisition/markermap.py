@@ -153,6 +153,12 @@ class Registration:
     report: dict = field(default_factory=dict)
     depth_correction: object | None = None
 
+    def corrected_dataset(self, dataset):
+        """``dataset`` reading depth through the recording's depth correction (itself without one)."""
+        from .calibration import corrected_dataset
+
+        return corrected_dataset(dataset, self.depth_correction)
+
     def corrected_depth(self, depth_m: np.ndarray) -> np.ndarray:
         """``depth_m`` with the recording's depth correction applied (unchanged without one)."""
         if self.depth_correction is None or not self.depth_correction.applied:
