@@ -22,4 +22,6 @@ COMMANDS = {
     "recognize": "recognise database objects in a recorded or BOP scene (BOP results CSV + evidence JSON)",
     "plan": "plan Velvet Fingers grasps of database objects",
     "eval": "score results against ground truth (BOP metrics, recall and precision of recognition)",
+    "pick": "pick one database object off a simulated table (wrist camera, recognition, ranked grasps, KUKA + Velvet Fingers)",
+    "clear": "clear a seeded cluttered simulated table of database objects into a bin, with or without pull-in",
 }
