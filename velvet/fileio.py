@@ -30,7 +30,7 @@ from .errors import VelvetError
 
 __all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_json", "to_jsonable", "write_config",
            "config_path_for", "OutputError", "check_output_path", "database_files", "describe_os_error",
-           "StagedOutputs", "json_bytes"]
+           "StagedOutputs", "json_bytes", "current_umask"]
 
 #: Longest file name (one path component) on Linux/macOS file systems (ext4, xfs, btrfs, tmpfs, APFS), bytes.
 MAX_NAME_BYTES = 255
@@ -46,7 +46,7 @@ class OutputError(VelvetError):
     """An output path cannot be written (missing or read-only folder, name too long, is a folder, is the database)."""
 
 
-def _current_umask() -> int:
+def current_umask() -> int:
     """The process umask, read without changing it where the kernel tells it (/proc), else set-and-restore."""
     try:
         with open("/proc/self/status") as f:
@@ -97,7 +97,7 @@ def _write_temporary(path: Path, data: bytes) -> Path:
     """``data`` in a new fsynced temporary file beside ``path`` (mode from the umask); returns its path."""
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name[:100]}.", suffix=".tmp", dir=path.parent)
     try:
-        os.fchmod(fd, _NEW_FILE_MODE & ~_current_umask())
+        os.fchmod(fd, _NEW_FILE_MODE & ~current_umask())
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

@@ -260,3 +260,13 @@ def test_written_files_follow_the_umask(db, tmp_path, umask, mode):
     for name in ("m.ply", "g.json"):
         assert stat.S_IMODE((tmp_path / name).stat().st_mode) == mode
     assert json.loads((tmp_path / "g.json").read_text())["object"] == "box"
+
+
+def test_written_recordings_follow_the_umask(tmp_path):
+    old = os.umask(0o022)
+    try:
+        assert main(_synth(tmp_path / "rec")) == 0
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "rec").stat().st_mode) == 0o755
+    assert stat.S_IMODE((tmp_path / "rec" / "camera.json").stat().st_mode) == 0o644

@@ -36,7 +36,13 @@ def _start_plan(db: Path, tmp_path: Path, *args, env=None) -> subprocess.Popen:
     environment = {**os.environ, "VELVET_PROGRESS": "0", **(env or {})}
     return subprocess.Popen([*VELVET, "plan", "--db", str(db), "--object", "box", "--report",
                              str(tmp_path / "plan.json"), *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=environment, cwd=REPO)
+                            stderr=subprocess.PIPE, text=True, env=environment, cwd=REPO, preexec_fn=_default_sigint)
+
+
+def _default_sigint() -> None:
+    """In the child: Ctrl-C as in a terminal (a suite run as a background job inherits SIGINT ignored,
+    which a program rightly keeps)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _wait_for_line(stream, text: str, timeout_s: float = 120.0) -> list[str]:
@@ -230,3 +236,19 @@ def test_a_database_on_a_read_only_file_system_can_be_listed_shown_and_exported(
         assert "read-only" in one_line_error(run_velvet("db", "remove", "--db", db, "box"))
     finally:
         _unmount(folder)
+
+
+def test_markers_json_summary_is_machine_readable(tmp_path):
+    from dataclasses import replace
+
+    from velvet.datasets.synth.generate import SynthConfig, synth_markers
+    from velvet.datasets.synth.scene import MarkerConfig
+
+    config = replace(SynthConfig(n_views=6, markers=MarkerConfig(count=4)),
+                     render=replace(SynthConfig().render, supersampling=1)).ideal()
+    recording = synth_markers(tmp_path / "train", config=config, seed=3)
+    result = run_velvet("markers", recording, "--out", tmp_path / "map.json", "--json")
+    assert result.returncode == 0, result.stderr[-2000:]
+    summary = json.loads(result.stdout)
+    assert summary["map"] == str(tmp_path / "map.json") and (tmp_path / "map.json").exists()
+    assert summary["views"] == 6 and 0 < summary["views_registered"] <= 6 and summary["markers"]

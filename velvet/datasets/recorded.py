@@ -35,7 +35,7 @@ import numpy as np
 from .. import geometry
 from ..camera import PinholeCamera, RGBDFrame
 from ..errors import DatasetError
-from ..fileio import atomic_write_json, atomic_write_text
+from ..fileio import atomic_write_json, atomic_write_text, current_umask
 
 log = logging.getLogger(__name__)
 
@@ -568,6 +568,10 @@ def check_replaceable(destination: Path) -> None:
                            "move those files away")
 
 
+#: Mode of a new folder before the umask applies (what mkdir uses).
+_NEW_FOLDER_MODE = 0o777
+
+
 def stage_folder(destination: Path, overwrite: bool) -> Path:
     """A new hidden staging folder beside ``destination``, where an output is built before
     :func:`publish_folder` moves it into place; refuses an existing destination unless ``overwrite``,
@@ -577,7 +581,10 @@ def stage_folder(destination: Path, overwrite: bool) -> Path:
     if overwrite:
         check_replaceable(destination)
     destination.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{destination.name}.", dir=destination.parent))
+    staging = Path(tempfile.mkdtemp(prefix=f".{destination.name}.", dir=destination.parent))
+    # mkdtemp makes the folder 0700; the published dataset gets what the user's umask allows, like any folder
+    os.chmod(staging, _NEW_FOLDER_MODE & ~current_umask())
+    return staging
 
 
 def publish_folder(staging: Path, destination: Path) -> None:
