@@ -1,4 +1,4 @@
-"""The Open3D baseline finds an object standing on a table, scored by velvet's own metrics; empty frames give nothing."""
+"""The Open3D baseline finds an object standing on a table (scored by velvet's metrics); empty frames give nothing."""
 
 from __future__ import annotations
 

@@ -452,7 +452,9 @@ def _nan_ratio(a: float, b: float) -> float:
 
 
 def _recall_at_precision(scores: list[tuple[float, bool]], instances: int, target: float) -> float:
-    """Largest recall over score thresholds with precision >= target; ``scores`` = (score, is_tp) of counted estimates."""
+    """Largest recall over score thresholds with precision >= target.
+
+    ``scores``: (score, is_true_positive) of the counted (not ignored) estimates."""
     if instances == 0:
         return math.nan
     best = 0.0

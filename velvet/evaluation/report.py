@@ -31,7 +31,8 @@ def _cell(value: float, digits: int = 3) -> str:
 def _row(s: ObjectScores) -> str:
     return (f"| {s.name} | {s.obj_id or ''} | {s.instances} | {s.estimates} | {s.true_positives} | "
             f"{s.false_positives} | {_cell(s.recall)} | {_cell(s.precision)} | {_cell(s.recall_at_precision_target)} "
-            f"| {_cell(s.adds_ok_of_true_positives)} | {_cell(s.mssd_ok_of_true_positives)} | {_cell(s.median_adds_m * 1000.0, 1)} | {_cell(s.ar_vsd)} | "
+            f"| {_cell(s.adds_ok_of_true_positives)} | {_cell(s.mssd_ok_of_true_positives)} | "
+            f"{_cell(s.median_adds_m * 1000.0, 1)} | {_cell(s.ar_vsd)} | "
             f"{_cell(s.ar_mssd)} | {_cell(s.ar_mspd)} | {_cell(s.ar)} |")
 
 
