@@ -190,3 +190,15 @@ def test_missing_gripper_joints_are_named():
 
         with pytest.raises(SimulationError, match="arm_finger_plus_proximal_joint"):
             SimulatedGripper(world, gripper.body_id, joints=GripperJoints.for_prefix("arm_"))
+
+
+def test_the_gripper_on_the_arm_urdf_is_driven_by_name():
+    from velvet.execution.arm import ArmConfig, robot_urdf_text
+
+    with SimWorld(table=False) as world:
+        body = world.load_urdf_text(robot_urdf_text(ArmConfig()), fixed_base=True, name="robot")
+        gripper = SimulatedGripper(world, body)  # the arm keeps the gripper's own names
+        gripper.reset(0.4)
+        assert gripper.palm_link >= 0  # a link of the arm body, not its base
+        result = gripper.close()
+    assert result.fully_closed and not result.contact
