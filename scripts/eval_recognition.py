@@ -265,6 +265,9 @@ def main() -> int:
                         f"{QUICK_SCENES} S^C scenes")
     parser.add_argument("--max-images", type=int, default=None, help="evaluate at most this many images (evenly)")
     parser.add_argument("--skip-baseline", action="store_true", help="do not run the Open3D baseline")
+    parser.add_argument("--baseline-stride", type=int, default=1,
+                        help="run the (slow) baseline on every S^I frame and every N-th S^C frame; velvet is then "
+                             "also scored on exactly those frames for the side-by-side")
     parser.add_argument("--skip-ours", action="store_true", help="do not run velvet's recogniser")
     parser.add_argument("--no-vsd", action="store_true", help="skip VSD in the metrics")
     parser.add_argument("--out", type=Path, default=REPO / "docs" / "results" / "eval_recognition.json")
@@ -321,15 +324,28 @@ def main() -> int:
         baseline_models = prepare_baseline_models(meshes, config=baseline_config)
         methods["open3d"] = (lambda frame: recognize_open3d(frame, baseline_models, config=baseline_config),
                              {"config": baseline_config, "model_preparation_s": time.perf_counter() - t})
+    s_c_frames = [f for f in frames if f[0] in subsets["S_C"]]
+    baseline_frames = [f for f in frames if f[0] in subsets["S_I"]] + s_c_frames[::max(1, args.baseline_stride)]
+    report["baseline_frames"] = {"stride_S_C": args.baseline_stride, "count": len(baseline_frames)}
     for method, (recognise, info) in methods.items():
         load_start = os.getloadavg()
-        rows, timings = run_method(method, frames, recognise, obj_ids, T_model_object, cache)
+        method_frames = baseline_frames if method == "open3d" else frames
+        rows, timings = run_method(method, method_frames, recognise, obj_ids, T_model_object, cache)
         result = {"info": info, "load_average_start": load_start, "load_average_end": os.getloadavg(),
                   "timings": timing_summary(timings)}
         run = {(t["scene_id"], t["im_id"]) for t in timings}
         result.update({name: score(rows, gt, models, ids, run, config) for name, ids in subsets.items()
                        if any(s in ids for s, _ in run)})
         report[method] = result
+        if method == "open3d" and "velvet" in report and len(baseline_frames) < len(frames):
+            # velvet on exactly the baseline's frames, for the side-by-side
+            ours, ours_timings = run_method("velvet", baseline_frames, lambda frame: None, obj_ids, T_model_object,
+                                            cache)
+            run_ours = {(t["scene_id"], t["im_id"]) for t in ours_timings}
+            report["velvet_on_baseline_frames"] = {
+                "timings": timing_summary(ours_timings),
+                **{name: score(ours, gt, models, ids, run_ours, config) for name, ids in subsets.items()
+                   if any(s in ids for s, _ in run_ours)}}
         sc = result.get("S_C", {}).get("overall", {})
         result["issue_targets_S_C"] = {
             "recall": sc.get("recall"), "precision": sc.get("precision"),
@@ -342,6 +358,15 @@ def main() -> int:
         report["load_average_end"] = os.getloadavg()
         atomic_write_json(args.out, report)  # after every method: a partial result is kept
         print(f"== {method}\n" + result.get("all", {}).get("markdown", ""))
+    if "open3d" in report:
+        ours = report.get("velvet_on_baseline_frames") or report.get("velvet")
+        if ours:
+            report["side_by_side"] = {
+                subset: {name: {k: data[subset]["overall"][k] for k in
+                                ("recall", "precision", "recall_at_precision_target", "adds_ok_of_true_positives",
+                                 "ar")} | {"mean_wall_s": data["timings"]["wall_s"]["mean"]}
+                         for name, data in (("velvet", ours), ("open3d", report["open3d"])) if subset in data}
+                for subset in ("S_I", "S_C", "all")}
     report["partial"] = partial
     report["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
     report["load_average_end"] = os.getloadavg()
