@@ -9,7 +9,10 @@ Python API::
     evaluation = evaluate_recognition(read_bop_results(CSV), gt.images, models, config=EvalConfig())
 
 The BOP toolkit is not on PyPI; these follow its definitions (BOP 2019 thresholds and visibility),
-written for this project. ``velvet eval recognition`` is the CLI.
+written for this project. ``velvet eval recognition`` is the CLI. The Open3D recogniser a user would
+assemble (the peer in scripts/eval_recognition.py) is ``velvet.evaluation.baseline_open3d``::
+
+    models = prepare_baseline_models({name: mesh}); result = recognize_open3d(frame, models)
 """
 
 from .pose_errors import (BOP19_VSD_DELTA_M, BOP19_VSD_TAUS, SymmetryGroup, add, adds, depth_to_distance, mspd, mssd,
