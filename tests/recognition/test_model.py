@@ -130,3 +130,21 @@ def test_symmetries_in_bop_form_become_transforms():
     for T in transforms[2:]:
         np.testing.assert_allclose(geometry.transform_points(T, np.array([[0.01, 0, 0.3]]))[0], [0.01, 0, 0.3],
                                    atol=1e-12)
+
+
+def test_patch_adjacency_matches_a_direct_scan():
+    from velvet.recognition.segmentation import _adjacency
+
+    rng = np.random.default_rng(6)
+    labels = rng.integers(-1, 6, (13, 17))
+    expected = {k: set() for k in range(6)}
+    h, w = labels.shape
+    for r in range(h):
+        for c in range(w):
+            for dr, dc in ((0, 1), (1, 0), (0, 2), (2, 0), (2, 2), (2, -2)):  # within two cells
+                rr, cc = r + dr, c + dc
+                if 0 <= rr < h and 0 <= cc < w and min(labels[r, c], labels[rr, cc]) >= 0 \
+                        and labels[r, c] != labels[rr, cc]:
+                    expected[labels[r, c]].add(labels[rr, cc])
+                    expected[labels[rr, cc]].add(labels[r, c])
+    assert _adjacency(labels, 6) == [sorted(expected[k]) for k in range(6)]

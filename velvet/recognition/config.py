@@ -188,7 +188,8 @@ class RefinementConfig:
 
     Attributes:
         enabled: run ICP (off: the clique's pose as it is).
-        max_correspondence_m: coarse and fine correspondence distances, metres.
+        max_correspondence_m: correspondence distance of each ICP stage, metres (one stage of 1 cm: the
+            hypotheses are already within a few millimetres, and each open3d call costs ~20-40 ms on a busy core).
         iterations: ICP iterations per stage.
         model_points: surface samples of the model used as ICP target.
         surface_band_m: scene points (verification grid) within this of the model rendered at the hypothesis
@@ -197,7 +198,7 @@ class RefinementConfig:
     """
 
     enabled: bool = True
-    max_correspondence_m: tuple[float, ...] = (0.015, 0.006)
+    max_correspondence_m: tuple[float, ...] = (0.01,)
     iterations: int = 15
     model_points: int = 3000
     surface_band_m: float = 0.02

@@ -133,19 +133,18 @@ def segment_patches(depth_m: np.ndarray, camera: PinholeCamera, *,
 
 def _adjacency(labels: np.ndarray, n: int) -> list:
     """Neighbouring patches: labels that meet within two cells (across the one-cell edge band)."""
-    pairs = []
-    for dr, dc in ((0, 2), (2, 0), (2, 2), (2, -2), (0, 1), (1, 0)):
-        a = labels[max(0, -dr):labels.shape[0] - max(0, dr), max(0, -dc):labels.shape[1] - max(0, dc)]
-        b = labels[max(0, dr):, max(0, dc):][: a.shape[0], : a.shape[1]]
-        if dc < 0:
-            a = labels[: labels.shape[0] - dr, -dc:]
-            b = labels[dr:, : labels.shape[1] + dc]
+    h, w = labels.shape
+    keys = []
+    for dr, dc in ((0, 1), (1, 0), (0, 2), (2, 0), (2, 2), (2, -2)):
+        a = labels[: h - dr, max(0, -dc): w - max(0, dc)]
+        b = labels[dr:, max(0, dc): w - max(0, -dc) if dc < 0 else w]
+        b = b[:, : a.shape[1]]
         keep = (a >= 0) & (b >= 0) & (a != b)
-        pairs.append(np.stack([a[keep], b[keep]], axis=1))
-    pairs = np.concatenate(pairs) if pairs else np.zeros((0, 2), np.int32)
-    pairs = np.unique(np.sort(pairs, axis=1), axis=0)
+        lo, hi = np.minimum(a[keep], b[keep]), np.maximum(a[keep], b[keep])
+        keys.append(lo.astype(np.int64) * n + hi)
+    pairs = np.unique(np.concatenate(keys)) if keys else np.zeros(0, np.int64)
     neighbours = [[] for _ in range(n)]
-    for a, b in pairs:
-        neighbours[a].append(int(b))
-        neighbours[b].append(int(a))
+    for a, b in zip((pairs // n).tolist(), (pairs % n).tolist()):
+        neighbours[a].append(b)
+        neighbours[b].append(a)
     return [sorted(x) for x in neighbours]
