@@ -1,6 +1,9 @@
 """Speed (per stage) and a quick accuracy check of velvet's recogniser on `velvet synth clutter` frames, side by side
 with the Open3D baseline (velvet.evaluation.baseline_open3d) on the same frames and models.
 
+Times: wall seconds per stage and "cpu", the process CPU seconds of the call (all threads), which does not grow
+with the machine's load (on idle cores the wall time is about that or less); os.getloadavg() is recorded.
+
 Models come from the database's own scans (`velvet synth scan` -> `velvet scan`): each variant's feature graphs are
 trained in memory from the stored scan views (the database is not changed). A detection is a true positive when it
 names an object of the image and its ADD-S to that instance (poses moved into the scanned object frame with
@@ -135,10 +138,12 @@ def main() -> None:
         load_before = os.getloadavg()
         per_frame, totals = [], np.zeros(4, int)
         for scene_id, im_id, frame, gt in loaded:
+            cpu = time.process_time()
             result = recognize(frame, library, config=config)
+            cpu = time.process_time() - cpu
             counts = evaluate(result, gt, alignment, points, diameters)
             totals += counts
-            per_frame.append({"scene_id": scene_id, "im_id": im_id, "timings_s": result.timings_s,
+            per_frame.append({"scene_id": scene_id, "im_id": im_id, "timings_s": {**result.timings_s, "cpu": cpu},
                               "counts": result.counts, "tp": counts[0], "fp": counts[1], "found": counts[2],
                               "visible": counts[3]})
         tp, fp, found, visible = (int(x) for x in totals)
@@ -159,10 +164,13 @@ def main() -> None:
         load_before = os.getloadavg()
         per_frame, totals = [], np.zeros(4, int)
         for scene_id, im_id, frame, gt in loaded:
+            cpu = time.process_time()
             result = recognize_open3d(frame, baseline_models)
+            cpu = time.process_time() - cpu
             counts = evaluate(result, gt, alignment, points, diameters)
             totals += counts
-            per_frame.append({"scene_id": scene_id, "im_id": im_id, "timings_s": result.timings_s, "tp": counts[0],
+            per_frame.append({"scene_id": scene_id, "im_id": im_id, "timings_s": {**result.timings_s, "cpu": cpu},
+                              "tp": counts[0],
                               "fp": counts[1], "found": counts[2], "visible": counts[3]})
         tp, fp, found, visible = (int(x) for x in totals)
         report["open3d_baseline"] = {"recall": found / max(visible, 1), "precision": tp / max(tp + fp, 1), "tp": tp,

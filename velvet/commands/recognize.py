@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import textwrap
 import time
 from pathlib import Path
 
@@ -21,6 +22,8 @@ log = logging.getLogger(__name__)
 
 #: Version of the evidence JSON layout.
 REPORT_FORMAT = 1
+#: Width of the pre-wrapped --help paragraphs (the description keeps its paragraph break).
+HELP_WIDTH = 100
 #: Scene id written for a recorded dataset (it is not a BOP scene and has no number of its own).
 RECORDED_SCENE_ID = 0
 
@@ -30,18 +33,18 @@ def register(subparsers, parents) -> None:
 
     parser = subparsers.add_parser(
         "recognize", parents=parents, help=COMMANDS["recognize"],
-        description=(
+        description="\n\n".join(textwrap.fill(paragraph, HELP_WIDTH) for paragraph in (
             "Recognise database objects in every frame of SCENE (a recorded dataset, a BOP scene folder or a BOP "
             "split folder of scenes): "
             "depth/normal-aware patches, keypoints matched to the feature graphs, pose hypotheses from "
             "pairwise-consistent matches of a patch and its neighbours, point-to-plane ICP on the depth, "
             "verification by rendering the model at the pose, non-maximum suppression. Writes the BOP results "
             "CSV (scene_id,im_id,obj_id,score,R,t in mm,time; poses of the database object frames) and a JSON "
-            "with per-detection evidence and per-stage timings.\n\n"
+            "with per-detection evidence and per-stage timings.",
             "obj_id mapping (database name <-> BOP id), first that applies: --obj-ids name=id,...; a scenes.json "
             "next to the BOP scene's split folder (written by `velvet synth clutter`) naming the objects (matched "
             "by database name, or by the generator model the object was scanned from); else the database "
-            "objects in name order get ids 1, 2, ... The mapping used is written in the JSON."),
+            "objects in name order get ids 1, 2, ... The mapping used is written in the JSON.")),
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="example: velvet recognize out/clutter/test/000006 --db out/velvet.db --out out/results.csv",
     )

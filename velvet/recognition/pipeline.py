@@ -66,6 +66,7 @@ def recognize(frame: RGBDFrame, models: ModelLibrary | Sequence[ObjectModel], *,
     """
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
+    cpu_start = time.process_time()
     library = models if isinstance(models, ModelLibrary) else ModelLibrary.build(models, config=config.matching)
     check_frame(frame, source=f"frame {frame.index}")
     camera = frame.camera
@@ -151,6 +152,9 @@ def recognize(frame: RGBDFrame, models: ModelLibrary | Sequence[ObjectModel], *,
     detections = tuple(Detection(library.objects[obj].name, score, T, evidence, mask)
                        for score, obj, T, mask, evidence in kept)
     timings["total"] = time.perf_counter() - t_start
+    # CPU seconds of this process (all threads): on a machine with idle cores the wall time is about this or less,
+    # so it measures the pipeline's cost independently of how busy the machine is
+    timings["total_cpu"] = time.process_time() - cpu_start
     counts = {"patches": segmentation.n_patches, "features": len(keypoints), "matches": len(matches),
               "groups": hypothesis_counts["groups"], "hypotheses": len(hypotheses), "verified": len(candidates),
               "detections": len(detections)}

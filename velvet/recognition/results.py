@@ -71,7 +71,8 @@ class RecognitionResult:
 
     Attributes:
         detections: accepted detections, best score first (empty when nothing was found: not an error).
-        timings_s: seconds per stage: segmentation, features, matching, hypotheses, refinement, verification, total.
+        timings_s: wall seconds per stage: segmentation, features, matching, hypotheses, refinement, verification,
+            total; and total_cpu, the process CPU seconds (all threads) of the whole call.
         counts: sizes of the intermediate results (patches, features, matches, groups, hypotheses, verified).
         frame_index: index of the frame in its sequence.
     """
