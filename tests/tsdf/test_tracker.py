@@ -94,3 +94,33 @@ def test_a_view_that_misses_the_model_is_left_alone(model):
     assert not result.accepted
     assert np.array_equal(result.T_world_camera, T_away)
     assert "points" in result.reason
+
+
+def test_an_aligned_view_is_skipped_after_one_coarse_step(model):
+    camera, volume = model
+    T_true = orbit_poses([0.0, 0.0, 0.03], radius=0.45, elevations_deg=[50], count=1, phase_deg=160)[0]
+    result = refine_pose(volume, _scene_depth(camera, T_true), camera, T_true)
+    assert not result.accepted and result.iterations == 0
+    assert "already aligned" in result.reason
+    assert np.array_equal(result.T_world_camera, T_true)
+
+
+def test_an_unobservable_error_is_left_alone():
+    # a sphere on a plane: turning the camera about the vertical through the sphere's centre changes
+    # nothing the depth can see, so no candidate may win on the held-out pixels by moving it anywhere
+    camera = small_camera(320, 240)
+    centre, radius = (0.0, 0.0, 0.04), 0.04
+    poses = orbit_poses([0.0, 0.0, 0.04], radius=0.45, elevations_deg=[35, 65], count=6)
+    config = TSDFConfig(voxel_size_m=0.003, truncation_m=0.012, truncation_neg_m=0.006, integrate_color=False)
+    volume = allocate_volume([-0.1, -0.1, -0.02], [0.1, 0.1, 0.1], config=config)
+    for T in poses:
+        integrate(volume, render_depth(camera, T, spheres=[(centre, radius)], plane_z=0.0), camera, T, config=config)
+    T_true = orbit_poses([0.0, 0.0, 0.04], radius=0.45, elevations_deg=[50], count=1, phase_deg=30)[0]
+    depth = render_depth(camera, T_true, spheres=[(centre, radius)], plane_z=0.0)
+    turn = geometry.make_transform(geometry.rotvec_to_matrix(np.array([0.0, 0.0, np.deg2rad(2.0)])))
+    T_start = turn @ T_true  # the same image from a camera turned about the world z axis through the sphere
+    result = refine_pose(volume, depth, camera, T_start)
+    if result.accepted:
+        assert result.cost_after < result.cost_before
+    moved_surface = _surface_displacement(camera, depth, result.T_world_camera, T_start)
+    assert moved_surface < RECOVERED_SURFACE_M, "nothing the depth constrains may move"

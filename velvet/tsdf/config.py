@@ -35,6 +35,8 @@ class TrackerConfig:
             frame-to-model order (refine each view against the views fused before it). With independent
             marker errors the sequential order inherits the first views' errors (their model is what later
             views align to) while the two-pass model averages them first: measured in scripts/eval_scan.py.
+        rounds: in two_pass mode, refine-and-refuse rounds at most (a round whose refinements are all
+            refused or skipped ends it: on a well-registered recording the first round changes nothing).
         pixel_steps: coarse-to-fine pixel strides (the paper's {4, 2, 1}).
         max_iterations: Gauss-Newton iterations per stride (the paper's {12, 8, 2}).
         huber_delta_m: Huber threshold on the SDF residual; the paper's c = 0.02 * Dmax with Dmax = 0.10 m.
@@ -44,20 +46,31 @@ class TrackerConfig:
         prior_translation_m, prior_rotation_rad: standard deviations of the prior at the initial (marker)
             pose: how far the marker registration may plausibly be off. The data term dominates wherever the
             surface constrains the pose; the prior holds the free directions of symmetric objects.
-        min_improvement: a refinement is kept only when it lowers the robust cost by at least this fraction.
+        skip_translation_m, skip_rotation_rad: a view whose first Gauss-Newton step at the coarsest stride
+            (with the prior) would move its points' centroid less than this and turn it less than this is
+            left alone without refining (it costs one coarse step, ~1/20 of a refinement). A mean residual
+            cannot decide this: points pushed out of the band by a misalignment stop counting, so a 5 mm
+            error can show the residual of an aligned view. Measured on the synthetic keg: with marker
+            poses (0.1 mm at the object) the first steps were 0.17 mm / 0.12 deg median, 0.24 mm / 0.29 deg
+            at the 90th percentile; with 1 cm / 2 degree injected errors 0.93 mm / 0.39 deg at the 10th.
+        min_improvement: a refinement is kept only when it lowers the robust cost on held-out pixels (the
+            other half of a pixel checkerboard than the one it was fitted on) by at least this fraction.
             Any refinement lowers the cost a little by fitting the depth noise (measured 8-15% on views whose
             marker pose was already within 0.5 mm); a real misalignment of the order of the noise lowers it by
             a third or more, a 5 mm error by ~99%.
         min_points: fewer valid points than this at a stride and the view is not refined.
         min_weight: model voxels with less accumulated weight do not count (half-seen voxels are noisy).
         flag_translation_m, flag_rotation_rad: a correction larger than either is flagged in the report.
-        reject_translation_m, reject_rotation_rad: a correction larger than either is rejected (the marker
-            pose is kept): the tracker converges locally, so such a step means it slid along a symmetric
-            surface, not that the markers were that wrong.
+        reject_translation_m, reject_rotation_rad, reject_camera_shift_m: a correction larger than any is
+            rejected (the marker pose is kept): the tracker converges locally, so such a step means it slid
+            along a symmetric surface, not that the markers were that wrong. The rotation limit is 2.5 times
+            the prior's 2 degrees and the camera may move 5 cm (1 cm + 2 degrees at 1 m, doubled): an 85 mm /
+            8.8 degree slide on a perturbed recording was applied with the earlier 10 degree limit.
     """
 
     enabled: bool = True
     mode: str = "two_pass"
+    rounds: int = 2
     pixel_steps: tuple[int, ...] = (4, 2, 1)
     max_iterations: tuple[int, ...] = (12, 8, 2)
     huber_delta_m: float = 0.02 * 0.10
@@ -65,13 +78,16 @@ class TrackerConfig:
     min_step: float = 1e-4
     prior_translation_m: float = 0.005
     prior_rotation_rad: float = float(np.deg2rad(2.0))
-    min_improvement: float = 0.3
+    skip_translation_m: float = 0.0005
+    skip_rotation_rad: float = float(np.deg2rad(0.35))
+    min_improvement: float = 0.1
     min_points: int = 200
     min_weight: float = 0.5
     flag_translation_m: float = 0.005
     flag_rotation_rad: float = float(np.deg2rad(2.0))
     reject_translation_m: float = 0.03
-    reject_rotation_rad: float = float(np.deg2rad(10.0))
+    reject_rotation_rad: float = float(np.deg2rad(5.0))
+    reject_camera_shift_m: float = 0.05
 
     def __post_init__(self) -> None:
         if len(self.pixel_steps) != len(self.max_iterations) or not self.pixel_steps:

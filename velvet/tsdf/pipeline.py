@@ -44,6 +44,9 @@ _BOX_VIEWS = 12
 #: The object is the blob with most points within this fraction of the markers' median distance from
 #: their centre (it may extend beyond: the box grows to the whole blob).
 _MARKER_RADIUS_FRACTION = 0.85
+#: Beyond the ring the box grows over cells with points at least this high (m) above the plane: clear of
+#: the far table tilted by a registration error (2 degrees at 0.5 m: 17 mm), low enough for a real object.
+_GROW_MIN_HEIGHT_M = 0.02
 #: A blob wider than this (m) is not a table-top object (the scan refuses rather than fusing a room).
 _MAX_OBJECT_EXTENT_M = 1.0
 #: What the views see of the support: these percentiles of all back-projected points in the plane; an
@@ -99,15 +102,16 @@ class FusionResult:
 
 def fuse_views(dataset, views: Sequence[tuple[int, np.ndarray]], volume: TSDFVolume, *,
                config: TSDFConfig = TSDFConfig(), track_poses: bool | None = None,
-               recorder: Recorder = NullRecorder()) -> FusionResult:
+               recorder: Recorder = NullRecorder(), track_min_z_m: float | None = None) -> FusionResult:
     """Integrate the dataset frames ``views`` = [(index, T_world_camera)] into ``volume`` in that order.
 
     With the tracker on (``config.tracker.enabled`` unless ``track_poses`` says otherwise), every view after
     the first is first refined against the model fused so far. Views without valid depth are skipped.
+    ``track_min_z_m``: the tracker ignores points below this height in the volume frame (refine_pose).
     """
     track_on = config.tracker.enabled if track_poses is None else track_poses
     if track_on and config.tracker.mode == "two_pass":
-        return _fuse_two_pass(dataset, views, volume, config=config, recorder=recorder)
+        return _fuse_two_pass(dataset, views, volume, config=config, recorder=recorder, min_z=track_min_z_m)
     camera = dataset.camera
     poses: dict[int, np.ndarray] = {}
     tracking: dict[int, TrackingResult] = {}
@@ -129,7 +133,8 @@ def fuse_views(dataset, views: Sequence[tuple[int, np.ndarray]], volume: TSDFVol
             T = np.asarray(T_world_camera, dtype=np.float64)
             if track_on and fused >= _TRACK_AFTER_VIEWS:
                 result = refine_pose(volume, frame.depth_m, camera, T, config=config.tracker,
-                                     depth_range_m=(config.depth_min_m, config.depth_max_m))
+                                     depth_range_m=(config.depth_min_m, config.depth_max_m),
+                                     min_z_volume_m=track_min_z_m)
                 tracking[int(index)] = result
                 T = result.T_world_camera
                 if result.flagged:
@@ -164,39 +169,61 @@ def fuse_views(dataset, views: Sequence[tuple[int, np.ndarray]], volume: TSDFVol
                          "integrate_ms_per_view": 1000 * t_integrate / max(fused, 1)})
 
 
-def _fuse_two_pass(dataset, views, volume: TSDFVolume, *, config: TSDFConfig, recorder: Recorder) -> FusionResult:
-    """Fuse at the given poses, refine every view against that model of all views, fuse again."""
-    first = fuse_views(dataset, views, volume, config=config, track_poses=False, recorder=recorder)
-    t0 = time.perf_counter()
+def _fuse_two_pass(dataset, views, volume: TSDFVolume, *, config: TSDFConfig, recorder: Recorder,
+                   min_z: float | None) -> FusionResult:
+    """Fuse at the given poses, refine every view against that model of all views, fuse again; repeat
+    (up to ``config.tracker.rounds`` refinements) while some view's refinement was accepted.
+
+    A view's result reports its total correction over the rounds (from its initial pose)."""
+    current = fuse_views(dataset, views, volume, config=config, track_poses=False, recorder=recorder)
+    skipped = current.skipped
+    initial = dict(current.T_world_camera)
+    t_track = 0.0
+    read = current.timings_s["read"]
+    integrate_s = current.timings_s["integrate"]
     tracking: dict[int, TrackingResult] = {}
-    refined = []
-    for index, T in track(list(first.T_world_camera.items()), description="refining views",
-                          total=len(first.T_world_camera), unit="view"):
-        result = refine_pose(volume, dataset.read_depth(index), dataset.camera, T, config=config.tracker,
-                             depth_range_m=(config.depth_min_m, config.depth_max_m))
-        tracking[index] = result
-        refined.append((index, result.T_world_camera))
-        if result.flagged:
-            log.warning("view %d: large tracker correction %.1f mm / %.2f deg (%s)", index,
-                        1000 * result.translation_m, np.rad2deg(result.rotation_rad),
-                        "applied" if result.accepted else "not applied: " + result.reason)
-        if recorder.enabled:
-            recorder.set_frame(int(index))
-            recorder.scalar("tsdf/tracker/correction_mm", 1000 * result.translation_m)
-    t_track = time.perf_counter() - t0
-    if not any(r.accepted for r in tracking.values()):
-        second = first  # nothing changed: the first model is the answer
-    else:
+    for round_index in range(config.tracker.rounds):
+        t0 = time.perf_counter()
+        refined = []
+        accepted = 0
+        for index, T in track(list(current.T_world_camera.items()), description=f"refining views ({round_index + 1})",
+                              total=len(current.T_world_camera), unit="view"):
+            result = refine_pose(volume, dataset.read_depth(index), dataset.camera, T, config=config.tracker,
+                                 depth_range_m=(config.depth_min_m, config.depth_max_m), min_z_volume_m=min_z)
+            if result.accepted or index not in tracking:
+                tracking[index] = _total(result, initial[index]) if result.accepted else result
+            accepted += int(result.accepted)
+            refined.append((index, result.T_world_camera))
+            if recorder.enabled:
+                recorder.set_frame(int(index))
+                recorder.scalar("tsdf/tracker/correction_mm", 1000 * result.translation_m)
+        t_track += time.perf_counter() - t0
+        if not accepted:
+            break  # nothing changed: the current model is the answer
         volume.sdf.fill(np.float32(volume.truncation_m))
         volume.weight.fill(0.0)
         if volume.color is not None:
             volume.color.fill(0)
-        second = fuse_views(dataset, refined, volume, config=config, track_poses=False, recorder=recorder)
-    timings = {"read": first.timings_s["read"] + (second.timings_s["read"] if second is not first else 0.0),
-               "track": t_track,
-               "integrate": first.timings_s["integrate"] + (second.timings_s["integrate"] if second is not first else 0.0),
-               "integrate_ms_per_view": first.timings_s["integrate_ms_per_view"]}
-    return FusionResult(volume, second.T_world_camera, tracking, first.skipped, timings)
+        current = fuse_views(dataset, refined, volume, config=config, track_poses=False, recorder=recorder)
+        read += current.timings_s["read"]
+        integrate_s += current.timings_s["integrate"]
+    for index, result in sorted(tracking.items()):
+        if result.flagged:
+            log.warning("view %d: large tracker correction %.1f mm / %.2f deg (%s)", index,
+                        1000 * result.translation_m, np.rad2deg(result.rotation_rad),
+                        "applied" if result.accepted else "not applied: " + result.reason)
+    timings = {"read": read, "track": t_track, "integrate": integrate_s,
+               "integrate_ms_per_view": 1000 * integrate_s / max(len(views), 1) / max(1, round_index + 1)}
+    return FusionResult(volume, current.T_world_camera, tracking, skipped, timings)
+
+
+def _total(result: TrackingResult, T_initial: np.ndarray) -> TrackingResult:
+    """``result`` re-expressed as the correction from ``T_initial`` (the pose before any round)."""
+    from dataclasses import replace
+
+    return replace(result, T_world_camera_initial=T_initial,
+                   camera_shift_m=geometry.translation_distance(result.T_world_camera, T_initial),
+                   rotation_rad=geometry.rotation_distance(result.T_world_camera, T_initial))
 
 
 def _world_mesh(mesh: Mesh, volume: TSDFVolume):
@@ -272,17 +299,21 @@ def find_object_box(dataset, views: Sequence[tuple[int, np.ndarray]], T_world_su
             f"{dataset.root}: no depth point lies above the marker plane near the markers' centre, so there is "
             "no object to bound; check that the object stands among the markers, or give a box (--box)"
         )
-    # connected blobs of an occupancy grid in the plane (over all points: the object may leave the ring)
+    # connected blobs of an occupancy grid in the plane. Inside the ring every point counts; beyond it
+    # only cells holding a point clearly above the table (_GROW_MIN_HEIGHT_M): registration errors tilt
+    # the far table by more than the near-table threshold (2 degrees at 0.3 m: 10 mm)
     lo = points[:, :2].min(axis=0)
     cells = np.floor((points[:, :2] - lo) / _BOX_GRID_M).astype(int)
     grid = np.zeros(cells.max(axis=0) + 1, dtype=bool)
-    grid[cells[:, 0], cells[:, 1]] = True
+    grid[cells[near, 0], cells[near, 1]] = True
+    tall = ~near & (points[:, 2] > _GROW_MIN_HEIGHT_M)
+    grid[cells[tall, 0], cells[tall, 1]] = True
     labels, n = ndimage.label(ndimage.binary_closing(grid, iterations=1) | grid)
     point_label = labels[cells[:, 0], cells[:, 1]]
     inner = np.bincount(point_label[near], minlength=n + 1)
     inner[0] = 0
     best = int(np.argmax(inner))
-    object_points = points[point_label == best]
+    object_points = points[(point_label == best) & grid[cells[:, 0], cells[:, 1]]]
     low = np.percentile(object_points, _BOX_PERCENTILES[0], axis=0)
     high = np.percentile(object_points, _BOX_PERCENTILES[1], axis=0)
     extent = high[:2] - low[:2]

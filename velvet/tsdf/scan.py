@@ -25,6 +25,10 @@ log = logging.getLogger(__name__)
 
 __all__ = ["ScanResult", "scan_object"]
 
+#: Points lower than this many positive truncations above the support are not tracked: a pose error of
+#: 1 cm / 2 degrees lifts the table near the object by up to ~2 cm into the volume.
+_TRACK_ABOVE_SUPPORT_TRUNCATIONS = 2.0
+
 
 @dataclass(frozen=True)
 class ScanResult:
@@ -112,7 +116,9 @@ def scan_object(dataset, views: list[tuple[int, np.ndarray]], *, T_world_marker:
              np.round(box.box_max, 3).tolist(), volume.dims)
     recorder.boxes("world/tsdf/box", centers=[geometry.transform_points(T_world_support, ((box.box_min + box.box_max) / 2)[None])[0]],
                    half_sizes=[(box.box_max - box.box_min) / 2], static=True)
-    fusion = fuse_views(dataset, views, volume, config=config, recorder=recorder)
+    # the tracker ignores what lies within two truncations of the support (the table, lifted by pose errors)
+    fusion = fuse_views(dataset, views, volume, config=config, recorder=recorder,
+                        track_min_z_m=_TRACK_ABOVE_SUPPORT_TRUNCATIONS * config.truncation_m)
     t2 = time.perf_counter()
     # the support plane is z = 0 of the volume frame (auto box: the marker plane; user box: world z = 0)
     flags = None

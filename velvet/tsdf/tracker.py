@@ -35,9 +35,12 @@ __all__ = ["TrackingResult", "refine_pose"]
 #: Points with |SDF| within this fraction of the truncation count as "inside the band": at the truncation
 #: the field is clamped and its gradient says nothing about the surface.
 _BAND_FRACTION = 0.9
-#: The refined pose must keep this fraction of the initially valid points, so that a pose that slid off
-#: the model (fewer, luckier points) cannot win on the mean cost.
-_MIN_KEPT_POINTS = 0.8
+
+
+def _huber(residual: float, delta: float) -> float:
+    """The kernels' Huber cost of one residual (m^2)."""
+    a = abs(residual)
+    return 0.5 * a * a if a <= delta else delta * (a - 0.5 * delta)
 
 
 @dataclass(frozen=True)
@@ -88,8 +91,11 @@ _BOX_MARGIN_M = 0.03
 
 
 def _select_points(volume: TSDFVolume, depth: np.ndarray, camera: PinholeCamera, T_volume_camera: np.ndarray,
-                   stride: int) -> np.ndarray:
+                   stride: int, parity: int | None = None) -> np.ndarray:
     """(N, 3) camera-frame points of the pixels (every ``stride``-th) that can reach the volume's box.
+
+    ``parity`` 0 / 1 keeps only pixels with (u + v) even / odd: the two halves of a checkerboard, one to
+    fit the pose on, one held out to judge it (strides 2 and 4 only ever pick even pixels).
 
     The box, widened by _BOX_MARGIN_M, is projected into the image: only the pixels of its bounding
     rectangle with depths within its depth range are lifted (cheap: no transform of the whole image).
@@ -119,6 +125,9 @@ def _select_points(volume: TSDFVolume, depth: np.ndarray, camera: PinholeCamera,
     d = crop[vs, us].astype(np.float64)
     u = u0 + us * stride
     v = v0 + vs * stride
+    if parity is not None:
+        keep = (u + v) % 2 == parity
+        d, u, v = d[keep], u[keep], v[keep]
     return np.ascontiguousarray(np.stack([(u - camera.cx) / camera.fx * d, (v - camera.cy) / camera.fy * d, d], axis=1))
 
 
@@ -135,18 +144,56 @@ def _cost(volume, points, T_volume_camera, config) -> tuple[float, int]:
     return (cost / n if n else float("inf")), int(n)
 
 
+def _unchanged(T0, cost, n, reason) -> TrackingResult:
+    return TrackingResult(T_world_camera=T0, T_world_camera_initial=T0, translation_m=0.0, rotation_rad=0.0,
+                          camera_shift_m=0.0, cost_before=cost, cost_after=cost, points_before=n, points_after=n,
+                          iterations=0, accepted=False, flagged=False, reason=reason)
+
+
 def refine_pose(volume: TSDFVolume, depth_m: np.ndarray, camera: PinholeCamera, T_world_camera: np.ndarray, *,
-                config: TrackerConfig = TrackerConfig(), depth_range_m: tuple[float, float] = (0.1, 3.0)
-                ) -> TrackingResult:
-    """Refine ``T_world_camera`` (4, 4) of a depth image (H, W) metres against ``volume`` (frame-to-model)."""
+                config: TrackerConfig = TrackerConfig(), depth_range_m: tuple[float, float] = (0.1, 3.0),
+                min_z_volume_m: float | None = None) -> TrackingResult:
+    """Refine ``T_world_camera`` (4, 4) of a depth image (H, W) metres against ``volume`` (frame-to-model).
+
+    ``min_z_volume_m``: pixels whose point lies lower than this in the volume frame at the initial pose
+    are not used (a scan's support plane: with a wrong pose the table rises into the volume, and its
+    points are outliers of the object model)."""
     T0 = np.asarray(T_world_camera, dtype=np.float64)
     T_world_volume = volume.T_world_volume
     T_volume_world = geometry.invert(T_world_volume)
     depth = np.asarray(depth_m, dtype=np.float32)
     depth = np.where((depth >= depth_range_m[0]) & (depth <= depth_range_m[1]), depth, 0.0)
     Tv0 = T_volume_world @ T0
-    full_points = _select_points(volume, depth, camera, Tv0, 1)
-    cost0, n0 = _cost(volume, full_points, Tv0, config)
+
+    def select(stride, parity=None):
+        points = _select_points(volume, depth, camera, Tv0, stride, parity)
+        if min_z_volume_m is not None and len(points):
+            points = np.ascontiguousarray(points[points @ Tv0[2, :3] + Tv0[2, 3] >= min_z_volume_m])
+        return points
+
+    # the noise floor first (every 4th pixel: ~1/16 of the work of a refinement's first iteration)
+    # already aligned? one Gauss-Newton step at the coarsest stride (about the points' centroid) tells:
+    # when it would move the view by less than the skip thresholds the view is left alone, at ~1/20 of
+    # the cost of a refinement
+    coarse = select(config.pixel_steps[0])
+    _, _, _, coarse_n, centroid = _terms(volume, coarse, Tv0, config, np.zeros(3))
+    if coarse_n >= config.min_points:
+        H, b, coarse_cost, _, _ = _terms(volume, coarse, Tv0, config, centroid)
+        prior = np.diag([config.prior_rotation_rad**-2] * 3 + [config.prior_translation_m**-2] * 3)
+        try:
+            step = -np.linalg.solve(H / config.huber_delta_m**2 + prior, b / config.huber_delta_m**2)
+        except np.linalg.LinAlgError:
+            step = np.full(6, np.inf)
+        step_rotation, step_translation = float(np.linalg.norm(step[:3])), float(np.linalg.norm(step[3:]))
+        if step_translation < config.skip_translation_m and step_rotation < config.skip_rotation_rad:
+            cost = coarse_cost / coarse_n
+            return _unchanged(T0, cost, int(coarse_n),
+                              f"already aligned: a first step would move it {1000 * step_translation:.2f} mm / "
+                              f"{np.rad2deg(step_rotation):.3f} deg")
+    # fit on one half of a pixel checkerboard, judge on the other (held out)
+    fit_points = select(1, parity=0)
+    held_out = select(1, parity=1)
+    cost0, n0 = _cost(volume, held_out, Tv0, config)
 
     def moved(Tv):
         """(displacement of the pivot, rotation angle) of the refinement Tv relative to Tv0."""
@@ -173,13 +220,13 @@ def refine_pose(volume: TSDFVolume, depth_m: np.ndarray, camera: PinholeCamera, 
                       cost0, n0)
     Tv = Tv0.copy()
     iterations = 0
-    _, _, _, _, pivot = _terms(volume, full_points, Tv0, config, pivot)
+    _, _, _, _, pivot = _terms(volume, fit_points, Tv0, config, pivot)
     T_pivot = geometry.make_transform(translation=pivot)
     T_pivot_inv = geometry.invert(T_pivot)
     Tv0_inv = geometry.invert(Tv0)
     prior = np.diag([config.prior_rotation_rad**-2] * 3 + [config.prior_translation_m**-2] * 3)
     for stride, max_iter in zip(config.pixel_steps, config.max_iterations):
-        points = _select_points(volume, depth, camera, Tv0, stride)
+        points = fit_points if stride == 1 else select(stride)
         for _ in range(max_iter):
             H, b, _, n, _ = _terms(volume, points, Tv, config, pivot)
             if n < config.min_points:
@@ -198,12 +245,22 @@ def refine_pose(volume: TSDFVolume, depth_m: np.ndarray, camera: PinholeCamera, 
             Tv = T_pivot @ geometry.exp_se3(xi) @ T_pivot_inv @ Tv
             if np.linalg.norm(xi) < config.min_step:
                 break
-    cost1, n1 = _cost(volume, full_points, Tv, config)
+    # judged on the held-out pixels only (a pose that merely fits the fit pixels' noise does not pass),
+    # by the total cost in which a point off the model in one pose costs the band's worst residual there:
+    # a pose cannot win by sliding points off the model, nor lose by moving outliers (the table under the
+    # volume) out of it
+    cost1, n1 = _cost(volume, held_out, Tv, config)
     translation, rotation = moved(Tv)
-    if not (cost1 < (1.0 - config.min_improvement) * cost0 and n1 >= _MIN_KEPT_POINTS * n0):
-        return result(Tv, False, f"refinement did not lower the residual by {100 * config.min_improvement:.0f}% "
-                                 f"(cost {cost0:.3g} -> {cost1:.3g}, points {n0} -> {n1})", cost1, n1, iterations)
-    if translation > config.reject_translation_m or rotation > config.reject_rotation_rad:
+    penalty = _huber(_BAND_FRACTION * volume.truncation_m, config.huber_delta_m)
+    both = max(n0, n1)
+    total0 = cost0 * n0 + (both - n0) * penalty
+    total1 = (cost1 * n1 if n1 else 0.0) + (both - n1) * penalty
+    if not total1 < (1.0 - config.min_improvement) * total0:
+        return result(Tv, False, f"refinement did not lower the held-out residual by "
+                                 f"{100 * config.min_improvement:.0f}% (total cost {total0:.3g} -> {total1:.3g}; "
+                                 f"mean {cost0:.3g} -> {cost1:.3g} over {n0} -> {n1} points)", cost1, n1, iterations)
+    if (translation > config.reject_translation_m or rotation > config.reject_rotation_rad
+            or geometry.translation_distance(T_world_volume @ Tv, T0) > config.reject_camera_shift_m):
         return result(Tv, False, f"correction of {1000 * translation:.1f} mm / {np.rad2deg(rotation):.2f} deg exceeds "
                                  "the reject thresholds", cost1, n1, iterations)
     return result(Tv, True, "", cost1, n1, iterations)
