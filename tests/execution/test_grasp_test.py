@@ -93,3 +93,20 @@ def test_bad_grasp_parameters_are_refused(ball):
         grasp_outcome(ball, _from_above(PINCH_TIP_HEIGHT_M, PINCH_ALPHA), 2.0, name="ball")
     with pytest.raises(ConfigError, match="rigid"):
         grasp_outcome(ball, 2.0 * np.eye(4), PINCH_ALPHA, name="ball")
+
+
+def test_a_recorded_test_writes_a_rerun_file_and_gives_the_same_outcome(ball, tmp_path):
+    from velvet.viz import RerunRecorder
+
+    T = _from_above(PINCH_TIP_HEIGHT_M, PINCH_ALPHA, x_m=0.25)  # the short one: closes on air
+    plain = grasp_outcome(ball, T, PINCH_ALPHA, config=CONFIG, name="ball").to_dict()
+    path = tmp_path / "grasp.rrd"
+    recorder = RerunRecorder(save_path=path)
+    try:
+        recorded = grasp_outcome(ball, T, PINCH_ALPHA, config=CONFIG, name="ball", recorder=recorder).to_dict()
+    finally:
+        recorder.close()
+    assert path.stat().st_size > 10_000  # meshes, boxes, poses and signals
+    for outcome in (plain, recorded):
+        outcome.pop("wall_time_s")
+    assert plain == recorded

@@ -202,3 +202,46 @@ def test_the_gripper_on_the_arm_urdf_is_driven_by_name():
         assert gripper.palm_link >= 0  # a link of the arm body, not its base
         result = gripper.close()
     assert result.fully_closed and not result.contact
+
+
+def test_gripper_and_object_state_go_to_a_recorder_on_the_sim_time_timeline():
+    from velvet.datasets.synth.objects import make_object
+    from velvet.execution.objects import add_object
+    from velvet.execution.world import SimLogger
+    from velvet.viz import Recorder
+
+    class Collect(Recorder):
+        enabled = True
+
+        def __init__(self):
+            self.times, self.scalars, self.transforms, self.static = [], {}, {}, []
+
+        def set_sim_time(self, seconds):
+            self.times.append(seconds)
+
+        def scalar(self, path, value):
+            self.scalars.setdefault(path, []).append(value)
+
+        def transform(self, path, T, *, static=False):
+            self.transforms.setdefault(path, []).append(T)
+
+        def boxes(self, path, centers, half_sizes, *, colors=None, static=False):
+            self.static.append(path)
+
+        def mesh(self, path, vertices, faces, *, vertex_colors=None, vertex_normals=None, static=False):
+            self.static.append(path)
+
+    recorder = Collect()
+    with SimWorld() as world:
+        gripper, _ = _gripper_at(world, 0.3)
+        obj = add_object(world, make_object("box_flat")[0], name="box_flat")
+        logger = SimLogger(world, recorder, every_s=0.1)
+        logger.track(gripper)
+        logger.track(obj)
+        world.step(world.steps_for(0.5))
+    assert recorder.times == pytest.approx([0.0, 0.0, 0.0, 0.1, 0.2, 0.3, 0.4])
+    assert len(recorder.scalars["sim/gripper/alpha_rad"]) == 6
+    assert "sim/gripper/belt_travel_m/finger_plus_proximal_belt_joint" in recorder.scalars
+    assert len(recorder.transforms["sim/objects/box_flat"]) == 6
+    assert "sim/gripper/finger_minus_distal_belt/box" in recorder.static and "sim/objects/box_flat/mesh" in recorder.static
+    assert len(recorder.static) == 10  # palm + 4 phalanges + 4 belts, and the mesh: each once

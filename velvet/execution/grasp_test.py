@@ -24,10 +24,11 @@ from ..errors import ConfigError
 from ..geometry import from_rotvec, invert, is_transform, rotation_angle
 from ..grasping.gripper import VelvetFingersModel
 from ..mesh import Mesh
+from ..viz import NullRecorder, Recorder
 from .config import GraspTestConfig
 from .gripper_sim import CloseResult, ContactSummary, FloatingBase, PullInResult, SimulatedGripper, add_floating_gripper
 from .objects import SimObject, add_object
-from .world import SimWorld
+from .world import SimLogger, SimWorld
 
 __all__ = ["GraspOutcome", "grasp_outcome", "PHASES"]
 
@@ -168,7 +169,8 @@ class _Run:
 def grasp_outcome(mesh: Mesh, T_object_gripper: np.ndarray, alpha_rad: float, *,
                   config: GraspTestConfig = GraspTestConfig(), seed: int | None = 0,
                   rng: np.random.Generator | None = None, name: str = "object",
-                  model: VelvetFingersModel = VelvetFingersModel(), gui: bool = False) -> GraspOutcome:
+                  model: VelvetFingersModel = VelvetFingersModel(), gui: bool = False,
+                  recorder: Recorder | None = None) -> GraspOutcome:
     """Close the simulated gripper at a grasp of ``mesh`` and test whether it holds.
 
     Args:
@@ -180,6 +182,8 @@ def grasp_outcome(mesh: Mesh, T_object_gripper: np.ndarray, alpha_rad: float, *,
         name: the object's name (error messages).
         model: the gripper's dimensions.
         gui: show a pybullet window (where one exists).
+        recorder: rerun sink: the gripper's links and joint/belt signals and the object's pose on the
+            ``sim_time`` timeline every 50 ms, the phases and the outcome as text (no-op by default).
 
     Returns:
         The :class:`GraspOutcome`.
@@ -211,16 +215,25 @@ def grasp_outcome(mesh: Mesh, T_object_gripper: np.ndarray, alpha_rad: float, *,
         T_world_gripper = T_world_object @ T_grasp
         gripper, base = add_floating_gripper(world, T_world_gripper, alpha_rad, model=model, config=c.gripper)
         run = _Run(world, obj, gripper, base, c)
+        recorder = NullRecorder() if recorder is None else recorder
+        logger = SimLogger(world, recorder)
+        logger.track(gripper)
+        logger.track(obj)
+
+        def phase(name: str) -> None:
+            if recorder.enabled:
+                recorder.set_sim_time(world.sim_time_s)
+                recorder.text("sim/grasp_test/phase", name)
         clearance_object = world.closest_distance(gripper.body_id, obj.body_id)
         clearance_table = world.closest_distance(gripper.body_id, world.table_id)
         clearance = min(clearance_object, clearance_table)
         phase_times["setup"] = world.sim_time_s
 
-        def finish(success: bool, reason: str | None, phase: str | None, result=None, contacts_grasp=None):
+        def finish(success: bool, reason: str | None, phase_name: str | None, result=None, contacts_grasp=None):
             slip_m, slip_rad = run.slip() if run.T_gripper_object_ref is not None else (math.nan, math.nan)
             contacts_end = gripper.contacts_with(obj.body_id)
             out = GraspOutcome(
-                success=success, reason=reason, failed_phase=phase, slip_m=slip_m, slip_rad=slip_rad,
+                success=success, reason=reason, failed_phase=phase_name, slip_m=slip_m, slip_rad=slip_rad,
                 max_slip_m=run.max_slip_m if run.T_gripper_object_ref is not None else math.nan,
                 close=None if result is None else result.close, pull_in=None if result is None else result.pull_in,
                 alpha_rad=alpha_rad if result is None else result.alpha_rad,
@@ -230,6 +243,7 @@ def grasp_outcome(mesh: Mesh, T_object_gripper: np.ndarray, alpha_rad: float, *,
                 settle_rad=rotation_angle(settle[:3, :3]), phase_times_s=phase_times, sim_time_s=world.sim_time_s,
                 wall_time_s=time.perf_counter() - wall_start, seed=seed if rng is None else None)
             log.debug("grasp outcome %s: %s", name, out.reason or "held")
+            phase("held" if success else f"failed in {phase_name}: {reason}")
             return out
 
         if clearance < -c.penetration_tolerance_m:
@@ -237,6 +251,7 @@ def grasp_outcome(mesh: Mesh, T_object_gripper: np.ndarray, alpha_rad: float, *,
             return finish(False, f"starts {-clearance * 1000:.1f} mm deep in {where} "
                                  f"(tolerance {c.penetration_tolerance_m * 1000:.1f} mm)", "setup")
         t0 = world.sim_time_s
+        phase("close")
         result = gripper.grasp(object_body=obj.body_id, pull_in=c.pull_in, max_close_s=c.max_close_s)
         phase_times["close"] = world.sim_time_s - t0
         contacts = gripper.contacts_with(obj.body_id)
@@ -258,6 +273,7 @@ def grasp_outcome(mesh: Mesh, T_object_gripper: np.ndarray, alpha_rad: float, *,
 
         # lift: cosine velocity profile, no jerk at the ends
         t0 = world.sim_time_s
+        phase("lift")
         T_start = base.target
         n = world.steps_for(c.lift_m / c.lift_speed_mps * (math.pi / 2))
         s = 0.5 * (1.0 - np.cos(np.pi * np.arange(1, n + 1) / n))
@@ -267,6 +283,7 @@ def grasp_outcome(mesh: Mesh, T_object_gripper: np.ndarray, alpha_rad: float, *,
             return finish(False, f"{why} during lift", "lift", result, contacts)
 
         t0 = world.sim_time_s
+        phase("hold")
         T_lifted = base.target
         why = run.follow(np.zeros((world.steps_for(c.hold_s), 3)), T_lifted, check_every=check_every)
         phase_times["hold"] = world.sim_time_s - t0
@@ -274,6 +291,7 @@ def grasp_outcome(mesh: Mesh, T_object_gripper: np.ndarray, alpha_rad: float, *,
             return finish(False, f"{why} during hold", "hold", result, contacts)
 
         t0 = world.sim_time_s
+        phase("shake")
         if c.shake_cycles > 0 and c.shake_amplitude_m > 0:
             n = world.steps_for(c.shake_cycles / c.shake_frequency_hz)
             t = np.arange(1, n + 1) * world.time_step_s

@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import to_quat_xyzw
-from ..grasping.gripper import FINGER_NAMES, FINGER_SIGNS, VelvetFingersModel, urdf_text
+from ..grasping.gripper import FINGER_NAMES, FINGER_SIGNS, VelvetFingersModel, belt_boxes, collision_boxes, urdf_text
 from .config import PULL_IN_SIGN, BeltMode, GripperSimConfig
 from .world import SimulationError, SimWorld, joint_indices, link_indices, link_pose
 
@@ -244,6 +244,8 @@ class SimulatedGripper:
         self._belt_previous = np.array([b.getJointState(body_id, j)[0] for j in self._belts])
         self._motor_torque = 0.0
         self._motors_dirty = True
+        self._logged_boxes: set[tuple[int, str]] = set()
+        self._box_links: list[tuple[int, str, object]] = []
         self.set_belts(BeltMode.HOLD)
         world.add_controller(self)
 
@@ -350,6 +352,35 @@ class SimulatedGripper:
     def palm_distance_m(self, body: int, *, max_distance_m: float = 0.05) -> float:
         """Distance (m) from ``body`` to the palm box (``max_distance_m`` if farther)."""
         return self.world.closest_distance(self.body_id, body, max_distance_m=max_distance_m, link_a=self.palm_link)
+
+    def log(self, recorder, *, path: str = "sim/gripper") -> None:
+        """Log the gripper to a :class:`velvet.viz.Recorder` on the caller's timeline: each link's
+        pose (its collision box once, static) and the scalars ``alpha_rad``, ``distal_rad/<finger>``,
+        ``motor_torque_nm``, ``belt_travel_m/<belt>`` and ``belt_force_n/<belt>``."""
+        if not recorder.enabled:
+            return
+        if not self._box_links:
+            names = {name: index for index, name in self._link_names.items()}
+            prefix = self.joints.palm_link[: -len("palm")]  # GripperJoints.for_prefix's naming
+            for box in collision_boxes(self.model, include_belts=False) + belt_boxes(self.model):
+                link = prefix + box.link
+                if link not in names:
+                    continue
+                self._box_links.append((names[link], link, box))
+        if (id(recorder), path) not in self._logged_boxes:  # the boxes once per recorder, static
+            for _, link, box in self._box_links:
+                recorder.boxes(f"{path}/{link}/box", np.array([box.center_link]), np.array([box.half_extents]),
+                               static=True)
+            self._logged_boxes.add((id(recorder), path))
+        for index, link, _ in self._box_links:
+            recorder.transform(f"{path}/{link}", link_pose(self._b, self.body_id, index))
+        recorder.scalar(f"{path}/alpha_rad", self.alpha_rad)
+        for sign, value in zip(FINGER_SIGNS, self.distal_rad):
+            recorder.scalar(f"{path}/distal_rad/{FINGER_NAMES[sign]}", value)
+        recorder.scalar(f"{path}/motor_torque_nm", self._motor_torque)
+        for name, travel, force in zip(self.joints.belts, self._belt_travel, self.belt_forces_n()):
+            recorder.scalar(f"{path}/belt_travel_m/{name}", float(travel))
+            recorder.scalar(f"{path}/belt_force_n/{name}", float(force))
 
     # -- control (called by world.step) -----------------------------------------------------------
     def before_step(self) -> None:

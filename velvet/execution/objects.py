@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -214,6 +214,7 @@ class SimObject:
     mesh: Mesh
     part_count: int
     _bullet: object
+    _logged_meshes: set = field(default_factory=set, repr=False, compare=False)
 
     def pose(self) -> np.ndarray:
         """(4, 4) T_world_object (the mesh frame)."""
@@ -224,6 +225,17 @@ class SimObject:
         T = np.asarray(T_world_object, dtype=np.float64) @ self.mass.T_object_inertial
         self._bullet.resetBasePositionAndOrientation(self.body_id, T[:3, 3].tolist(), to_quat_xyzw(T).tolist())
         self._bullet.resetBaseVelocity(self.body_id, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+
+    def log(self, recorder, *, path: str | None = None) -> None:
+        """Log the object's pose (and its mesh, static, the first time) at ``sim/objects/<name>``."""
+        if not recorder.enabled:
+            return
+        path = f"sim/objects/{self.name}" if path is None else path
+        if (id(recorder), path) not in self._logged_meshes:  # the mesh once per recorder, static
+            recorder.mesh(f"{path}/mesh", self.mesh.vertices, self.mesh.faces, vertex_colors=self.mesh.vertex_colors,
+                          static=True)
+            self._logged_meshes.add((id(recorder), path))
+        recorder.transform(path, self.pose())
 
     def velocity(self) -> tuple[np.ndarray, np.ndarray]:
         """((3,) linear m/s of the centre of mass, (3,) angular rad/s), world frame."""

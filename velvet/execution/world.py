@@ -25,7 +25,8 @@ from ..errors import VelvetError
 from ..geometry import from_quat_xyzw, to_quat_xyzw
 from .config import ContactConfig, WorldConfig
 
-__all__ = ["SimWorld", "Controller", "SimulationError", "body_pose", "link_pose", "joint_indices", "link_indices"]
+__all__ = ["SimWorld", "Controller", "SimLogger", "SimulationError", "body_pose", "link_pose", "joint_indices",
+           "link_indices"]
 
 log = logging.getLogger(__name__)
 
@@ -190,6 +191,33 @@ class SimWorld:
         kwargs = {} if link_a is None else {"linkIndexA": link_a}
         points = self.bullet.getClosestPoints(body_a, body_b, max_distance_m, **kwargs)
         return min((pt[8] for pt in points), default=max_distance_m)
+
+
+class SimLogger:
+    """A controller that logs tracked things to a :class:`velvet.viz.Recorder` on the ``sim_time``
+    timeline every ``every_s`` of simulated time. Anything with a ``log(recorder)`` method can be
+    tracked (SimulatedGripper, SimObject, the arm's RobotLogger)."""
+
+    def __init__(self, world: SimWorld, recorder, *, every_s: float = 0.05) -> None:
+        self.world = world
+        self.recorder = recorder
+        self.every = world.steps_for(every_s)
+        self._tracked: list = []
+        if recorder.enabled:
+            world.add_controller(self)
+
+    def track(self, thing) -> None:
+        """Log ``thing.log(recorder)`` from now on (at once too)."""
+        self._tracked.append(thing)
+        if self.recorder.enabled:
+            self.recorder.set_sim_time(self.world.sim_time_s)
+            thing.log(self.recorder)
+
+    def before_step(self) -> None:
+        if self.world.steps % self.every == 0:
+            self.recorder.set_sim_time(self.world.sim_time_s)
+            for thing in self._tracked:
+                thing.log(self.recorder)
 
 
 def body_pose(bullet, body: int) -> np.ndarray:
