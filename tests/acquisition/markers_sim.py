@@ -106,3 +106,25 @@ def aligned_errors(estimated: dict[int, np.ndarray], truth: dict[int, np.ndarray
         pos.append(geometry.translation_distance(T_est, T_true))
         rot.append(geometry.rotation_distance(T_est, T_true))
     return np.array(pos), np.array(rot)
+
+
+def add_depth_errors(root, *, scale: float = 1.0, offset_m: float = 0.0, correlated: float = 0.0,
+                     rng: np.random.Generator | None = None) -> None:
+    """Give the stored depth of the recording at ``root`` a real sensor's errors, in place: scale
+    bias, offset and spatially correlated noise of ``correlated`` x sigma_z(z) per pixel (what the
+    synth sensor options do, applied to an existing recording so that variants need no render)."""
+    import cv2
+
+    from velvet.datasets import open_dataset
+    from velvet.datasets.synth.sensor import SensorConfig, axial_sigma_m, correlated_unit_noise
+
+    ds = open_dataset(root)
+    rng = rng or np.random.default_rng(0)
+    for i in range(len(ds)):
+        z = ds.read_depth(i).astype(np.float64)
+        valid = z > 0
+        if correlated:
+            z = z + correlated * axial_sigma_m(z) * correlated_unit_noise(z.shape, SensorConfig().correlated_noise_length_px,
+                                                                          rng)
+        z = np.where(valid, scale * z + offset_m, 0.0)
+        cv2.imwrite(str(ds.depth_path(i)), np.round(z * ds.depth_scale).astype(np.uint16))

@@ -9,9 +9,10 @@ import json
 import shutil
 from dataclasses import replace
 
-import cv2
 import numpy as np
 import pytest
+
+import markers_sim as ms
 
 from velvet import geometry
 from velvet.acquisition import AcquisitionConfig, DepthCorrection, build_marker_map, collect_observations
@@ -19,7 +20,7 @@ from velvet.acquisition.baseline import naive_marker_map
 from velvet.datasets import open_dataset
 from velvet.datasets.synth.generate import SynthConfig, synth_markers
 from velvet.datasets.synth.scene import MarkerConfig
-from velvet.datasets.synth.sensor import SensorConfig, apply_depth_model, axial_sigma_m, correlated_unit_noise
+from velvet.datasets.synth.sensor import SensorConfig, apply_depth_model, axial_sigma_m
 from velvet.errors import AcquisitionError, ConfigError
 
 SYNTH = replace(SynthConfig(n_views=24, markers=MarkerConfig(count=8)),
@@ -55,15 +56,7 @@ def _variant(base, tmp_path, *, scale=1.0, offset_m=0.0, correlated=0.0, seed=0)
     """A copy of the recording whose stored depth is given the errors (as the sensor options do)."""
     out = tmp_path / f"variant_{scale}_{offset_m}_{correlated}"
     shutil.copytree(base, out)
-    ds = open_dataset(out)
-    rng = np.random.default_rng(seed)
-    for i in range(len(ds)):
-        z = ds.read_depth(i).astype(np.float64)
-        valid = z > 0
-        if correlated:
-            z = z + correlated * axial_sigma_m(z) * correlated_unit_noise(z.shape, SensorConfig().correlated_noise_length_px, rng)
-        z = np.where(valid, scale * z + offset_m, 0.0)
-        cv2.imwrite(str(ds.depth_path(i)), np.round(z * ds.depth_scale).astype(np.uint16))
+    ms.add_depth_errors(out, scale=scale, offset_m=offset_m, correlated=correlated, rng=np.random.default_rng(seed))
     return out
 
 

@@ -12,9 +12,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+import markers_sim as ms
+
 from velvet import cli, geometry
 from velvet.acquisition import MarkerMap
 from velvet.datasets import open_dataset, read_tum_trajectory
+from velvet.fileio import config_path_for
 from velvet.datasets.synth.generate import SynthConfig, synth_markers, synth_scan
 from velvet.datasets.synth.scene import MarkerConfig
 
@@ -26,6 +29,8 @@ VIEW_POSITION_TOL_M = 1.5e-3
 VIEW_ROTATION_TOL_DEG = 0.3
 VIEW_MAX_POSITION_M = 0.01
 VIEW_MAX_ROTATION_DEG = 2.0
+#: A 2 % depth scale error measured through the CLI on the 24-view recording (a few 0.01 % expected).
+DEPTH_SCALE_TOL = 2e-3
 SYNTH = replace(SynthConfig(n_views=24, markers=MarkerConfig(count=8)),
                 render=replace(SynthConfig().render, supersampling=1))
 
@@ -193,3 +198,35 @@ def test_duplicate_id_in_one_image_is_reported_and_dropped(recordings, tmp_path)
     report = json.loads((tmp_path / "map.report.json").read_text())
     assert {"view": view, "marker_ids": [marker_id]} in report["detection"]["duplicate_ids"]
     assert not any(r["view"] == view and r["marker_id"] == marker_id for r in report["graph"]["residuals"])
+
+
+def test_depth_calibration_through_the_cli_config_and_fuse(recordings, tmp_path, capsys):
+    """`velvet markers` measures a 2 % depth scale error and says so; --config / --no-depth-calibration
+    switch it off; the report feeds `velvet fuse --depth-correction`, whose depth is then corrected."""
+    from velvet.acquisition.calibration import corrected_dataset, load_depth_correction
+
+    data = _copy(recordings[0], tmp_path, "biased")
+    ms.add_depth_errors(data, scale=1.02)
+    out = tmp_path / "map.json"
+    assert cli.main(["markers", str(data), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert re.search(r"depth +depth scale 1\.0[12]\d\d", printed)
+    correction = load_depth_correction(tmp_path / "map.report.json")
+    assert abs(correction.scale - 1.02) < DEPTH_SCALE_TOL and correction.applied
+    raw, fixed = open_dataset(data), corrected_dataset(open_dataset(data), correction)
+    z_raw, z_fixed = raw.read_depth(0), fixed[0].depth_m
+    valid = z_raw > 0
+    assert np.allclose(z_fixed[valid] * correction.scale + correction.offset_m, z_raw[valid], atol=1e-5)
+    assert np.all(z_fixed[~valid] == 0)
+    off = tmp_path / "off.json"
+    off.write_text(json.dumps({"calibrate_depth": False, "depth_correlation_factor": 4.0}))
+    assert cli.main(["markers", str(data), "--out", str(tmp_path / "map_off.json"), "--config", str(off), "-q"]) == 0
+    report = json.loads((tmp_path / "map_off.report.json").read_text())
+    assert report["depth_calibration"]["enabled"] is False and "depth_correction" not in report["depth_calibration"]
+    saved = json.loads(config_path_for(tmp_path / "map_off.report.json").read_text())
+    assert "4.0" in json.dumps(saved) and "calibrate_depth" in json.dumps(saved)
+    assert cli.main(["markers", str(data), "--out", str(tmp_path / "map_nc.json"), "--no-depth-calibration", "-q"]) == 0
+    assert "depth_correction" not in json.loads((tmp_path / "map_nc.report.json").read_text())["depth_calibration"]
+    off.write_text(json.dumps({"depth_sigma": 0.002}))
+    assert cli.main(["markers", str(data), "--out", str(tmp_path / "bad.json"), "--config", str(off)]) == 2
+    assert "unknown acquisition config key(s) ['depth_sigma']" in capsys.readouterr().err

@@ -58,6 +58,9 @@ def register(subparsers, parents) -> None:
     parser.add_argument("--box", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
                         default=None, help="volume bounds in the world frame, metres (default: the observed points)")
     parser.add_argument("--track", action="store_true", help="refine the poses with the SDF tracker")
+    parser.add_argument("--depth-correction", type=Path, default=None,
+                        help="correct the depth as the `velvet markers` report (or registration report) of this "
+                             "recording measured it (depth self-calibration: scale and offset)")
     parser.add_argument("--smooth", type=int, default=MeshConfig.taubin_iterations, help="Taubin iterations")
     parser.add_argument("--max-memory-gb", type=float, default=TSDFConfig.max_memory_bytes / 1024**3,
                         help="refuse volumes needing more memory than this")
@@ -117,6 +120,12 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
                         tracker=TrackerConfig(enabled=args.track),
                         mesh=MeshConfig(taubin_iterations=args.smooth, close_bottom=False, target_faces=0))
     dataset = open_dataset(args.dataset)
+    correction = None
+    if args.depth_correction is not None:
+        from ..acquisition.calibration import corrected_dataset, load_depth_correction
+
+        correction = load_depth_correction(args.depth_correction)
+        dataset = corrected_dataset(dataset, correction)
     views = _poses(dataset, args.poses)
     if not views:
         raise DatasetError(f"{args.poses or dataset.root / 'poses.txt'}: no finite pose")
@@ -134,7 +143,8 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
     recorder.mesh("world/tsdf/mesh", mesh.vertices, mesh.faces, vertex_colors=mesh.vertex_colors, static=True)
     report = {
         "dataset": str(dataset.root), "poses": str(args.poses or dataset.poses_path), "out": str(args.out),
-        "velvet": __version__, "volume_voxels": list(volume.dims), "box_min_m": box_min, "box_max_m": box_max,
+        "velvet": __version__, "depth_correction": None if correction is None else correction.to_dict(),
+        "volume_voxels": list(volume.dims), "box_min_m": box_min, "box_max_m": box_max,
         "views_fused": len(fusion.T_world_camera), "views_skipped": {str(k): v for k, v in fusion.skipped.items()},
         "mesh": {"vertices": len(mesh.vertices), "faces": len(mesh.faces), "raw_faces": result.raw_faces},
         "tracking": fusion.tracking_report() if args.track else None,

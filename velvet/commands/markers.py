@@ -52,14 +52,23 @@ def register(subparsers, parents) -> None:
                         help="markers seen in fewer views stay out of the map (default 2)")
     parser.add_argument("--no-depth", action="store_true",
                         help="ignore the depth image (flip chosen by reprojection error only)")
+    parser.add_argument("--config", type=Path, default=None,
+                        help="acquisition config JSON (AcquisitionConfig fields: observation noise model, depth "
+                             "self-calibration, graph; the resolved config a run saves beside its report works too); "
+                             "the options above override it")
+    parser.add_argument("--no-depth-calibration", action="store_true",
+                        help="take the depth as exact in scale and offset, and its noise as configured "
+                             "(the estimator before depth self-calibration)")
     parser.add_argument("--json", action="store_true",
                         help="print a one-line JSON summary on stdout instead of the text lines")
     parser.set_defaults(func=run)
 
 
 def _config(args) -> AcquisitionConfig:
-    config = AcquisitionConfig()
+    config = AcquisitionConfig.load(args.config) if args.config is not None else AcquisitionConfig()
     changes = {}
+    if args.no_depth_calibration:
+        changes |= {"calibrate_depth": False, "estimate_depth_noise": False}
     if args.reference_id is not None:
         changes["reference_id"] = args.reference_id
     if args.min_views is not None:
@@ -115,6 +124,9 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
                     "views_registered": len(registration.views), "views": len(dataset),
                     "median_reprojection_rms_px": float(np.median(rms)) if rms else None,
                     "dropped_observations": len(graph.get("dropped_observations", [])),
+                    "depth_correction": None if registration.depth_correction is None
+                    else registration.depth_correction.to_dict(),
+                    "outliers_kept": len(graph.get("outliers_kept", [])),
                     "unregistered": {str(k): v for k, v in registration.unregistered.items()},
                     "map": None if map_path is None else str(map_path),
                     "trajectory": str(trajectory_path) if len(frames) else None, "report": str(report_path)})
@@ -125,6 +137,15 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
     print(f"dropped      {len(graph.get('dropped_observations', []))} inconsistent observation(s); "
           f"{len(graph.get('single_view_markers', []))} single-view marker(s); "
           f"{len(graph.get('other_components', []))} other component(s)")
+    correction = registration.depth_correction
+    if correction is not None:
+        print(f"depth        {correction.describe()}")
+    for warning in registration.report.get("depth_calibration", {}).get("warnings", []):
+        print(f"warning      {warning}")
+    kept = graph.get("outliers_kept", [])
+    if kept:
+        print(f"outliers     {len(kept)} observation(s) still inconsistent after the last round, kept: "
+              + ", ".join(f"view {r['view']} marker {r['marker_id']}" for r in kept[:5]))
     for frame, reason in list(registration.unregistered.items())[:10]:
         print(f"unregistered frame {frame}: {reason}")
     if len(registration.unregistered) > 10:

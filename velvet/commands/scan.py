@@ -53,6 +53,9 @@ def register(subparsers, parents) -> None:
                         default=None, help="volume bounds in the map's world frame (metres; z = 0 is the table)")
     parser.add_argument("--voxel-size", type=float, default=TSDFConfig.voxel_size_m, help="voxel edge, metres")
     parser.add_argument("--no-track", action="store_true", help="fuse the marker poses as they are")
+    parser.add_argument("--config", type=Path, default=None,
+                        help="acquisition config JSON (AcquisitionConfig fields, e.g. the sensor's depth noise; a "
+                             "resolved config a previous run saved also works)")
     parser.add_argument("--no-close-bottom", action="store_true", help="leave the unseen bottom open")
     parser.add_argument("--target-faces", type=int, default=MeshConfig.target_faces,
                         help="faces of the stored (planner-ready) mesh, decimated by quadric edge collapse; the "
@@ -154,7 +157,7 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
             if db.has_object(name):
                 raise DatabaseError(f"{args.db}: an object named {name!r} is already stored; pass --replace to "
                                     "replace it (its scans, features and grasps go with it) or choose another --name")
-    acquisition_config = AcquisitionConfig()
+    acquisition_config = AcquisitionConfig.load(args.config) if args.config is not None else AcquisitionConfig()
     t0 = time.perf_counter()
     if args.map is not None:
         registration = register_views(dataset, MarkerMap.load(args.map), config=acquisition_config, recorder=recorder)
@@ -167,7 +170,9 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
                                "the markers are visible" + (f" and belong to {args.map}" if args.map else ""))
     views = [(v.index, v.T_world_camera) for v in registration.views]
     box = None if args.box is None else (np.array(args.box[:3]), np.array(args.box[3:]))
-    result = scan_object(dataset, views, T_world_marker=registration.marker_map.T_world_marker, config=config,
+    # fuse the depth the poses were computed with (the recording's depth self-calibration)
+    result = scan_object(registration.corrected_dataset(dataset), views,
+                         T_world_marker=registration.marker_map.T_world_marker, config=config,
                          box_world=box, recorder=recorder)
     metrics = result.metrics()
     decimated = result.mesh_full is not None and result.mesh_full is not result.mesh
