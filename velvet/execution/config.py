@@ -51,10 +51,10 @@ class WorldConfig:
     Attributes:
         time_step_s: physics step (pybullet's default 1/240 s; the belt reset trick was tested there).
         gravity_mps2: magnitude of gravity along world -z.
-        solver_iterations: constraint solver iterations per step (pybullet's default is 50; with it a
-            belt pulling a squeezed box lagged on one finger and the gear-coupled fingers drifted
-            apart by 0.05 rad; at 150 both belts ran at 60-65 mm/s and the fingers stayed within
-            0.003 rad, measured with tests/execution/test_gripper_sim.py's set-up).
+        solver_iterations: constraint solver iterations per step (pybullet's default is 50; with it the
+            belts pulling a box squeezed between the distal phalanges ran unevenly (one finger's belts
+            lagged) and the two fingers' distal angles differed by 0.05 rad; at 150 all belts ran
+            at 60-65 mm/s and the distal angles agreed within 0.003 rad).
         table_size_m: (x, y, thickness) of the table top box.
         table_height_m: height of the table's top surface above the world origin (a typical 0.70 m
             lab table; the object frame's z = 0 rests on it).
