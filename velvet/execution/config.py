@@ -54,7 +54,8 @@ class WorldConfig:
         solver_iterations: constraint solver iterations per step (pybullet's default is 50; with it the
             belts pulling a box squeezed between the distal phalanges ran unevenly (one finger's belts
             lagged) and the two fingers' distal angles differed by 0.05 rad; at 150 all belts ran
-            at 60-65 mm/s and the distal angles agreed within 0.003 rad).
+            at 60-65 mm/s and the distal angles agreed within 0.003 rad; with one finger blocked the
+            gear let the other one run 0.0094 rad ahead at 50, 0.0003 rad at 150).
         table_size_m: (x, y, thickness) of the table top box.
         table_height_m: height of the table's top surface above the world origin (a typical 0.70 m
             lab table; the object frame's z = 0 rests on it).
