@@ -230,3 +230,16 @@ def test_depth_calibration_through_the_cli_config_and_fuse(recordings, tmp_path,
     off.write_text(json.dumps({"depth_sigma": 0.002}))
     assert cli.main(["markers", str(data), "--out", str(tmp_path / "bad.json"), "--config", str(off)]) == 2
     assert "unknown acquisition config key(s) ['depth_sigma']" in capsys.readouterr().err
+
+
+def test_every_frame_size_is_checked(recordings, tmp_path, capsys):
+    """A 320x240 depth in frame 3 (frame 0 is fine) is refused naming the frame, not used."""
+    import cv2
+
+    data = _copy(recordings[0], tmp_path, "sizes3")
+    ds = open_dataset(data)
+    depth = cv2.imread(str(ds.depth_path(3)), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(ds.depth_path(3)), cv2.resize(depth, (320, 240), interpolation=cv2.INTER_NEAREST))
+    assert cli.main(["markers", str(data), "--out", str(tmp_path / "m.json")]) == 2
+    err = capsys.readouterr().err
+    assert "frame 3's depth image is 320x240, but camera.json says 640x480" in err

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from ..camera import PinholeCamera
-from ..errors import AcquisitionError
+from ..errors import AcquisitionError, DatasetError
 from ..progress import track
 from ..viz import NullRecorder, Recorder
 from .config import AcquisitionConfig
@@ -136,6 +136,16 @@ class _FrameInput:
     seconds_detect: float
 
 
+def _check_frame_size(dataset, index: int, what: str, shape, path) -> None:
+    """Every frame's colour and depth must have camera.json's size (not only the first frame's):
+    the corners, the depth samples and the intrinsics all assume it."""
+    camera = dataset.camera
+    if tuple(shape) != (camera.height, camera.width):
+        raise DatasetError(f"{path}: frame {index}'s {what} image is {shape[1]}x{shape[0]}, but camera.json says "
+                           f"{camera.width}x{camera.height}; every frame must have the camera's size (resize or "
+                           "re-register the frame, or drop it from the recording)")
+
+
 def _read_and_detect(dataset, index: int, detectors, spec, *, want_depth: bool, want_color: bool,
                      edge_corners: bool = False) -> _FrameInput:
     """Image I/O and detection of one frame: OpenCV work that releases the GIL (run on a reader thread).
@@ -153,11 +163,13 @@ def _read_and_detect(dataset, index: int, detectors, spec, *, want_depth: bool, 
         if image is None:
             raise AcquisitionError(f"{dataset.color_path(index)}: cannot be read as an image")
     t1 = time.perf_counter()
+    _check_frame_size(dataset, index, "colour", image.shape[:2], dataset.color_path(index))
     found = detect_markers(image, detector, edge_corners=edge_corners)
     t2 = time.perf_counter()
     depth = None
     if want_depth and any(spec.length_of(d.marker_id) is not None for d in found):
         depth = np.ascontiguousarray(dataset.read_depth(index), dtype=np.float32)
+        _check_frame_size(dataset, index, "depth", depth.shape, dataset.depth_path(index))
     t3 = time.perf_counter()
     return _FrameInput(index, image, found, depth, (t1 - t0) + (t3 - t2), t2 - t1)
 
@@ -234,6 +246,7 @@ def reobserve(dataset, obs_set: ObservationSet, *, config: AcquisitionConfig,
         if not config.use_depth:
             return None
         depth = np.ascontiguousarray(dataset.read_depth(fd.index), dtype=np.float32)
+        _check_frame_size(dataset, fd.index, "depth", depth.shape, dataset.depth_path(fd.index))
         if depth_correction is not None and not depth_correction.is_identity:
             depth = np.ascontiguousarray(depth_correction.apply(depth), dtype=np.float32)
         return depth
