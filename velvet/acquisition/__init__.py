@@ -6,6 +6,10 @@ Public API (CONTRACTS.md)::
     from velvet.acquisition import (MarkerMap, RegisteredView, Registration, AcquisitionConfig,
                                     build_marker_map, register_views)
 
+Depth self-calibration (velvet.acquisition.calibration): ``Registration.depth_correction`` is a
+``DepthCorrection(scale, offset_m, ...)`` with ``apply(depth_m)``; ``Registration.corrected_dataset``
+wraps a dataset so that fusion reads the corrected depth.
+
 The graph functions (and gtsam with them) load on first use, so that ``velvet markers`` can start
 reading images before gtsam and numba are imported.
 """

@@ -2,6 +2,12 @@
 
 ``build_marker_map`` (training sequence, or single-sequence mode: map and views together) and
 ``register_views`` (views against a fixed map) are the stage's public API (CONTRACTS.md).
+
+Both run :func:`calibrated_observations`: a first pass of detection and the observation model on the
+raw depth measures the recording's depth scale and offset (from the markers' known sizes) and its
+depth noise (level and spatial correlation); a second pass over the same detections corrects the
+depth and uses the measured noise. The correction is returned with the registration
+(``Registration.depth_correction`` / ``corrected_dataset``) so that fusion integrates the same depth.
 """
 
 from __future__ import annotations
