@@ -174,7 +174,7 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
     from ..recognition.config import FeatureConfig
     from ..recognition.library import ModelLibrary, load_models
     from ..recognition.model import RecognitionError
-    from ..recognition.pipeline import check_frame
+    from ..recognition.pipeline import check_frame, warm_up
 
     json_path = args.json or args.out.with_suffix(".json")
     check_outputs({"--out": args.out, "--json": json_path}, db=args.db)
@@ -200,6 +200,7 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
                           f"them with `velvet train --detector {args.detector}` or drop the option")
     config = RecognitionConfig(features=FeatureConfig(detector=library.detector))
     check_frame(frames[0][2](), source=f"{args.scene}: frame {frames[0][1]}")
+    warm_up(library)  # the time column then measures recognition, not library loading
     rows, results = [], []
     started = time.perf_counter()
     for scene_id, im_id, load in track(frames, description="recognising", total=len(frames), unit="frame"):

@@ -15,7 +15,7 @@ from .config import (FeatureConfig, HypothesisConfig, MatchingConfig, Recognitio
                      SegmentationConfig, TrainingConfig, VerificationConfig)
 from .library import ModelLibrary, ObjectModel, load_models
 from .model import FORMAT_VERSION, MODEL_KIND, FeatureModel, FeatureModelFormatError, RecognitionError
-from .pipeline import recognize
+from .pipeline import recognize, warm_up
 from .results import Detection, Evidence, RecognitionResult
 from .training import TrainingView, render_mesh_views, train_feature_model
 
@@ -23,4 +23,4 @@ __all__ = ["FeatureConfig", "HypothesisConfig", "MatchingConfig", "RecognitionCo
            "SegmentationConfig", "TrainingConfig", "VerificationConfig", "ModelLibrary", "ObjectModel",
            "load_models", "FORMAT_VERSION", "MODEL_KIND", "FeatureModel", "FeatureModelFormatError",
            "RecognitionError", "recognize", "Detection", "Evidence", "RecognitionResult", "TrainingView",
-           "render_mesh_views", "train_feature_model"]
+           "render_mesh_views", "train_feature_model", "warm_up"]

@@ -23,7 +23,7 @@ from .verification import accepted, grid_camera, refine_pose, score_of, suppress
 
 log = logging.getLogger(__name__)
 
-__all__ = ["recognize", "check_frame"]
+__all__ = ["recognize", "check_frame", "warm_up"]
 
 #: A frame needs depth on at least this fraction of its pixels (a colour-only image cannot be recognised in 3-D).
 _MIN_DEPTH_FRACTION = 0.01
@@ -39,6 +39,20 @@ def check_frame(frame: RGBDFrame, *, source: str = "frame") -> None:
     if valid.mean() < _MIN_DEPTH_FRACTION:
         raise RecognitionError(f"{source}: has depth on {100 * valid.mean():.2f} % of its pixels; recognition "
                                "needs a registered depth image (give a scene with depth/)")
+
+
+def warm_up(library: ModelLibrary) -> None:
+    """Load what the first :func:`recognize` call would otherwise pay for (open3d, the rasteriser's compiled
+    kernels), so per-frame times measure recognition. Optional."""
+    import open3d  # noqa: F401  (import cost ~1-3 s)
+
+    from ..camera import PinholeCamera
+    from ..render import mesh_depth
+
+    model = library.objects[0]
+    tiny = PinholeCamera(8, 8, 8.0, 8.0, 3.5, 3.5)
+    T_camera_object = geometry.make_transform(None, np.array([0.0, 0.0, 2.0 * model.diameter_m + 0.1]))
+    mesh_depth(model.render_mesh, tiny, T_camera_object)
 
 
 def _segmentation_image(segmentation: Segmentation) -> np.ndarray:
