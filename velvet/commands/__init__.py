@@ -24,4 +24,5 @@ COMMANDS = {
     "eval": "score results against ground truth (BOP metrics, recall and precision of recognition)",
     "pick": "pick one database object off a simulated table (wrist camera, recognition, ranked grasps, KUKA + Velvet Fingers)",
     "clear": "clear a seeded cluttered simulated table of database objects into a bin, with or without pull-in",
+    "reproduce": "reproduce the paper's evaluation end to end (feasibility study, clutter clearing), resumable",
 }
