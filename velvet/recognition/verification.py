@@ -16,6 +16,9 @@ __all__ = ["grid_camera", "refine_pose", "Verification", "verify_pose", "suppres
 
 #: Feature support saturates around this many pose-consistent matches (score factor 1 - exp(-n / this)).
 _FEATURE_SUPPORT_SCALE = 6.0
+#: Weight of colour agreement in the score (score x (1 - w + w * agreement)): half, since a scan's vertex colours are
+#: blurred and lit differently from the scene: right poses on synth clutter frames agree on 30-90 % of their cells.
+_COLOR_WEIGHT = 0.5
 #: Detections of one object whose poses agree up to a symmetry within these are the same instance (m, rad).
 _SYMMETRIC_SAME_M = 0.03
 _SYMMETRIC_SAME_RAD = np.radians(20.0)
@@ -132,7 +135,8 @@ def verify_pose(model: ObjectModel, T_camera_object: np.ndarray, grid_points_cam
 def score_of(verification: Verification, feature_inliers: int) -> float:
     """Confidence in [0, 1]: depth agreement x (1 - free space) x feature support x colour (if known)."""
     support = 1.0 - np.exp(-feature_inliers / _FEATURE_SUPPORT_SCALE)
-    color = 1.0 if verification.color_agreement is None else 0.5 + 0.5 * verification.color_agreement
+    color = 1.0 if verification.color_agreement is None else \
+        1.0 - _COLOR_WEIGHT + _COLOR_WEIGHT * verification.color_agreement
     return float(verification.inlier_fraction * (1.0 - verification.free_fraction) * support * color)
 
 
