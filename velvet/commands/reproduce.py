@@ -35,6 +35,7 @@ def register(subparsers, parents) -> None:
     size.add_argument("--grasps", type=int, default=None, help="grasps planned per object and flavour")
     size.add_argument("--isolated", type=int, default=None, help="S^I observations per object")
     size.add_argument("--scenes", type=int, default=None, help="S^C scenes")
+    size.add_argument("--marker-views", type=int, default=None, help="frames of the marker-map recording")
     size.add_argument("--scan-views", type=int, default=None, help="frames per synthetic scan recording")
     size.add_argument("--planner-steps", type=int, default=None, help="annealing steps per planner chain")
     size.add_argument("--chunk", type=int, default=None, help="grasps per feasibility task")
@@ -49,7 +50,7 @@ def resolve_config(args: argparse.Namespace):
 
     base = QUICK if args.quick else FULL
     overrides = {"grasps_per_flavour": args.grasps, "isolated": args.isolated, "scenes": args.scenes,
-                 "scan_views": args.scan_views, "planner_steps": args.planner_steps, "chunk_size": args.chunk,
+                 "scan_views": args.scan_views, "marker_views": args.marker_views, "planner_steps": args.planner_steps, "chunk_size": args.chunk,
                  "clearing_scenes": args.clearing_scenes, "seed": args.seed}
     overrides = {k: v for k, v in overrides.items() if v is not None}
     if args.objects is not None:
@@ -68,7 +69,7 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
     if args.out.exists() and not args.out.is_dir():
         raise ConfigError(f"--out {args.out}: is a file; give a folder")
     size = "quick" if args.quick else "full"
-    if any(getattr(args, k) is not None for k in ("objects", "grasps", "isolated", "scenes", "scan_views",
+    if any(getattr(args, k) is not None for k in ("objects", "grasps", "isolated", "scenes", "scan_views", "marker_views",
                                                   "planner_steps", "chunk", "clearing_scenes", "seed")):
         size += " (overridden)"
     markers = reproduce(args.out, config, spec=spec, size=size)

@@ -60,12 +60,13 @@ def run_velvet(args: Sequence, *, log_path: Path) -> float:
     return seconds
 
 
-def build_synthetic_data(dest: Path, *, objects: Sequence[str], markers_seed: int, scan_seed: int, scan_views: int,
+def build_synthetic_data(dest: Path, *, objects: Sequence[str], markers_seed: int, marker_views: int, scan_seed: int,
+                         scan_views: int,
                          clutter_seed: int, isolated: int, scenes: int, supersampling: int) -> dict:
     """Marker recording, one scan recording per object, and the S^I/S^C clutter set, into ``dest``."""
     log_path = dest / COMMAND_LOG
     seconds = {"synth_markers": run_velvet(["synth", "markers", "--out", dest / "markers", "--seed", markers_seed,
-                                            "--supersampling", supersampling, "-q"], log_path=log_path)}
+                                            "--views", marker_views, "--supersampling", supersampling, "-q"], log_path=log_path)}
     for name in objects:
         seconds[f"synth_scan_{name}"] = run_velvet(
             ["synth", "scan", "--object", name, "--markers-from", dest / "markers", "--out", dest / f"scan_{name}",

@@ -56,6 +56,7 @@ class ReproduceConfig:
 
     Attributes:
         objects: the database objects (the paper's five).
+        marker_views: frames of the synthetic marker-map recording (``velvet synth markers --views``).
         scan_views: frames per synthetic scan recording (``velvet synth scan --views``).
         supersampling: anti-aliasing samples per pixel side of the synthetic renders.
         isolated: S^I observations per object (paper: 3).
@@ -73,6 +74,7 @@ class ReproduceConfig:
     """
 
     objects: tuple[str, ...] = field(default_factory=lambda: tuple(object_names()))
+    marker_views: int = 60
     scan_views: int = 60
     supersampling: int = 2
     isolated: int = 3
@@ -95,7 +97,7 @@ class ReproduceConfig:
         unknown = [o for o in self.objects if o not in known]
         if unknown or not self.objects:
             raise ConfigError(f"objects {','.join(unknown) or '(none)'}: choose from {', '.join(sorted(known))}")
-        for name in ("scan_views", "supersampling", "grasps_per_flavour", "chunk_size", "clearing_max_looks"):
+        for name in ("marker_views", "scan_views", "supersampling", "grasps_per_flavour", "chunk_size", "clearing_max_looks"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         for name in ("isolated", "scenes", "clearing_scenes", "ik_restarts"):
@@ -110,9 +112,9 @@ class ReproduceConfig:
 
 #: The paper's full study.
 FULL = ReproduceConfig()
-#: ``--quick``: a few minutes' worth on a small machine - one S^I observation per object, one S^C scene
-#: (4 observations), 20 grasps per flavour, 24-view scans, one table cleared per mode.
-QUICK = ReproduceConfig(scan_views=24, supersampling=1, isolated=1, scenes=1, grasps_per_flavour=20, chunk_size=10,
+#: ``--quick``: a small study - one S^I observation per object, one S^C scene (4 observations), 20 grasps
+#: per flavour, 30-view marker and 24-view scan recordings, one table cleared per mode.
+QUICK = ReproduceConfig(marker_views=30, scan_views=24, supersampling=1, isolated=1, scenes=1, grasps_per_flavour=20, chunk_size=10,
                         planner_steps=20000, clearing_scenes=1, clearing_max_looks=8)
 
 
@@ -122,7 +124,7 @@ QUICK = ReproduceConfig(scan_views=24, supersampling=1, isolated=1, scenes=1, gr
 def _data(config: ReproduceConfig) -> Callable[[StageContext], dict]:
     def run(ctx: StageContext) -> dict:
         return {"seconds": offline.build_synthetic_data(
-            ctx.staging, objects=config.objects, markers_seed=config.markers_seed, scan_seed=config.scan_seed,
+            ctx.staging, objects=config.objects, markers_seed=config.markers_seed, marker_views=config.marker_views, scan_seed=config.scan_seed,
             scan_views=config.scan_views, clutter_seed=config.clutter_seed, isolated=config.isolated,
             scenes=config.scenes, supersampling=config.supersampling)}
     return run
@@ -340,7 +342,7 @@ def _report(config: ReproduceConfig, size: str) -> Callable[[StageContext], dict
 
 def build_stages(config: ReproduceConfig, spec: ExecutorSpec, *, size: str = "custom") -> list[Stage]:
     """The DAG. Stage configs hold what changes their outputs (not the executor: results do not depend on it)."""
-    offline_config = {k: getattr(config, k) for k in ("objects", "scan_views", "supersampling", "isolated", "scenes",
+    offline_config = {k: getattr(config, k) for k in ("objects", "marker_views", "scan_views", "supersampling", "isolated", "scenes",
                                                       "markers_seed", "scan_seed", "clutter_seed")}
     plan_config = {k: getattr(config, k) for k in ("grasps_per_flavour", "planner_steps", "energy", "seed")}
     feasibility_config = {k: getattr(config, k) for k in ("chunk_size", "ik_restarts", "motion_time_limit_s",
