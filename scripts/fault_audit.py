@@ -435,6 +435,45 @@ def case_list() -> list[Case]:
     for kind in ("readonly", "full", "parent_is_file"):
         add(f"synth --out on {kind}", "traceback", "clear", synth_fault(kind))
 
+    def fuse_fault(kind):
+        def run(work, mounts):
+            root = small_recording(work / "rec", 2)
+            (root / "poses.txt").write_text("0 0 0 0 0 0 0 1\n1 0.01 0 0 0 0 0 1\n")
+            if kind == "readonly":
+                folder = mounts.readonly("ro_fuse")
+                if folder is None:
+                    return None, True, True
+                out = folder / "m.ply"
+            else:
+                (work / "afile").write_text("x")
+                out = work / "afile" / "m.ply"
+            result = velvet("fuse", root, "--out", out, "--voxel-size", "0.01", "-v")
+            return result, True, "fusing views" not in result.stderr  # refused before the work
+        return run
+
+    for kind in ("readonly", "parent_is_file"):
+        add(f"fuse --out on {kind}", "traceback", "clear", fuse_fault(kind))
+
+    def convert_force(work, mounts):
+        source = small_recording(work / "src", 2)
+        target = work / "mine"
+        target.mkdir()
+        (target / "thesis.tex").write_text("months of work\n")
+        result = velvet("convert", "pairs", source, "--out", target, "--intrinsics", "50", "50", "31.5", "23.5",
+                        "--depth-scale", "1000", "--force")
+        kept = (target / "thesis.tex").exists()
+        return result, kept, "thesis.tex" in result.stderr
+    add("convert --force --out a folder that is not a recording", "data_lost", "clear", convert_force)
+
+    def convert_readonly(work, mounts):
+        folder = mounts.readonly("ro_convert")
+        if folder is None:
+            return None, True, True
+        result = velvet("convert", "pairs", small_recording(work / "src", 2), "--out", folder / "out", "--intrinsics",
+                        "50", "50", "31.5", "23.5", "--depth-scale", "1000")
+        return result, True, True
+    add("convert --out on readonly", "traceback", "clear", convert_readonly)
+
     # ---------------------------------------------------------------- silent wrong results
     def numeric_order(work, mounts):
         root = small_recording(work / "rec", 20)

@@ -222,3 +222,35 @@ def test_damaged_provenance_json_is_one_line_naming_object_and_field(tmp_path):
     line = one_line_error(run_velvet("db", "export", "--db", db, "box", "--mesh", tmp_path / "box.ply"))
     assert "provenance" in line
     assert not (tmp_path / "box.ply").exists()
+
+
+# --------------------------------------------------------------------------------- fuse / convert outputs
+
+
+@pytest.mark.parametrize("fault", ["readonly", "parent_is_file", "long_name", "config_name_too_long"])
+def test_fuse_output_faults_are_refused_before_fusing(tmp_path, fault, request):
+    root = _recording(tmp_path / "rec", 2)
+    (root / "poses.txt").write_text("0 0 0 0 0 0 0 1\n1 0.01 0 0 0 0 0 1\n")
+    if fault == "readonly":
+        out = request.getfixturevalue("readonly_dir") / "m.ply"
+    elif fault == "parent_is_file":
+        (tmp_path / "afile").write_text("x")
+        out = tmp_path / "afile" / "m.ply"
+    elif fault == "long_name":
+        out = tmp_path / ("n" * 300 + ".ply")
+    else:  # the mesh name fits, "<mesh>.report.json" does not
+        out = tmp_path / ("m" * 248 + ".ply")
+    result = run_velvet("fuse", root, "--out", out, "--voxel-size", "0.01", "-v")
+    one_line_error(result)
+    assert "fusing views" not in result.stderr and "volume" not in result.stderr  # no work was done
+
+
+def test_convert_force_refuses_a_folder_that_is_not_a_recording(tmp_path):
+    source = _recording(tmp_path / "src", 2)
+    target = tmp_path / "mine"
+    target.mkdir()
+    (target / "thesis.tex").write_text("months of work\n")
+    result = run_velvet("convert", "pairs", source, "--out", target, "--intrinsics", "50", "50", "31.5", "23.5",
+                        "--depth-scale", "1000", "--force")
+    assert "thesis.tex" in one_line_error(result)
+    assert (target / "thesis.tex").read_text() == "months of work\n"
