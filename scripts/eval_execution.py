@@ -43,7 +43,7 @@ ROOT = Path(__file__).resolve().parents[1]
 FULL_TABLES = 20
 QUICK_TABLES = 2
 #: Pinch grasps planned per object (the executor tries the ranked ones until one is feasible).
-GRASPS_PER_OBJECT = 12
+GRASPS_PER_OBJECT = 24
 #: Rendered training views per object (the recognition tests' 10 see every side once; more is surer).
 TRAINING_VIEWS = 16
 #: Issue 11's grasp-pose perturbation: 1 cm and 5 deg.
@@ -89,7 +89,7 @@ def run_table(db_path: Path, seed: int, *, per_table: int, pull_in: bool, noise:
 
     rng = np.random.default_rng(seed)
     cell_config = CellConfig(region_x_m=(-0.12, 0.12), region_y_m=(-0.25, 0.25))
-    names = list(rng.choice(object_names(), size=per_table, replace=False))
+    names = [str(n) for n in rng.choice(object_names(), size=per_table, replace=False)]
     config = PickConfig(pull_in=pull_in, flavour="pinch", pose_noise_m=NOISE_M if noise else 0.0,
                         pose_noise_rad=NOISE_RAD if noise else 0.0)
     with ModelDatabase.open(db_path, readonly=True) as db:
@@ -128,6 +128,7 @@ def summarise(tables: list[dict]) -> dict:
         "attempts_per_retrieved": attempts / retrieved if retrieved else None,
         "successes": sum(t["successes"] for t in tables), "drops": sum(t["drops"] for t in tables),
         "never_detected": sum(len(t["never_detected"]) for t in tables),
+        "knocked_off": sum(len(t["knocked_off"]) for t in tables),
         "false_detections": sum(len(t["false_detections"]) for t in tables),
         "rejected_reasons": dict(reasons), "failed_attempt_reasons": dict(failures),
         "median_successful_pick": median_pick,
@@ -143,7 +144,7 @@ def main() -> int:
     parser.add_argument("--tables", type=int, default=None, help="number of seeded tables (overrides --quick)")
     parser.add_argument("--objects-per-table", type=int, default=3,
                         help="objects of the five on each table (default: %(default)s; five do not fit reachably)")
-    parser.add_argument("--work", type=Path, default=Path("/tmp/velvet_eval_execution"),
+    parser.add_argument("--work", type=Path, default=Path("/tmp/velvet_eval_execution24"),
                         help="work folder (the database is reused from there)")
     parser.add_argument("--grasps", type=int, default=GRASPS_PER_OBJECT, help="pinch grasps planned per object")
     parser.add_argument("--out", type=Path, default=ROOT / "docs/results/eval_execution.json")

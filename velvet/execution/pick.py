@@ -65,7 +65,7 @@ STAGES = ("perception", "ranking", "ik", "planning", "execution")
 #: Reasons a grasp candidate or an attempt is given up (JSON reports use these words).
 REASONS = ("no_ik", "goal_in_collision", "pregrasp_no_ik", "pregrasp_in_collision", "approach_blocked",
            "no_path", "start_in_collision", "recheck_failed", "closed_on_nothing", "no_contact", "lift_blocked",
-           "slipped", "dropped", "no_bin_path")
+           "slipped", "dropped", "no_bin_path", "failed_before")
 #: A detection is matched to the simulated body whose origin is nearest, within this distance (for the
 #: simulated sensors and the report; farther: a false detection).
 BODY_MATCH_M = 0.05
@@ -321,6 +321,7 @@ class ClearResult:
         looks: captures made.
         retrieved: objects placed in the bin area (simulated truth, for the report).
         remaining: objects still on the table at the end (simulated truth).
+        knocked_off: objects that fell off the table without being placed (simulated truth).
         never_detected: objects on the table that no look detected (recognition misses).
         false_detections: detections with no simulated body near them (name, look index).
         attempts / successes / drops: executed attempts, successful ones, and those that lost the object
@@ -336,6 +337,7 @@ class ClearResult:
     looks: int
     retrieved: tuple[str, ...]
     remaining: tuple[str, ...]
+    knocked_off: tuple[str, ...]
     never_detected: tuple[str, ...]
     false_detections: tuple
     attempts: int
@@ -352,6 +354,7 @@ class ClearResult:
         return {
             "attempts": self.attempts, "successes": self.successes, "drops": self.drops, "looks": self.looks,
             "retrieved": list(self.retrieved), "remaining": list(self.remaining),
+            "knocked_off": list(self.knocked_off),
             "never_detected": list(self.never_detected),
             "false_detections": [{"name": n, "look": k} for n, k in self.false_detections],
             "nothing_to_do": self.nothing_to_do, "stop_reason": self.stop_reason,
@@ -408,6 +411,8 @@ class PickSession:
         self.timings = {stage: 0.0 for stage in STAGES}
         self.robot_logger = RobotLogger(recorder, self.arm)
         self.placed: list[str] = []
+        #: {object name: grasp ids whose execution failed}: not tried again on that object
+        self.failed_grasps: dict[str, set[int]] = {}
         self._log_every = self.world.steps_for(0.1)
         self._plan_seed = int(rng.integers(0, 2**31 - 1))
         top = self.world.table_top_z_m
@@ -773,13 +778,20 @@ class PickSession:
         body = None if body_name is None else self.cell.objects[body_name].body_id
         rejected: list[Rejection] = []
         executed = None
+        failed = self.failed_grasps.setdefault(name, set())
         for rank, candidate in enumerate(self.rank(name, T_world_object)):
+            if candidate.grasp_id in failed:
+                rejected.append(Rejection(name, candidate.grasp_id, rank, "failed_before",
+                                          "executed on this object before and failed"))
+                continue
             outcome = self.feasible(name, body, candidate, rank)
             if isinstance(outcome, Rejection):
                 rejected.append(outcome)
                 continue
             plan, approach = outcome
             executed = self.execute(name, body_name, candidate, plan, approach, error)
+            if not executed.success:
+                failed.add(candidate.grasp_id)
             break
         timings = {k: self.timings[k] - timings0[k] for k in STAGES}
         return PickResult(name, executed, tuple(rejected), timings, self.world.sim_time_s - sim_start,
@@ -836,10 +848,14 @@ class PickSession:
                 stop = "clear"
                 break
         attempts = [p.attempt for p in picks if p.attempt is not None]
-        on_table = [n for n in self.cell.objects if n not in self.placed]
+        left = [n for n in self.cell.objects if n not in self.placed]
+        floor = self.world.table_top_z_m - PLACED_BELOW_TABLE_M
+        knocked_off = [n for n in left if self.cell.objects[n].pose()[2, 3] < floor]
+        on_table = [n for n in left if n not in knocked_off]
         timings = dict(self.timings)
         return ClearResult(
             picks=tuple(picks), looks=looks, retrieved=tuple(self.placed), remaining=tuple(on_table),
+            knocked_off=tuple(knocked_off),
             never_detected=tuple(n for n in on_table if n not in detected), false_detections=tuple(false_detections),
             attempts=len(attempts), successes=sum(a.success for a in attempts),
             drops=sum(a.reason in ("slipped", "dropped") for a in attempts), nothing_to_do=nothing_to_do,

@@ -36,8 +36,10 @@ __all__ = ["CellConfig", "Cell", "TableObject", "build_cell", "seeded_table", "o
 
 log = logging.getLogger(__name__)
 
-#: Draws of a random position per object before a seeded table is declared too full.
+#: Draws of a random position per object before the table is drawn again from the first object on.
 PLACEMENT_TRIES = 200
+#: Tables drawn before one is declared too full (placing one object after another can corner itself).
+PLACEMENT_RESTARTS = 20
 
 
 class SceneError(VelvetError):
@@ -65,7 +67,7 @@ class CellConfig:
     base_xy_m: tuple[float, float] = (-0.55, 0.0)
     base_yaw_rad: float = 0.0
     region_x_m: tuple[float, float] = (-0.12, 0.12)
-    region_y_m: tuple[float, float] = (-0.2, 0.2)
+    region_y_m: tuple[float, float] = (-0.25, 0.25)
     clearance_m: float = 0.04
     bin_xy_m: tuple[float, float] = (-0.35, 0.55)
     bin_height_m: float = 0.30
@@ -184,6 +186,17 @@ def seeded_table(meshes: Sequence[tuple[str, Mesh]], *, rng: np.random.Generator
     """Resting poses T_world_object (4, 4) of ``meshes`` [(name, mesh)] standing upright as stored, at random
     positions in the placement region with random yaw, bounding circles at least ``config.clearance_m``
     apart. Raises SceneError when they do not fit."""
+    for _ in range(PLACEMENT_RESTARTS):
+        poses = _draw_table(meshes, rng, config)
+        if poses is not None:
+            return poses
+    names = ", ".join(name for name, _ in meshes)
+    raise SceneError(f"the objects {names} do not fit on the table in {PLACEMENT_RESTARTS} draws (region x "
+                     f"{config.region_x_m} m, y {config.region_y_m} m, clearance {config.clearance_m} m): use "
+                     "fewer objects")
+
+
+def _draw_table(meshes, rng: np.random.Generator, config: CellConfig) -> list[np.ndarray] | None:
     placed: list[tuple[np.ndarray, float]] = []
     poses = []
     top = config.world.table_height_m
@@ -195,9 +208,7 @@ def seeded_table(meshes: Sequence[tuple[str, Mesh]], *, rng: np.random.Generator
                    for other, other_radius in placed):
                 break
         else:
-            raise SceneError(f"object {name!r} does not fit on the table beside the {len(placed)} placed before it "
-                             f"(region x {config.region_x_m} m, y {config.region_y_m} m, clearance "
-                             f"{config.clearance_m} m): use fewer objects")
+            return None
         yaw = rng.uniform(-math.pi, math.pi)
         R = from_rotvec(np.array([0.0, 0.0, yaw]))[:3, :3]
         # the footprint centre goes to xy; the lowest point onto the table top

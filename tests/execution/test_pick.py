@@ -1,0 +1,187 @@
+"""The Fig. 4 pipeline in simulation: a seeded pick is deterministic, `velvet clear` clears a small table, bad input.
+
+The database is real (SQLite in a tmp dir): two synthetic objects' meshes, pinch grasps planned by the
+planner at a small count, feature models trained from rendered views; everything runs the real modules
+(recognition on the wrist camera's rendered frames, IK, OMPL, pybullet).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from velvet.cli import main
+from velvet.datasets.synth.objects import make_object
+from velvet.db import GraspRecord, ModelDatabase
+from velvet.execution.objects import ObjectModelError
+from velvet.execution.pick import ClearConfig, PickConfig, PickError, load_table_objects, open_session, perturb_pose
+from velvet.execution.scene import CellConfig, SceneError, TableObject, build_cell, seeded_table
+from velvet.geometry import from_rotvec, invert, rotation_angle
+from velvet.mesh import Mesh
+from velvet.recognition import FORMAT_VERSION, MODEL_KIND, RecognitionError, TrainingConfig, render_mesh_views, \
+    train_feature_model
+
+#: Pinch grasps planned per test object: enough that one of the ranked is feasible from the look pose.
+GRASPS = 4
+#: Rendered training views per object (the recognition tests' 10 see every side once).
+TRAINING_VIEWS = 10
+#: Out of the look camera's view (x < -0.2 m is not in the image) and away from the bin side.
+HIDDEN_XY = (-0.33, -0.25)
+
+
+@pytest.fixture(scope="module")
+def database(tmp_path_factory):
+    from velvet.grasping.planner import plan_grasps
+
+    path = tmp_path_factory.mktemp("pick") / "objects.db"
+    with ModelDatabase.open(path, create=True) as db:
+        for name in ("box_flat", "box_tall"):
+            mesh, texture = make_object(name)
+            db.add_object(name, mesh, provenance={"source": "tests", "synth_model": name})
+            result = plan_grasps(mesh, "pinch", rng=np.random.default_rng(0), count=GRASPS, name=name)
+            assert result.grasps, result.reasons
+            db.add_grasps(name, [g.to_record() for g in result.grasps], planner_config={"source": "tests"},
+                          mesh_sha256=db.get_object(name).mesh_sha256)
+            config = TrainingConfig(mesh_views=TRAINING_VIEWS)
+            model = train_feature_model(name, mesh, render_mesh_views(mesh, texture, config=config), config=config)
+            db.add_feature_model(name, kind=MODEL_KIND, data=model.to_bytes(), config={}, format_version=FORMAT_VERSION)
+        # the same box without grasps, and one with grasps but no feature model
+        mesh, _ = make_object("box_flat")
+        db.add_object("no_grasps", mesh, provenance={"source": "tests"})
+        db.add_object("no_model", mesh, provenance={"source": "tests"})
+        grasp = db.grasps("box_flat")[0]
+        db.add_grasps("no_model", [GraspRecord("pinch", grasp.T_object_gripper, grasp.alpha_rad, grasp.energy)],
+                      planner_config={"source": "tests"}, mesh_sha256=db.get_object("no_model").mesh_sha256)
+    return path
+
+
+def _pose(mesh: Mesh, x: float, y: float, yaw: float) -> np.ndarray:
+    return from_rotvec(np.array([0.0, 0.0, yaw]), np.array([x, y, 0.70 - mesh.vertices[:, 2].min()]))
+
+
+def _run(database, seed: int) -> dict:
+    config = PickConfig()
+    with ModelDatabase.open(database, readonly=True) as db:
+        objects = load_table_objects(db, ["box_flat", "box_tall"])
+        # the flat box at a seeded pose (in view), the tall one out of the camera's view
+        seeded = seeded_table([("box_flat", objects[0].mesh)], rng=np.random.default_rng(1),
+                              config=CellConfig(region_y_m=(-0.2, 0.2)))
+        poses = [seeded[0], _pose(objects[1].mesh, *HIDDEN_XY, 0.0)]
+        session = open_session(db, ["box_flat", "box_tall"], poses, config=config, rng=np.random.default_rng(seed),
+                               table_objects=objects)
+    with session.cell:
+        result = session.clear(config=ClearConfig(pick=config, max_looks=2))
+        final_q = session.arm.joint_positions()
+    report = result.report()
+    for pick in report["picks"]:
+        del pick["wall_s"], pick["timings_s"]
+    return {"report": {k: v for k, v in report.items() if k not in ("timings_s", "wall_s", "realtime_factor")},
+            "q": final_q}
+
+
+def test_a_seeded_pick_is_deterministic_and_a_recognition_miss_is_reported(database):
+    first, second = _run(database, 5), _run(database, 5)
+    assert first["report"] == second["report"]
+    np.testing.assert_array_equal(first["q"], second["q"])
+    report = first["report"]
+    assert report["retrieved"] == ["box_flat"]
+    # the hidden box was never seen: reported, and the run went on with what was found
+    assert report["never_detected"] == ["box_tall"] and report["remaining"] == ["box_tall"]
+    assert report["attempts"] >= 1 and report["successes"] == 1
+    pick = report["picks"][-1]
+    assert pick["attempt"]["success"] and pick["attempt"]["detection_position_error_m"] < 0.01
+
+
+def test_velvet_clear_clears_a_small_table(database, tmp_path, capsys):
+    report_path = tmp_path / "clear.json"
+    status = main(["clear", "--db", str(database), "--objects", "box_flat,box_tall", "--seed", "3",
+                   "--report", str(report_path)])
+    out = capsys.readouterr().out
+    report = json.loads(report_path.read_text())
+    # every object is accounted for, and the exit status says whether the table was cleared
+    accounted = report["retrieved"] + report["remaining"] + report["knocked_off"]
+    assert sorted(accounted) == ["box_flat", "box_tall"]
+    assert status == (0 if not report["remaining"] and not report["knocked_off"] else 1), out
+    assert report["successes"] == len(report["retrieved"]) >= 1
+    assert report["attempts"] >= report["successes"] + report["drops"]
+    assert report["stop_reason"] in ("clear", "gave_up", "max_looks")
+    for pick in report["picks"]:
+        assert set(pick["timings_s"]) == {"perception", "ranking", "ik", "planning", "execution"}
+        for rejection in pick["rejected"]:
+            assert rejection["reason"] and rejection["message"]
+    assert report["sim_time_s"] > 0
+    assert f"{report['successes']} of 2 placed" in out
+
+
+def test_an_unreachable_object_is_reported_infeasible_for_every_candidate(database):
+    with ModelDatabase.open(database, readonly=True) as db:
+        objects = load_table_objects(db, ["box_flat"])
+        session = open_session(db, ["box_flat"], [_pose(objects[0].mesh, 0.0, 0.0, 0.0)], rng=np.random.default_rng(0),
+                               table_objects=objects)
+    with session.cell:
+        # a detection 1.1 m from the arm's base: beyond its reach
+        far = _pose(objects[0].mesh, 0.55, 0.0, 0.0)
+        result = session.pick("box_flat", far)
+        assert result.attempt is None
+        assert len(result.rejected) == GRASPS
+        assert all(r.reason in ("no_ik", "pregrasp_no_ik") for r in result.rejected), result.rejected
+        assert [r.rank for r in result.rejected] == list(range(GRASPS))
+
+
+def test_an_empty_table_is_nothing_to_do(database, tmp_path, capsys):
+    report_path = tmp_path / "empty.json"
+    assert main(["clear", "--db", str(database), "--objects", "", "--report", str(report_path)]) == 0
+    assert "nothing to do" in capsys.readouterr().out
+    report = json.loads(report_path.read_text())
+    assert report["nothing_to_do"] and report["attempts"] == 0 and report["looks"] == 1
+
+
+def test_objects_without_grasps_or_feature_models_say_how_to_make_them(database, capsys):
+    with ModelDatabase.open(database, readonly=True) as db:
+        with pytest.raises(PickError, match=r"velvet plan --db .* --object no_grasps"):
+            open_session(db, ["no_grasps"], [np.eye(4)], rng=np.random.default_rng(0))
+        with pytest.raises(RecognitionError, match=r"velvet train"):
+            open_session(db, ["no_model"], [np.eye(4)], rng=np.random.default_rng(0))
+    assert main(["pick", "--db", str(database), "--object", "no_grasps"]) == 2
+    assert "velvet plan" in capsys.readouterr().err
+
+
+def test_a_mesh_that_cannot_be_simulated_is_named():
+    mesh, _ = make_object("box_flat")
+    open_mesh = Mesh(mesh.vertices, mesh.faces[:-4])  # four triangles short of closed
+    with build_cell() as cell, pytest.raises(ObjectModelError, match="'holey_box'"):
+        cell.add(TableObject("holey_box", open_mesh), np.eye(4))
+
+
+def test_seeded_tables_do_not_overlap_and_refuse_what_does_not_fit():
+    config = CellConfig()
+    meshes = [(name, make_object(name)[0]) for name in ("box_flat", "box_tall", "ball")]
+    poses = seeded_table(meshes, rng=np.random.default_rng(7), config=config)
+    assert len(poses) == 3
+    footprints = [(T @ np.c_[m.vertices, np.ones(len(m.vertices))].T).T[:, :3] for (_, m), T in zip(meshes, poses)]
+    for points in footprints:
+        assert abs(points[:, 2].min() - config.world.table_height_m) < 1e-9  # standing on the table
+    for i in range(3):
+        for j in range(i + 1, 3):
+            # every vertex lies in its object's bounding circle, and the circles keep the clearance
+            gap = cKDTree(footprints[j][:, :2]).query(footprints[i][:, :2])[0].min()
+            assert gap >= config.clearance_m - 1e-9
+    again = seeded_table(meshes, rng=np.random.default_rng(7), config=config)
+    np.testing.assert_array_equal(np.array(poses), np.array(again))
+    with pytest.raises(SceneError, match="do not fit"):  # a region of one point holds one object
+        seeded_table(meshes, rng=np.random.default_rng(0), config=CellConfig(region_x_m=(0.0, 0.0),
+                                                                             region_y_m=(0.0, 0.0)))
+
+
+def test_pose_noise_moves_and_turns_by_exactly_the_amount():
+    rng = np.random.default_rng(0)
+    T = from_rotvec(np.array([0.3, -0.2, 1.0]), np.array([0.1, 0.2, 0.9]))
+    for _ in range(5):
+        moved = perturb_pose(T, distance_m=0.01, angle_rad=math.radians(5.0), rng=rng)
+        delta = invert(T) @ moved
+        assert abs(np.linalg.norm(delta[:3, 3]) - 0.01) < 1e-12
+        assert abs(rotation_angle(delta[:3, :3]) - math.radians(5.0)) < 1e-9
