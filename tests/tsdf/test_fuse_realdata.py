@@ -21,6 +21,8 @@ AGREE_M = 0.05
 MOST = 0.65
 #: Where the mesh is hit, the median depth error stays within half a 3 cm voxel.
 MEDIAN_ERROR_M = 0.015
+#: Specks (pieces within 2 voxels) are stray measurements: well under 1% of the faces.
+SPECK_FACES_MAX = 0.01
 
 
 def _render_depth(scene, camera, T_world_camera):
@@ -49,10 +51,18 @@ def test_fused_mesh_rerenders_the_input_depth(ch5):
     report = json.loads((out / "ch5.ply.report.json").read_text())
     assert report["views_fused"] == 5
     assert (out / "ch5.ply.config.json").exists()
+    # every depth pixel the range limit dropped is counted (ch5 is a room: ~half its depth lies beyond 3 m)
+    dataset = open_dataset(dataset_path)
+    depths = [frame.depth_m for frame in dataset]
+    assert report["depth_range"]["valid"] == sum(int(np.count_nonzero(d > 0)) for d in depths)
+    assert report["depth_range"]["beyond_max"] == sum(int(np.count_nonzero(d > 3.0)) for d in depths) > 0
+    # the clean-up keeps the scene: what it removed is counted, and it is only specks
+    removed = report["mesh"]["components_removed"]
+    assert removed["components_removed"] == removed["specks_removed"]
+    assert removed["faces_removed"] < SPECK_FACES_MAX * report["mesh"]["raw_faces"]
     mesh = Mesh.load(mesh_path)
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32)))
-    dataset = open_dataset(dataset_path)
     agree = valid_total = 0
     for frame in dataset:
         rendered = _render_depth(scene, dataset.camera, frame.T_world_camera)

@@ -62,6 +62,12 @@ def register(subparsers, parents) -> None:
                         help="correct the depth as the `velvet markers` report (or registration report) of this "
                              "recording measured it (depth self-calibration: scale and offset)")
     parser.add_argument("--smooth", type=int, default=MeshConfig.taubin_iterations, help="Taubin iterations")
+    parser.add_argument("--min-component-fraction", type=float, default=0.0,
+                        help="also remove connected pieces with fewer faces than this fraction of the largest "
+                             "(default 0: a scene's smaller pieces, chairs and cups, are real)")
+    parser.add_argument("--keep-small-components", action="store_true",
+                        help=f"keep even specks no larger than {MeshConfig.max_speck_voxels:g} voxels (removed by "
+                             "default: stray measurements); the report counts what was removed")
     parser.add_argument("--max-memory-gb", type=float, default=TSDFConfig.max_memory_bytes / 1024**3,
                         help="refuse volumes needing more memory than this")
     parser.set_defaults(func=run)
@@ -103,6 +109,8 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
     positive_finite(args.max_memory_gb, "--max-memory-gb", unit="(GiB)")
     positive_finite(args.max_depth, "--max-depth", unit="(metres)")
     at_least(args.smooth, "--smooth", 0)
+    if not 0.0 <= args.min_component_fraction < 1.0:
+        raise ConfigError(f"--min-component-fraction must be in [0, 1), got {args.min_component_fraction}")
     if args.truncation is not None:
         for value in args.truncation:
             positive_finite(value, "--truncation", unit="(metres)")
@@ -118,7 +126,10 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
     config = TSDFConfig(voxel_size_m=args.voxel_size, truncation_m=truncation[0], truncation_neg_m=truncation[1],
                         depth_max_m=args.max_depth, max_memory_bytes=int(args.max_memory_gb * 1024**3),
                         tracker=TrackerConfig(enabled=args.track),
-                        mesh=MeshConfig(taubin_iterations=args.smooth, close_bottom=False, target_faces=0))
+                        mesh=MeshConfig(taubin_iterations=args.smooth, close_bottom=False, target_faces=0,
+                                        min_component_fraction=args.min_component_fraction,
+                                        max_speck_voxels=0.0 if args.keep_small_components
+                                        else MeshConfig.max_speck_voxels))
     dataset = open_dataset(args.dataset)
     correction = None
     if args.depth_correction is not None:
@@ -146,12 +157,17 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
         "velvet": __version__, "depth_correction": None if correction is None else correction.to_dict(),
         "volume_voxels": list(volume.dims), "box_min_m": box_min, "box_max_m": box_max,
         "views_fused": len(fusion.T_world_camera), "views_skipped": {str(k): v for k, v in fusion.skipped.items()},
-        "mesh": {"vertices": len(mesh.vertices), "faces": len(mesh.faces), "raw_faces": result.raw_faces},
+        "mesh": {"vertices": len(mesh.vertices), "faces": len(mesh.faces), "raw_faces": result.raw_faces,
+                 "components_removed": None if result.components is None else result.components.to_dict(),
+                 "holes_filled": result.holes_filled},
+        "depth_range": fusion.depth_range,
         "tracking": fusion.tracking_report() if args.track else None,
-        "timings_s": dict(fusion.timings_s, total=time.perf_counter() - t_start),
+        "timings_s": dict(fusion.timings_s, **{f"meshing_{k}": v for k, v in result.timings_s.items()},
+                          total=time.perf_counter() - t_start),
     }
     atomic_write_json(report_path, report)
     write_config(args.out, dataclasses.asdict(config))
     print(json.dumps({"out": str(args.out), "faces": len(mesh.faces), "views_fused": report["views_fused"],
-                      "report": str(report_path)}))
+                      "depth_pixels_dropped": fusion.depth_range.get("below_min", 0)
+                      + fusion.depth_range.get("beyond_max", 0), "report": str(report_path)}))
     return 0

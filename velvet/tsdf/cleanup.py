@@ -17,7 +17,7 @@ from ..mesh import Mesh
 
 log = logging.getLogger(__name__)
 
-__all__ = ["remove_small_components", "taubin_smooth", "decimate", "boundary_loops", "close_bottom",
+__all__ = ["remove_small_components", "remove_components", "ComponentRemoval", "taubin_smooth", "decimate", "boundary_loops", "close_bottom",
            "BottomClosure"]
 
 
@@ -40,18 +40,55 @@ def _subset(mesh: Mesh, face_keep: np.ndarray) -> Mesh:
     return Mesh(mesh.vertices[used], remap[faces], colors)
 
 
-def remove_small_components(mesh: Mesh, *, min_fraction: float) -> Mesh:
-    """Drop connected components with fewer faces than ``min_fraction`` of the largest component's."""
+@dataclass(frozen=True)
+class ComponentRemoval:
+    """What :func:`remove_components` removed: connected pieces and their faces, and what stayed."""
+
+    components_removed: int
+    faces_removed: int
+    components_kept: int
+    specks_removed: int = 0
+
+    def to_dict(self) -> dict:
+        return {"components_removed": self.components_removed, "faces_removed": self.faces_removed,
+                "components_kept": self.components_kept, "specks_removed": self.specks_removed}
+
+
+def remove_components(mesh: Mesh, *, min_fraction: float = 0.0, max_speck_extent: float = 0.0
+                      ) -> tuple[Mesh, ComponentRemoval]:
+    """Drop connected components with fewer faces than ``min_fraction`` of the largest component's, and
+    specks: components whose bounding box is at most ``max_speck_extent`` (metres) on every axis (e.g.
+    two voxels: a piece no larger than the volume's resolution is a few stray measurements, not geometry
+    the volume can resolve). 0 switches either test off."""
     if mesh.is_empty:
-        return mesh
+        return mesh, ComponentRemoval(0, 0, 0)
     n_comp, labels = connected_components(_vertex_adjacency(mesh), directed=False)
     if n_comp <= 1:
-        return mesh
+        return mesh, ComponentRemoval(0, 0, n_comp)
     face_label = labels[mesh.faces[:, 0]]
     sizes = np.bincount(face_label, minlength=n_comp)
     keep_label = sizes >= min_fraction * sizes.max()
-    log.debug("components: %d, kept %d", n_comp, int(keep_label.sum()))
-    return _subset(mesh, keep_label[face_label])
+    specks = np.zeros(n_comp, dtype=bool)
+    if max_speck_extent > 0:
+        lo = np.full((n_comp, 3), np.inf)
+        hi = np.full((n_comp, 3), -np.inf)
+        np.minimum.at(lo, labels, mesh.vertices)
+        np.maximum.at(hi, labels, mesh.vertices)
+        specks = np.all(hi - lo <= max_speck_extent, axis=1) & (sizes > 0)
+        keep_label &= ~specks
+    keep_face = keep_label[face_label]
+    info = ComponentRemoval(components_removed=int(np.count_nonzero(~keep_label & (sizes > 0))),
+                            faces_removed=int(np.count_nonzero(~keep_face)),
+                            components_kept=int(np.count_nonzero(keep_label & (sizes > 0))),
+                            specks_removed=int(np.count_nonzero(specks)))
+    if info.faces_removed == 0:
+        return mesh, info
+    return _subset(mesh, keep_face), info
+
+
+def remove_small_components(mesh: Mesh, *, min_fraction: float) -> Mesh:
+    """Drop connected components with fewer faces than ``min_fraction`` of the largest component's."""
+    return remove_components(mesh, min_fraction=min_fraction)[0]
 
 
 def _directed_edges(faces: np.ndarray) -> np.ndarray:

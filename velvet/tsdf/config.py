@@ -108,7 +108,10 @@ class MeshConfig:
     Attributes:
         min_weight: voxels with less accumulated weight count as unobserved (no surface across them).
         min_component_fraction: connected components with fewer faces than this fraction of the largest
-            one are removed (sensor outliers, bits of the table).
+            one are removed (sensor outliers, bits of the table). Right for one object in a box; a scene
+            (`velvet fuse`) keeps every piece (0: a room's table and chairs are real, if smaller).
+        max_speck_voxels: components whose bounding box spans at most this many voxels on every axis are
+            removed (stray measurements: nothing that small is geometry the volume resolves); 0 = keep.
         taubin_iterations: Taubin smoothing passes (the paper stores smoothed meshes); 0 = none.
         taubin_lambda, taubin_mu: Taubin's shrink / inflate factors (lambda > 0 > mu, |mu| > lambda;
             0.5 / -0.53 are Taubin's classic values).
@@ -134,6 +137,7 @@ class MeshConfig:
 
     min_weight: float = 0.0
     min_component_fraction: float = 0.05
+    max_speck_voxels: float = 2.0
     taubin_iterations: int = 10
     taubin_lambda: float = 0.5
     taubin_mu: float = -0.53

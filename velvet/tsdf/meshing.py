@@ -15,7 +15,7 @@ from scipy import ndimage
 from ..errors import ReconstructionError
 from ..mesh import Mesh
 from . import _kernels
-from .cleanup import BottomClosure, decimate, fill_small_holes, remove_small_components, taubin_smooth
+from .cleanup import BottomClosure, ComponentRemoval, decimate, fill_small_holes, remove_components, taubin_smooth
 from .config import MeshConfig
 from .marching import marching_tetrahedra
 from .volume import TSDFVolume
@@ -113,6 +113,8 @@ class MeshResult:
         voxels_filled_inside: unobserved voxels decided inside when closing (see :func:`fill_unobserved`).
         full_mesh: the cleaned mesh before decimation (``mesh`` itself when not decimated).
         timings_s: seconds per step (marching, cleanup, decimation).
+        components: what the removal of connected pieces took away (MeshConfig.min_component_fraction,
+            max_speck_voxels).
     """
 
     mesh: Mesh
@@ -123,6 +125,7 @@ class MeshResult:
     voxels_filled_inside: int = 0
     full_mesh: Mesh | None = None
     timings_s: dict = field(default_factory=dict)
+    components: ComponentRemoval | None = None
 
 
 def is_watertight(mesh: Mesh) -> bool:
@@ -244,7 +247,14 @@ def extract_mesh(volume: TSDFVolume, *, config: MeshConfig = MeshConfig(), suppo
             "surface: no view saw anything inside the box; check the poses, the box (--box) and the depth units"
         )
     t1 = time.perf_counter()
-    mesh = remove_small_components(raw, min_fraction=config.min_component_fraction)
+    mesh, components = remove_components(raw, min_fraction=config.min_component_fraction,
+                                         max_speck_extent=config.max_speck_voxels * volume.voxel_size_m)
+    if components.faces_removed:
+        log.info("clean-up removed %d of %d connected pieces (%d faces of %d; %d specks of at most %g voxels, "
+                 "%d under %.0f%% of the largest piece)", components.components_removed,
+                 components.components_removed + components.components_kept, components.faces_removed,
+                 len(raw.faces), components.specks_removed, config.max_speck_voxels,
+                 components.components_removed - components.specks_removed, 100 * config.min_component_fraction)
     bottom = None
     holes = 0
     if closing:
@@ -268,5 +278,5 @@ def extract_mesh(volume: TSDFVolume, *, config: MeshConfig = MeshConfig(), suppo
     mesh = decimate(full, target_faces=config.target_faces, scale=volume.voxel_size_m, pinned=pinned)
     t3 = time.perf_counter()
     return MeshResult(mesh=mesh, raw_faces=len(raw.faces), bottom=bottom, watertight=is_watertight(mesh),
-                      holes_filled=holes, voxels_filled_inside=filled, full_mesh=full,
+                      holes_filled=holes, voxels_filled_inside=filled, full_mesh=full, components=components,
                       timings_s={"marching": t1 - t0, "cleanup": t2 - t1, "decimation": t3 - t2})

@@ -60,8 +60,18 @@ _BOX_PERCENTILES = (0.5, 99.5)
 _MIN_VALID_DEPTH_FRACTION = 0.001
 #: The tracker starts once the model holds surface from this many views (frame-to-model needs a model).
 _TRACK_AFTER_VIEWS = 1
+#: Dropping more than this fraction of the depth pixels by the range limits is logged as a warning.
+_WARN_DROPPED_FRACTION = 0.05
 #: Log the growing surface to rerun every this many views (a mesh per view would flood the recording).
 _RERUN_SURFACE_EVERY = 10
+
+
+def _range_counts(depth_m: np.ndarray, config: TSDFConfig) -> np.ndarray:
+    """[valid, below depth_min_m, beyond depth_max_m] pixel counts of a depth image."""
+    d = np.asarray(depth_m)
+    valid = np.isfinite(d) & (d > 0)
+    return np.array([np.count_nonzero(valid), np.count_nonzero(valid & (d < config.depth_min_m)),
+                     np.count_nonzero(valid & (d > config.depth_max_m))], dtype=np.int64)
 
 
 def valid_depth_fraction(depth_m: np.ndarray, config: TSDFConfig) -> float:
@@ -79,6 +89,8 @@ class FusionResult:
         tracking: view index -> TrackingResult (views the tracker ran on).
         skipped: view index -> reason the view was not fused.
         timings_s: seconds spent integrating / tracking / reading.
+        depth_range: pixels with a depth measurement in the fused views ("valid"), and of them those the
+            range limits dropped ("below_min" < TSDFConfig.depth_min_m, "beyond_max" > depth_max_m).
     """
 
     volume: TSDFVolume
@@ -86,6 +98,7 @@ class FusionResult:
     tracking: dict[int, TrackingResult]
     skipped: dict[int, str]
     timings_s: dict = field(default_factory=dict)
+    depth_range: dict = field(default_factory=dict)
 
     def tracking_report(self) -> dict:
         corrections = [t for t in self.tracking.values() if t.accepted]
@@ -118,12 +131,14 @@ def fuse_views(dataset, views: Sequence[tuple[int, np.ndarray]], volume: TSDFVol
     skipped: dict[int, str] = {}
     t_read = t_track = t_integrate = 0.0
     fused = 0
+    counts = np.zeros(3, dtype=np.int64)  # valid, below the minimum, beyond the maximum
     with integration_pool(config) as pool:  # one set of helper threads for every view
         for index, T_world_camera in track(views, description="fusing views", total=len(views), unit="view"):
             t0 = time.perf_counter()
             frame = dataset[index]
             t1 = time.perf_counter()
             t_read += t1 - t0
+            counts += _range_counts(frame.depth_m, config)
             fraction = valid_depth_fraction(frame.depth_m, config)
             if fraction < _MIN_VALID_DEPTH_FRACTION:
                 skipped[int(index)] = (f"no valid depth ({100 * fraction:.2f}% of pixels within "
@@ -164,9 +179,18 @@ def fuse_views(dataset, views: Sequence[tuple[int, np.ndarray]], volume: TSDFVol
             f"{dataset.root}: none of the {len(views)} registered view(s) could be fused "
             f"({'; '.join(f'{k}: {v}' for k, v in list(skipped.items())[:3])}); check the depth images"
         )
+    depth_range = {"valid": int(counts[0]), "below_min": int(counts[1]), "beyond_max": int(counts[2]),
+                   "depth_min_m": config.depth_min_m, "depth_max_m": config.depth_max_m}
+    dropped = counts[1] + counts[2]
+    if dropped:
+        share = dropped / max(counts[0], 1)
+        (log.warning if share > _WARN_DROPPED_FRACTION else log.info)(
+            "the depth range %g-%g m dropped %d of %d depth pixels (%.1f%%: %d nearer, %d farther)",
+            config.depth_min_m, config.depth_max_m, int(dropped), int(counts[0]), 100 * share, int(counts[1]),
+            int(counts[2]))
     return FusionResult(volume, poses, tracking, skipped,
                         {"read": t_read, "track": t_track, "integrate": t_integrate,
-                         "integrate_ms_per_view": 1000 * t_integrate / max(fused, 1)})
+                         "integrate_ms_per_view": 1000 * t_integrate / max(fused, 1)}, depth_range)
 
 
 def _fuse_two_pass(dataset, views, volume: TSDFVolume, *, config: TSDFConfig, recorder: Recorder,
@@ -177,6 +201,7 @@ def _fuse_two_pass(dataset, views, volume: TSDFVolume, *, config: TSDFConfig, re
     A view's result reports its total correction over the rounds (from its initial pose)."""
     current = fuse_views(dataset, views, volume, config=config, track_poses=False, recorder=recorder)
     skipped = current.skipped
+    depth_range = current.depth_range
     initial = dict(current.T_world_camera)
     t_track = 0.0
     read = current.timings_s["read"]
@@ -214,7 +239,7 @@ def _fuse_two_pass(dataset, views, volume: TSDFVolume, *, config: TSDFConfig, re
                         "applied" if result.accepted else "not applied: " + result.reason)
     timings = {"read": read, "track": t_track, "integrate": integrate_s,
                "integrate_ms_per_view": 1000 * integrate_s / max(len(views), 1) / max(1, round_index + 1)}
-    return FusionResult(volume, current.T_world_camera, tracking, skipped, timings)
+    return FusionResult(volume, current.T_world_camera, tracking, skipped, timings, depth_range)
 
 
 def _total(result: TrackingResult, T_initial: np.ndarray) -> TrackingResult:

@@ -81,6 +81,8 @@ class ScanResult:
                      "full_resolution": None if self.mesh_full is None else {
                          "vertices": len(self.mesh_full.vertices), "faces": len(self.mesh_full.faces),
                          "area_m2": self.mesh_full.area()}},
+            "depth_range": self.fusion.depth_range,
+            "components_removed": None if self.meshing.components is None else self.meshing.components.to_dict(),
             "tracking": self.fusion.tracking_report(),
             "timings_s": self.timings_s,
         }
