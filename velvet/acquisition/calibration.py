@@ -65,10 +65,13 @@ NOISE_MIN_BLOCK_SIDE = 3
 SIGMA_SCALE_RANGE = (0.5, 10.0)
 #: The offset is fitted only when it is this many standard errors from 0 (else scale alone).
 OFFSET_SIGNIFICANCE_SIGMAS = 3.0
-#: Markers whose shortest image side is under this many pixels are not used for the calibration
-#: (their edge-fitted size is biased by ~+0.05 % in range on the synthetic renders, which the 98 %
-#: scale/offset correlation turns into ~1 mm of offset).
-CALIBRATION_MIN_SIDE_PX = 30.0
+#: Markers whose shortest image side is under this many pixels are not used for the calibration:
+#: their edge-fitted size range is biased (synthetic renders: +0.056 % at 30-35 px, +0.034 % at
+#: 35-40 px, under 0.01 % from 40 px on), which the 98 % scale/offset correlation turns into ~1 mm of
+#: offset (30 px: +5 mm estimated +5.9; 40 px: +4.8) ...
+CALIBRATION_MIN_SIDE_PX = 40.0
+#: ... unless too few are that large: then down to this size (and the report says so).
+CALIBRATION_FALLBACK_MIN_SIDE_PX = 20.0
 #: Rounds of the search for markers of another size than the rest.
 OFF_SIZE_ROUNDS = 3
 #: Observations whose depth range is this close to the sensor's range limits are not used (m).
@@ -104,6 +107,8 @@ class DepthCorrection:
             OFFSET_SIGNIFICANCE_SIGMAS standard errors) and the scale was fitted alone (offset 0).
         excluded_marker_ids: markers left out because their size disagrees with the others'
             (a wrong length in markers.json; the size check then names them).
+        min_side_px: the smallest marker image side used (CALIBRATION_MIN_SIDE_PX, or the fallback
+            when too few markers were that large: expect a range bias of ~0.05 % then).
         applied: whether the correction was applied to the depth (False: estimated and reported only).
     """
 
@@ -116,6 +121,7 @@ class DepthCorrection:
     residual_relative_sigma: float = 0.0
     offset_fitted: bool = True
     excluded_marker_ids: tuple[int, ...] = ()
+    min_side_px: float = CALIBRATION_MIN_SIDE_PX
     applied: bool = False
 
     def apply(self, depth_m: np.ndarray) -> np.ndarray:
@@ -379,14 +385,15 @@ def _side_of(obs) -> float:
     return float(obs.side_px)
 
 
-def _ranges(observations: Sequence, config: AcquisitionConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
+def _ranges(observations: Sequence, config: AcquisitionConfig, *, min_side_px: float = CALIBRATION_MIN_SIDE_PX
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
     # near the sensor's minimum range the plane is fitted to the far part of the marker only
     # (extrapolated to the centre: +1.5 % on the synthetic Xtion below 0.5 m), so those are left out
     near = config.depth_min_range_m + RANGE_LIMIT_MARGIN_M
     far = config.depth_max_range_m - RANGE_LIMIT_MARGIN_M
     rows = [(o.size_range_m, o.depth_range_m, o.marker_id, o) for o in observations
             if np.isfinite(o.size_range_m) and np.isfinite(o.depth_range_m) and near <= o.depth_range_m <= far
-            and _side_of(o) >= CALIBRATION_MIN_SIDE_PX]
+            and _side_of(o) >= min_side_px]
     if not rows:
         return np.zeros(0), np.zeros(0), np.zeros(0, np.int64), []
     size, depth, ids, obs = zip(*rows)
@@ -456,13 +463,49 @@ def _off_size_markers(size: np.ndarray, depth: np.ndarray, ids: np.ndarray) -> s
     return excluded
 
 
+def radial_term_test(observations: Sequence, correction: DepthCorrection, config: AcquisitionConfig,
+                     camera: PinholeCamera) -> dict | None:
+    """Does the data support a per-pixel-radius depth term? measured = scale z + offset + k rho^2 z
+    (rho the normalised image radius of the marker centre): fits k on the residuals of the applied
+    correction (weighted as the calibration) and reports it with its standard error and whether it
+    is significant (OFFSET_SIGNIFICANCE_SIGMAS). Not applied: no recording available here shows
+    such a term to validate a correction with; a significant one is logged for the user."""
+    rows = [(o.size_range_m, o.depth_range_m, o.corners_px.mean(axis=0)) for o in observations
+            if hasattr(o, "corners_px") and np.isfinite(o.size_range_m) and np.isfinite(o.depth_range_m)
+            and _side_of(o) >= correction.min_side_px]
+    if len(rows) < config.depth_calibration_min_observations:
+        return None
+    size = np.array([r[0] for r in rows])
+    depth = np.array([r[1] for r in rows])
+    centre = np.array([r[2] for r in rows])
+    rho2 = ((centre[:, 0] - camera.cx) / camera.fx) ** 2 + ((centre[:, 1] - camera.cy) / camera.fy) ** 2
+    predicted = correction.scale * size + correction.offset_m  # measured depth the correction expects
+    residual = depth - predicted
+    regressor = correction.scale * rho2 * size
+    w = 1.0 / depth ** 4
+    k = float(np.sum(w * regressor * residual) / np.sum(w * regressor ** 2))
+    rel = (residual - k * regressor) / depth ** 2
+    sigma = MAD_TO_SIGMA * float(np.median(np.abs(rel - np.median(rel))))
+    k_sigma = float(sigma / np.sqrt(np.sum(w * regressor ** 2)))
+    significant = bool(abs(k) > OFFSET_SIGNIFICANCE_SIGMAS * k_sigma)
+    return {"k_per_rho2": k, "k_sigma": k_sigma, "significant": significant, "observations": len(rows),
+            "rho2_max": float(rho2.max()), "applied": False}
+
+
 def estimate_depth_correction(observations: Sequence, config: AcquisitionConfig) -> DepthCorrection | None:
     """Depth scale and offset of a recording from its observations (module docstring); None when too
     few observations have both a size range and a depth range, or they span too little range."""
-    size, depth, ids, _obs = _ranges(observations, config)
-    if len(size) < config.depth_calibration_min_observations:
+    # markers of another size are found on every usable observation (more markers, a clearer
+    # majority; a wrong length is >= 1 %, far above the small markers' bias), then left out
+    all_size, all_depth, all_ids, _obs = _ranges(observations, config, min_side_px=CALIBRATION_FALLBACK_MIN_SIDE_PX)
+    if len(all_size) < config.depth_calibration_min_observations:
         return None
-    excluded = _off_size_markers(size, depth, ids)
+    excluded = _off_size_markers(all_size, all_depth, all_ids)
+    min_side = CALIBRATION_MIN_SIDE_PX
+    size, depth, ids, _obs = _ranges(observations, config, min_side_px=min_side)
+    if np.sum(~np.isin(ids, sorted(excluded))) < config.depth_calibration_min_observations:
+        min_side = CALIBRATION_FALLBACK_MIN_SIDE_PX
+        size, depth, ids = all_size, all_depth, all_ids
     keep = ~np.isin(ids, sorted(excluded))
     size, depth = size[keep], depth[keep]
     if len(size) < config.depth_calibration_min_observations:
@@ -485,7 +528,8 @@ def estimate_depth_correction(observations: Sequence, config: AcquisitionConfig)
     return DepthCorrection(scale=float(scale), offset_m=float(offset), scale_sigma=float(sig[0]),
                            offset_sigma_m=float(sig[1]), correlation=corr, observations=int(len(size)),
                            residual_relative_sigma=float(rel_sigma), offset_fitted=bool(offset_fitted),
-                           excluded_marker_ids=tuple(sorted(excluded)), applied=False)
+                           excluded_marker_ids=tuple(sorted(excluded)), min_side_px=float(min_side),
+                           applied=False)
 
 
 def marker_size_check(observations: Sequence, correction: DepthCorrection | None, lengths_m: dict[int, float],
@@ -497,7 +541,8 @@ def marker_size_check(observations: Sequence, correction: DepthCorrection | None
     compared with L against the recording's size noise. Returns one dict per flagged marker
     (marker_id, length_m in markers.json, estimated_length_m, relative_error, sigma, views).
     """
-    size, depth, ids, _obs = _ranges(observations, config)
+    # every usable size: a wrong length is >= 1 %, far above the small markers' 0.05 % bias
+    size, depth, ids, _obs = _ranges(observations, config, min_side_px=CALIBRATION_FALLBACK_MIN_SIDE_PX)
     if not len(size):
         return []
     correction = correction or IDENTITY_CORRECTION

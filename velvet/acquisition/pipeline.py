@@ -314,7 +314,7 @@ def calibrated_observations(dataset, *, config: AcquisitionConfig = AcquisitionC
     Raises:
         AcquisitionError: an implausible depth correction.
     """
-    from .calibration import estimate_depth_correction, estimate_depth_noise, noise_adjusted_config
+    from .calibration import estimate_depth_correction, estimate_depth_noise, noise_adjusted_config, radial_term_test
 
     # the first pass only feeds the estimates: a depth scale error must not get its observations
     # rejected as a wrong marker size before it is measured
@@ -344,6 +344,14 @@ def calibrated_observations(dataset, *, config: AcquisitionConfig = AcquisitionC
             _judge_correction(dataset, correction, config, report, lengths)
             correction = replace(correction, applied=True)
             log.info("%s: %s", dataset.root, correction.describe())
+            radial = radial_term_test(first.observations, correction, config, dataset.camera)
+            report["radial_term"] = radial
+            if radial is not None and radial["significant"]:
+                message = (f"the depth error grows with the image radius: {1000 * radial['k_per_rho2']:+.2f} +- "
+                           f"{1000 * radial['k_sigma']:.2f} mm per metre of range per unit rho^2 (not corrected: only "
+                           "scale and offset are); calibrate the sensor's depth distortion")
+                report["warnings"].append(message)
+                log.warning("%s: %s", dataset.root, message)
         report["depth_correction"] = None if correction is None else correction.to_dict()
     if correction is None and final_config is config and first_config is config:
         return CalibratedObservations(first, config, None, noise, report)
