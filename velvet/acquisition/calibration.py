@@ -15,8 +15,16 @@ hundreds of pixels, is the precise variable) by iteratively reweighted least squ
 kernel on the relative residuals, scale from their MAD; the parameter covariance is the weighted
 LS covariance times the residual variance. A marker whose printed size differs from markers.json
 has residuals that agree among themselves: :func:`marker_size_check` names it with the length its
-observations imply. A per-pixel-radius term is not modelled (not supported by the data here: the
-synthetic sensor has none, and real ones were not available to fit it).
+observations imply. A per-pixel-radius term is tested for (:func:`radial_term_test`: estimate,
+standard error, significance, warned about when significant) but not applied: the synthetic sensor
+has none and no real recording here shows one to validate such a correction with. Only markers of
+at least CALIBRATION_MIN_SIDE_PX enter the regression (smaller ones' edge sizes are biased), and
+the offset only when it is significant.
+
+Depth noise is also judged by the tilt: the corners-only pose's tilt and the depth plane's are two
+independent measurements of one tilt, so the factor on the plane's covariance that makes their
+differences chi-square(2) (median) is the information the plane really has
+(:func:`tilt_information_factor`).
 
 Depth noise
 -----------
