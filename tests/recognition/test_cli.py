@@ -15,7 +15,7 @@ from velvet.datasets.synth.objects import make_object
 from velvet.db import ModelDatabase
 from velvet.recognition import FORMAT_VERSION, MODEL_KIND
 
-from conftest import CAMERA, camera_pose, render_frame, yaw_pose
+from .conftest import CAMERA, camera_pose, render_frame, yaw_pose
 
 #: Pose tolerance of the CSV round trip (the CSV keeps 9 significant rotation digits and micrometres).
 CSV_TOLERANCE_M = 1e-5

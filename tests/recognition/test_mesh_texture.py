@@ -10,7 +10,7 @@ from velvet.datasets.synth.objects import make_object
 from velvet.recognition.training import load_textured_mesh
 from velvet.render.scene import Surface, build_scene, render
 
-from conftest import CAMERA, camera_pose
+from .conftest import CAMERA, camera_pose
 
 #: Mean colour difference (8-bit levels) between renders of the original and the re-loaded textured mesh:
 #: only texel rounding and PNG round trip differ, so a few levels; a generated texture differs by ~60.

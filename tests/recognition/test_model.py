@@ -18,7 +18,7 @@ from velvet.recognition.hypotheses import kabsch
 from velvet.recognition.library import load_models, symmetry_transforms
 from velvet.recognition.segmentation import segment_patches
 
-from conftest import CAMERA
+from .conftest import CAMERA
 
 #: Training nodes lie on the mesh surface up to the depth noise and registration of the rendered views
 #: (exact here: rendered depth, so only the 3x3 median and pixel rounding: well under 2 mm).

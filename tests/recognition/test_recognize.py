@@ -10,7 +10,7 @@ from velvet.datasets.synth.objects import make_object
 from velvet.recognition import ModelLibrary, RecognitionConfig, RecognitionError, recognize
 from velvet.camera import RGBDFrame
 
-from conftest import camera_pose, render_frame, yaw_pose
+from .conftest import camera_pose, render_frame, yaw_pose
 
 #: Pose tolerance of a detection: the issue's real-data goal (1 cm, 5 degrees); renders with Kinect-class
 #: noise at 0.8 m land well inside it when the pipeline works (measured: ~1 mm, < 1 degree).

@@ -14,7 +14,7 @@ import pytest
 from velvet.cli import main
 from velvet.datasets.synth import SynthConfig, synth_scan
 
-from conftest import database_state, database_with_grasps, long_name, one_line_error, run_velvet
+from .conftest import database_state, database_with_grasps, long_name, one_line_error, run_velvet
 
 #: Planner budget small enough for a test (the result is not judged here, only what is stored).
 FAST_PLAN = ["--steps", "20", "--max-vertices", "10", "--count", "2", "--flavor", "pinch"]

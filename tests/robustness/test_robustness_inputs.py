@@ -19,7 +19,7 @@ from velvet.camera import PinholeCamera
 from velvet.datasets import DatasetWriter, open_dataset
 from velvet.errors import DatasetError
 
-from conftest import VELVET, database_with_grasps, one_line_error, run_velvet
+from .conftest import VELVET, database_with_grasps, one_line_error, run_velvet
 
 CAMERA = PinholeCamera(64, 48, 50.0, 50.0, 31.5, 23.5)
 

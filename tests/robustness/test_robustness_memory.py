@@ -14,7 +14,7 @@ from velvet.errors import ConfigError
 from velvet.tsdf import TSDFConfig, allocate_volume
 from velvet.tsdf.volume import peak_memory_bytes
 
-from conftest import REPO, VELVET
+from .conftest import REPO, VELVET
 
 #: The issue's bound: the measured peak lies within this factor of the estimate, both ways.
 HONEST_FACTOR = 1.5

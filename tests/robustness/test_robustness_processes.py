@@ -19,7 +19,7 @@ import pytest
 
 from velvet.db import ModelDatabase
 
-from conftest import VELVET, REPO, box_mesh, database_state, database_with_grasps, one_line_error, run_velvet
+from .conftest import VELVET, REPO, box_mesh, database_state, database_with_grasps, one_line_error, run_velvet
 
 #: A plan that takes long enough to be interrupted in the middle (minutes if left alone).
 LONG_PLAN = ["--steps", "3000", "--count", "400", "--flavor", "mixed"]
@@ -217,7 +217,7 @@ def test_json_summaries_are_machine_readable(tmp_path):
 
 
 def test_a_database_on_a_read_only_file_system_can_be_listed_shown_and_exported(tmp_path):
-    from conftest import _mount, _unmount
+    from .conftest import _mount, _unmount
 
     folder = tmp_path / "media"
     folder.mkdir()
