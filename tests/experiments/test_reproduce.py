@@ -28,7 +28,7 @@ pytestmark = pytest.mark.slow
 TINY = ["--quick", "--objects", "box_flat", "--grasps", "2", "--chunk", "1", "--marker-views", "16",
         "--scan-views", "10", "--planner-steps", "3000", "--workers", "2"]
 #: Stages the resumed run must find finished (copied from the first run).
-REUSED = ("data", "scans", "train")
+REUSED = ("data", "scans", "train", "plan")
 #: Longest wait for the killed run to reach the feasibility stage, seconds (load ~20 here).
 KILL_WAIT_S = 600.0
 
@@ -95,10 +95,11 @@ def test_killed_midway_then_resumed_gives_the_same_result(tiny_run, tmp_path):
     out.mkdir()
     for name in REUSED:  # finished stages of the first run: found, not redone
         shutil.copytree(tiny_run / name, out / name)
+    shutil.copytree(tiny_run / "cache", out / "cache")  # the convex parts (content-addressed)
     reused = {name: read_marker(out / name)["finished_unix"] for name in REUSED}
     process = _velvet("--out", out, *TINY, "--clearing-scenes", "0", start_new_session=True)
     deadline = time.monotonic() + KILL_WAIT_S
-    # killed inside the feasibility stage, once its first task result is saved (plan, recognition done)
+    # killed inside the feasibility stage, once its first task result is saved (recognition done)
     while not list((out / ".feasibility.work").glob("task_*.json")):
         assert process.poll() is None, process.stdout.read()
         assert time.monotonic() < deadline, "the feasibility stage did not start in time"
@@ -106,7 +107,7 @@ def test_killed_midway_then_resumed_gives_the_same_result(tiny_run, tmp_path):
     os.killpg(process.pid, signal.SIGKILL)  # the run and its worker processes
     process.wait()
     process.stdout.close()
-    assert read_marker(out / "plan") is not None and read_marker(out / "feasibility") is None
+    assert read_marker(out / "recognition") is not None and read_marker(out / "feasibility") is None
     _run("--out", out, *TINY, "--clearing-scenes", "0")
     timing = read_marker(out / "feasibility")["summary"]["timing"]
     assert timing["resumed"] >= 1 and timing["run_now"] >= 1  # the saved tasks were kept, the rest run

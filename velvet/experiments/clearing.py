@@ -1,10 +1,17 @@
 """Clutter clearing (paper Sec. IV-C) as tasks: the pick engineer's clear pipeline on the S^C tables.
 
-One task per (S^C scene, pull-in on/off): the database objects (our scans) stand where the scene's first
-image (all objects) has the generator's objects - ``T_world_object = T_cell_synth @ T_synth_model @
-T_model_object`` with the scan's stored alignment (``db.model_alignment``); an object without one is
-placed by :func:`velvet.execution.scene.seeded_table` instead and the result says so - and
-velvet.execution.pick clears the table with the pinch set (PickSession.clear: look, recognise, ranked
+One task per (S^C scene, pull-in on/off). Layout (``layout``):
+
+- ``"seeded"`` (default): the cell's own seeded table (velvet.execution.scene.seeded_table, as ``velvet
+  clear --seed``) with the scene's seed. The S^C layouts spread the objects over a 0.25 m radius, wider
+  than the pick cell's look camera sees (x < -0.2 m is out of its image): on the first quick run the flat
+  box of an S^C layout at x = -0.15 m (reaching to -0.26 m) was never detected, so the table was "clear"
+  with the box still on it.
+- ``"scene"``: the database objects (our scans) stand where the scene's first image (all objects) has
+  the generator's objects - ``T_world_object = T_cell_synth @ T_synth_model @ T_model_object`` with the
+  scan's stored alignment (``db.model_alignment``); an object without one is placed by seeded_table.
+
+velvet.execution.pick then clears the table with the pinch set (PickSession.clear: look, recognise, ranked
 grasps, first feasible, close, pull in or not, lift, hold, bin, look again). The result is the clear
 pipeline's own report (attempts, successes, drops, every rejected grasp's reason).
 """
@@ -41,6 +48,7 @@ class ClearingTask:
         seed: the run's seed (sensor noise, IK restarts, planner seeds).
         convex_cache: shared convex-decomposition cache folder.
         max_looks: the clear run's bound on looks.
+        layout: "seeded" or "scene" (see the module docstring).
     """
 
     key: str
@@ -52,6 +60,7 @@ class ClearingTask:
     seed: int
     convex_cache: str | None
     max_looks: int
+    layout: str = "seeded"
 
 
 def scene_layout(clutter: Path, scene_id: int, db, names) -> tuple[list[np.ndarray], list[str]]:
@@ -89,7 +98,10 @@ def clearing_task(task: ClearingTask) -> dict:
     cell_config = CellConfig(objects=ObjectConfig(cache_dir=task.convex_cache))
     with ModelDatabase.open(task.db, create=False, readonly=True) as db:
         names = list(task.objects)
-        poses, notes = scene_layout(Path(task.clutter), task.scene_id, db, names)
+        if task.layout == "scene":
+            poses, notes = scene_layout(Path(task.clutter), task.scene_id, db, names)
+        else:
+            poses, notes = [None] * len(names), [f"seeded table (seed {task.seed})"]
         table_objects = load_table_objects(db, names)
         if any(p is None for p in poses):
             fallback = seeded_table([(t.name, t.mesh) for t in table_objects], rng=rng, config=cell_config)

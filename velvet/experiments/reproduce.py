@@ -69,6 +69,8 @@ class ReproduceConfig:
         motion_time_limit_s: RRT-Connect's budget per grasp (the pick pipeline's 3 s).
         clearing_scenes: S^C tables cleared per mode (with / without pull-in); 0 skips the stage's work.
         clearing_max_looks: looks per clearing run before it stops.
+        clearing_layout: "seeded" (the cell's seeded table, what its camera sees) or "scene" (the S^C
+            scenes' layouts; see velvet.experiments.clearing).
         seed: seed of planning, feasibility and clearing tasks.
         markers_seed / scan_seed / clutter_seed: seeds of the synthetic data (scripts/eval_recognition's).
     """
@@ -87,6 +89,7 @@ class ReproduceConfig:
     motion_time_limit_s: float = 3.0
     clearing_scenes: int = 15
     clearing_max_looks: int = 12
+    clearing_layout: str = "seeded"
     seed: int = 0
     markers_seed: int = 1
     scan_seed: int = 7
@@ -106,6 +109,8 @@ class ReproduceConfig:
         if self.clearing_scenes > self.scenes:
             raise ConfigError(f"clearing-scenes {self.clearing_scenes} > scenes {self.scenes}: the tables are "
                               "the S^C scenes' layouts")
+        if self.clearing_layout not in ("seeded", "scene"):
+            raise ConfigError(f"clearing layout {self.clearing_layout!r}: use seeded or scene")
         if not self.motion_time_limit_s > 0:
             raise ConfigError(f"motion time limit must be > 0, got {self.motion_time_limit_s}")
 
@@ -144,7 +149,9 @@ def _train(ctx: StageContext) -> dict:
 def _plan(config: ReproduceConfig, spec: ExecutorSpec) -> Callable[[StageContext], dict]:
     def run(ctx: StageContext) -> dict:
         db = offline.copy_database(ctx.inputs["train"] / "velvet.db", ctx.staging / "velvet.db")
-        workers = 1 if spec.cluster is not None else spec.workers
+        # velvet plan runs one task per object and flavour in its own pool: more workers than objects only
+        # add spawn and JIT start-up (91 s for one object's 4 grasps with 2 workers at load ~20)
+        workers = 1 if spec.cluster is not None else max(1, min(spec.workers, len(config.objects)))
         seconds = offline.plan_grasps(db, flavours=FEASIBILITY_FLAVOURS, count=config.grasps_per_flavour,
                                       energy=config.energy, seed=config.seed, steps=config.planner_steps,
                                       workers=workers, log_path=ctx.staging / offline.COMMAND_LOG)
@@ -298,7 +305,8 @@ def _clearing(config: ReproduceConfig, spec: ExecutorSpec) -> Callable[[StageCon
                 tasks[key] = ClearingTask(key, str(db), str(ctx.inputs["data"] / "clutter"), int(entry["scene_id"]),
                                           tuple(config.objects), pull_in,
                                           task_seed(config.seed, f"{int(entry['scene_id']):06d}"),
-                                          str(ctx.out / "cache" / "convex"), config.clearing_max_looks)
+                                          str(ctx.out / "cache" / "convex"), config.clearing_max_looks,
+                                          config.clearing_layout)
         results, timing = _run_resumable(ctx, spec, clearing_task, tasks, description="clearing", unit="table")
         atomic_write_json(ctx.staging / "clearing.json", {"available": True, "runs": list(results.values()),
                                                           "timing": timing})
@@ -347,7 +355,8 @@ def build_stages(config: ReproduceConfig, spec: ExecutorSpec, *, size: str = "cu
     plan_config = {k: getattr(config, k) for k in ("grasps_per_flavour", "planner_steps", "energy", "seed")}
     feasibility_config = {k: getattr(config, k) for k in ("chunk_size", "ik_restarts", "motion_time_limit_s",
                                                           "seed")}
-    clearing_config = {k: getattr(config, k) for k in ("clearing_scenes", "clearing_max_looks", "seed")}
+    clearing_config = {k: getattr(config, k) for k in ("clearing_scenes", "clearing_max_looks", "clearing_layout",
+                                                    "seed")}
     return [
         Stage("data", _data(config), offline_config),
         Stage("scans", _scans(config), {"objects": config.objects}, after=("data",)),
