@@ -95,6 +95,9 @@ class PickConfig:
             translation of this length and a rotation of this angle about random directions in the gripper
             frame, drawn per candidate): issue 11's 1 cm / 5 deg experiments. 0: the ranked pose.
         pregrasp_distance_m: the pre-grasp pose is this far back along the approach (-y).
+        approach_opening_margin_rad: the fingers approach opened this much wider than the grasp's stored
+            opening (the planner's alpha is where the belts touch the object: approaching at it drags the
+            fingertips along the object's sides), then close onto it.
         lift_m: lift on a straight line (issue 11: 10 cm).
         hold_s: hold still after the lift (issue 11: 2 s).
         max_close_s: closing gives up after this (a stall is normally found within ~1.5 s).
@@ -121,6 +124,7 @@ class PickConfig:
     pose_noise_m: float = 0.0
     pose_noise_rad: float = 0.0
     pregrasp_distance_m: float = 0.10
+    approach_opening_margin_rad: float = 0.35
     lift_m: float = 0.10
     hold_s: float = 2.0
     max_close_s: float = 4.0
@@ -142,7 +146,7 @@ class PickConfig:
             raise ConfigError(f"PickConfig.flavour: {self.flavour!r} is not pinch, envelope or None")
         if self.max_candidates < 1:
             raise ConfigError(f"PickConfig.max_candidates must be >= 1, got {self.max_candidates}")
-        for name in ("pose_noise_m", "pose_noise_rad", "lift_m", "hold_s", "release_s", "settle_s"):
+        for name in ("pose_noise_m", "pose_noise_rad", "approach_opening_margin_rad", "lift_m", "hold_s", "release_s", "settle_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"PickConfig.{name} must be a finite number >= 0, got {value}")
@@ -230,9 +234,10 @@ class Candidate:
         grasp_id: database id.
         T_world_gripper: (4, 4) target gripper pose (the twin with the smaller wrist rotation, perturbed
             by the configured pose noise).
-        alpha_rad: opening angle.
+        alpha_rad: the grasp's stored opening angle.
         score: the paper's ranking score.
         twin: the half-turn twin was taken.
+        approach_alpha_rad: the opening the fingers approach with (wider than ``alpha_rad``).
     """
 
     index: int
@@ -241,6 +246,7 @@ class Candidate:
     alpha_rad: float
     score: float
     twin: bool
+    approach_alpha_rad: float
 
 
 @dataclass(frozen=True)
@@ -604,10 +610,13 @@ class PickSession:
         scores = ranking_scores(data.energy, chosen, R_current)
         order = np.argsort(scores, kind="stable")[: self.config.max_candidates]
         c = self.config
+        alpha_open = self.arm.config.gripper.alpha_min_rad
         candidates = [Candidate(int(i), int(data.grasp_ids[i]),
                                 perturb_pose(chosen[i], distance_m=c.pose_noise_m, angle_rad=c.pose_noise_rad,
                                              rng=self.rng),
-                                float(data.alpha_rad[i]), float(scores[i]), twin[i]) for i in order]
+                                float(data.alpha_rad[i]), float(scores[i]), twin[i],
+                                max(alpha_open, float(data.alpha_rad[i]) - c.approach_opening_margin_rad))
+                      for i in order]
         self.timings["ranking"] += time.perf_counter() - t0
         if self.recorder.enabled and candidates:
             rec = self.recorder
@@ -630,7 +639,7 @@ class PickSession:
             log.info("%s grasp %d (rank %d) rejected: %s: %s", name, candidate.grasp_id, rank, reason, message)
             return Rejection(name, candidate.grasp_id, rank, reason, message)
 
-        with self._fingers_at(candidate.alpha_rad):
+        with self._fingers_at(candidate.approach_alpha_rad):
             grasp_checker = self._checker(obstacles=self._bodies(), gripper_may_touch=touch)
             free_checker = self._checker(obstacles=self._bodies())
             t0 = time.perf_counter()
@@ -687,7 +696,7 @@ class PickSession:
             log.info("%s grasp %d: %s", name, candidate.grasp_id, message)
             return Attempt(name, candidate.grasp_id, success, reason, message, pull, slip, position_error_m)
 
-        self._drive_opening(candidate.alpha_rad)
+        self._drive_opening(candidate.approach_alpha_rad)
         self._follow(plan.path)
         self._follow(approach.path)
         if self.recorder.enabled:
