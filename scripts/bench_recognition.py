@@ -41,8 +41,8 @@ MIN_VISIBLE_FRACTION = 0.3
 #: Points of the database mesh used for ADD-S.
 ADDS_POINTS = 2000
 VARIANTS = {
-    "sift": FeatureConfig(detector="sift"),
-    "sift-half": FeatureConfig(detector="sift", image_scale=0.5),
+    "sift-full": FeatureConfig(detector="sift", image_scale=1.0),
+    "sift-half": FeatureConfig(detector="sift", image_scale=0.5),  # the default
     "orb": FeatureConfig(detector="orb"),
 }
 
@@ -94,9 +94,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--clutter", type=Path, required=True)
     parser.add_argument("--db", type=Path, required=True)
-    parser.add_argument("--variants", default="sift,sift-half,orb")
+    parser.add_argument("--variants", default="sift-half,sift-full,orb")
     parser.add_argument("--max-images", type=int, default=None)
     parser.add_argument("--baseline", action="store_true", help="also run the Open3D baseline on the same frames")
+    parser.add_argument("--baseline-max-images", type=int, default=None,
+                        help="run the baseline (~10x slower) on this many of the frames only, spread evenly; "
+                             "ours is then also summarised on exactly those frames")
     parser.add_argument("--out", type=Path, default=REPO / "docs" / "results" / "bench_recognition.json")
     args = parser.parse_args()
     frames, obj_names = frames_of(args.clutter, args.max_images)
@@ -160,10 +163,19 @@ def main() -> None:
         from velvet.evaluation.baseline_open3d import prepare_baseline_models, recognize_open3d
 
         baseline_models = prepare_baseline_models({n: records[n].mesh for n in names})
-        recognize_open3d(loaded[0][2], baseline_models)
+        subset = loaded
+        if args.baseline_max_images is not None and len(loaded) > args.baseline_max_images:
+            subset = [loaded[i] for i in np.linspace(0, len(loaded) - 1, args.baseline_max_images).round().astype(int)]
+        chosen = {(s, i) for s, i, _, _ in subset}
+        for variant, entry in report["variants"].items():
+            same = [f for f in entry["per_frame"] if (f["scene_id"], f["im_id"]) in chosen]
+            tp, fp, found, visible = (sum(f[k] for f in same) for k in ("tp", "fp", "found", "visible"))
+            entry["on_baseline_frames"] = {"recall": found / max(visible, 1), "precision": tp / max(tp + fp, 1),
+                                           "tp": tp, "fp": fp, "timings_s": summarise(same)}
+        recognize_open3d(subset[0][2], baseline_models)
         load_before = os.getloadavg()
         per_frame, totals = [], np.zeros(4, int)
-        for scene_id, im_id, frame, gt in loaded:
+        for scene_id, im_id, frame, gt in subset:
             cpu = time.process_time()
             result = recognize_open3d(frame, baseline_models)
             cpu = time.process_time() - cpu
@@ -173,7 +185,7 @@ def main() -> None:
                               "tp": counts[0],
                               "fp": counts[1], "found": counts[2], "visible": counts[3]})
         tp, fp, found, visible = (int(x) for x in totals)
-        report["open3d_baseline"] = {"recall": found / max(visible, 1), "precision": tp / max(tp + fp, 1), "tp": tp,
+        report["open3d_baseline"] = {"frames": len(subset), "recall": found / max(visible, 1), "precision": tp / max(tp + fp, 1), "tp": tp,
                                      "fp": fp, "found": found, "visible_instances": visible,
                                      "timings_s": summarise(per_frame), "loadavg_before": load_before,
                                      "loadavg_after": os.getloadavg(), "per_frame": per_frame}
