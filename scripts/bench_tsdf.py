@@ -1,12 +1,19 @@
 """Benchmark velvet's TSDF against the peers a user would pick instead, side by side in one run.
 
-1. Integration, ms per 640x480 frame, at the same voxel size on the same frames: velvet's block-culled
-   dense volume vs Open3D 0.20's VoxelBlockGrid (tensor TSDF), on (a) the frames as recorded (table and
-   room in view: Open3D allocates blocks for every valid pixel, velvet works only inside the object box)
-   and (b) the same frames with depth outside the object box removed (both see only the object).
+1. Integration, ms per 640x480 frame, at the same voxel size, the same symmetric truncation (+-10 mm:
+   VoxelBlockGrid has one truncation; velvet's default +10 / -6 mm is timed beside it) and 16-bit colour
+   and weight for Open3D (the smallest its VoxelBlockGrid stores; velvet keeps 8-bit colour), on the same
+   frames: velvet's block-culled dense volume vs Open3D 0.20's VoxelBlockGrid (tensor TSDF), on (a) the
+   frames as recorded (table and room in view: Open3D allocates blocks for every valid pixel, velvet works
+   only inside the object box) and (b) Open3D given the frames with depth outside the object box removed,
+   the crop (back-projection and box test) timed and counted in its time, velvet given the recorded frames
+   (its block culling is its crop).
 2. Mesh extraction on the same fused volume: velvet's marching tetrahedra vs skimage.measure.marching_cubes
-   (with and without its mask of observed voxels).
-3. A whole 60-view `velvet scan` (marker detection -> database), wall time in this process.
+   with its mask of observed voxels (like for like: neither meshes unobserved space; unmasked also timed).
+3. Decimation of the scan's full mesh to the stored 20k faces: velvet's quadric edge collapse vs Open3D's
+   simplify_quadric_decimation (CPU seconds: the machine is shared).
+4. A whole 60-view `velvet scan` (marker detection -> database, planner-ready mesh), wall time in this
+   process, with its per-stage timings.
 
 Timings are the median of repeated runs (the machine is shared: medians and minima are both reported).
 Writes JSON (default out/bench_tsdf.json).
@@ -34,6 +41,7 @@ from velvet import geometry
 from velvet.cli import main as velvet_main
 from velvet.datasets import open_dataset
 from velvet.datasets.synth import SynthConfig, synth_scan
+from velvet.mesh import Mesh
 from velvet.tsdf import TSDFConfig, allocate_volume, integrate, integration_pool, marching_tetrahedra
 from velvet.tsdf.pipeline import find_object_box, support_frame
 
@@ -50,7 +58,11 @@ def _stats(values_ms) -> dict:
     return {"median_ms": float(np.median(v)), "min_ms": float(v.min()), "mean_ms": float(v.mean()), "n": int(len(v))}
 
 
-def _interleaved_integrate(frames, camera, box, T_world_support, configs):
+#: Open3D's weight and colour type: 16-bit, the smallest its VoxelBlockGrid integrates (velvet: 8-bit colour).
+O3D_WEIGHT_COLOR_DTYPE = None  # set in main() (open3d imported lazily)
+
+
+def _interleaved_integrate(frames, camera, box, T_world_support, configs, crop=None):
     """Integrate every frame into one velvet volume per entry of ``configs`` ({name: TSDFConfig}) and into
     Open3D's VoxelBlockGrid, rotating which goes first per frame so all see the same load of the shared
     machine; returns ({name: velvet ms per frame}, open3d ms per frame, the last velvet volume)."""
@@ -60,7 +72,7 @@ def _interleaved_integrate(frames, camera, box, T_world_support, configs):
     config = next(iter(configs.values()))
     trunc_voxels = config.truncation_m / config.voxel_size_m
     vbg = o3d.t.geometry.VoxelBlockGrid(attr_names=("tsdf", "weight", "color"),
-                                        attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+                                        attr_dtypes=(o3c.float32, O3D_WEIGHT_COLOR_DTYPE, O3D_WEIGHT_COLOR_DTYPE),
                                         attr_channels=((1), (1), (3)), voxel_size=config.voxel_size_m,
                                         block_resolution=8, block_count=100000, device=o3c.Device("CPU:0"))
     volumes = {name: allocate_volume(box.box_min, box.box_max, config=c, T_world_volume=T_world_support)
@@ -71,13 +83,17 @@ def _interleaved_integrate(frames, camera, box, T_world_support, configs):
     pools = {name: stack.enter_context(integration_pool(c)) for name, c in configs.items()}
     ours = {name: [] for name in configs}
     theirs = []
+    crop_ms = []
     for n, (depth_m, color, T) in enumerate(frames):
-        depth = o3d.t.geometry.Image(o3c.Tensor(np.round(depth_m * 1000).astype(np.uint16)))
         image = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(color)))
         extrinsic = o3c.Tensor(geometry.invert(T), o3c.float64)
 
         def run_open3d():
             t0 = time.perf_counter()
+            d = depth_m if crop is None else _mask_to_box(depth_m, camera, T, T_world_support, box)
+            depth = o3d.t.geometry.Image(o3c.Tensor(np.round(d * 1000).astype(np.uint16)))
+            if crop is not None:
+                crop_ms.append(1000 * (time.perf_counter() - t0))
             blocks = vbg.compute_unique_block_coordinates(depth, K, extrinsic, 1000.0, config.depth_max_m,
                                                           trunc_voxels)
             vbg.integrate(blocks, depth, image, K, K, extrinsic, 1000.0, config.depth_max_m, trunc_voxels)
@@ -94,11 +110,13 @@ def _interleaved_integrate(frames, camera, box, T_world_support, configs):
         for job in jobs[shift:] + jobs[:shift]:
             job()
     stack.close()
-    return ours, theirs, volumes[next(iter(configs))]
+    return ours, theirs, volumes[next(iter(configs))], crop_ms
 
 
-def _integration_results(ours, theirs) -> dict:
+def _integration_results(ours, theirs, crop_ms=()) -> dict:
     out = {"open3d_voxelblockgrid": _stats(theirs)}
+    if len(crop_ms):
+        out["open3d_crop_included"] = _stats(crop_ms)
     for name, ms in ours.items():
         out[name] = _stats(ms) | {
             "ratio_median": float(np.median(ms) / np.median(theirs)),
@@ -114,6 +132,23 @@ def _mask_to_box(depth_m, camera, T_world_camera, T_world_support, box):
     out = np.zeros_like(depth_m)
     out[vu[inside, 0], vu[inside, 1]] = depth_m[vu[inside, 0], vu[inside, 1]]
     return out
+
+
+def _decimation(full, target: int) -> dict:
+    """CPU seconds of velvet's and Open3D's quadric decimation of ``full`` to ``target`` faces."""
+    from velvet.tsdf.cleanup import _decimate_open3d
+    from velvet.tsdf.decimate import quadric_decimate
+    from velvet.tsdf.meshing import is_watertight
+
+    t0 = time.process_time()
+    v, f, _, _ = quadric_decimate(full.vertices, full.faces, target_faces=target, scale=TSDFConfig.voxel_size_m)
+    t1 = time.process_time()
+    theirs = _decimate_open3d(full, target_faces=target)
+    t2 = time.process_time()
+    return {"faces_in": len(full.faces), "target": target,
+            "velvet": {"cpu_s": t1 - t0, "faces": len(f), "watertight": is_watertight(Mesh(v, f))},
+            "open3d_quadric": {"cpu_s": t2 - t1, "faces": len(theirs.faces), "watertight": is_watertight(theirs)},
+            "ratio_cpu": (t1 - t0) / max(t2 - t1, 1e-9), "load_average_1_5_15": list(os.getloadavg())}
 
 
 def main() -> int:
@@ -142,33 +177,31 @@ def main() -> int:
             [geometry.translation_of(geometry.invert(T_world_support) @ T) for T in T_world_marker.values()]),
             config=config)
         frames = [(dataset.read_depth(i), dataset.read_color(i), poses[i]) for i in range(len(dataset))]
-        masked = [(_mask_to_box(d, camera, T, T_world_support, box), c, T) for d, c, T in frames]
+        global O3D_WEIGHT_COLOR_DTYPE
+        import open3d.core as o3c
+
+        O3D_WEIGHT_COLOR_DTYPE = o3c.uint16
+        symmetric = replace(config, truncation_neg_m=config.truncation_m)  # Open3D's one truncation
         results: dict = {"load_average_1_5_15_at_start": list(os.getloadavg()), "cpus": os.cpu_count(),
                          "dataset": str(dataset_path), "frames": len(frames), "resolution": [camera.width, camera.height],
                          "voxel_size_m": config.voxel_size_m, "truncation_m": config.truncation_m,
+                         "truncation_compared_m": [symmetric.truncation_m, symmetric.truncation_neg_m],
+                         "open3d_weight_and_colour_dtype": "uint16", "velvet_colour_dtype": "uint8",
                          "box_min_support_m": box.box_min.tolist(), "box_max_support_m": box.box_max.tolist()}
-        variants = {"velvet": config,  # the default: threads chosen per frame from the idle CPUs
-                    "velvet_1_thread": replace(config, integration_threads=1),
-                    "velvet_2_threads": replace(config, integration_threads=2)}
+        variants = {"velvet": symmetric,  # threads chosen per frame from the idle CPUs, Open3D's truncation
+                    "velvet_1_thread": replace(symmetric, integration_threads=1),
+                    "velvet_default_truncation": config}
         # warm-up (numba cache load / JIT, Open3D kernels)
         _interleaved_integrate(frames[:2], camera, box, T_world_support, variants)
         integration = {}
-        runs = (("recorded_frames", frames), ("frames_masked_to_box", masked))
-        for name, data in runs[1:] if args.integration_only else runs:
-            ours, theirs, volume = _interleaved_integrate(data, camera, box, T_world_support, variants)
-            integration[name] = _integration_results(ours, theirs) | {"load_average_1_5_15": list(os.getloadavg())}
-            print(name, json.dumps(integration[name]))
-        # the same, with the other core kept busy by a spinning process (a loaded machine)
-        spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
-        try:
-            time.sleep(BUSY_SETTLE_S)
-            ours, theirs, _ = _interleaved_integrate(masked, camera, box, T_world_support, variants)
-        finally:
-            spinner.kill()
-            spinner.wait()
-        integration["frames_masked_to_box_other_core_busy"] = _integration_results(ours, theirs) | {
-            "load_average_1_5_15": list(os.getloadavg())}
-        print("busy", json.dumps(integration["frames_masked_to_box_other_core_busy"]))
+        # (a) everyone gets the recorded frames; (b) Open3D crops each frame to the box, timed in its figure
+        runs = (("recorded_frames", None), ("open3d_cropping_to_the_box", box))
+        for name, crop in runs[1:] if args.integration_only else runs:
+            ours, theirs, volume, crop_ms = _interleaved_integrate(frames, camera, box, T_world_support, variants,
+                                                                   crop=crop)
+            integration[name] = _integration_results(ours, theirs, crop_ms) | {
+                "load_average_1_5_15": list(os.getloadavg())}
+            print(name, json.dumps(integration[name]), flush=True)
         results["integration"] = integration
         if args.integration_only:
             results["load_average_1_5_15_at_end"] = list(os.getloadavg())
@@ -208,8 +241,14 @@ def main() -> int:
         wall = time.perf_counter() - t0
         scan_report = json.loads((work / "scan.json").read_text()) if code == 0 else {}
         results["scan"] = {"exit_code": code, "views": len(dataset), "wall_s": wall,
-                           "stages_s": scan_report.get("metrics", {}).get("timings_s"), "goal_s": 10.0}
-        print("scan", json.dumps(results["scan"]))
+                           "faces_stored": scan_report.get("metrics", {}).get("mesh", {}).get("faces"),
+                           "stages_s": scan_report.get("metrics", {}).get("timings_s"), "goal_s": 10.0,
+                           "load_average_1_5_15": list(os.getloadavg())}
+        print("scan", json.dumps(results["scan"]), flush=True)
+        if code == 0 and scan_report.get("mesh_full"):
+            results["decimation"] = _decimation(Mesh.load(scan_report["mesh_full"]),
+                                                scan_report["metrics"]["mesh"]["faces"])
+            print("decimation", json.dumps(results["decimation"]), flush=True)
         results["load_average_1_5_15_at_end"] = list(os.getloadavg())
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=2) + "\n")

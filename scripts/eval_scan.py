@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import sys
 import tempfile
@@ -58,10 +59,10 @@ EXCLUDE_BELOW_M = 0.004
 FSCORE_M = 0.002
 SEED = 11
 #: The tracker's gain is also measured on deliberately degraded registrations: every view's marker pose
-#: moved by this much about the object's centre (random directions): a 2 mm / 0.5 degree misregistration
-#: of the object in that view, as a poorer marker set or a blurred sequence would give.
-PERTURB_TRANSLATION_M = 0.002
-PERTURB_ROTATION_RAD = float(np.deg2rad(0.5))
+#: moved about the object's centre by up to this much (random directions, magnitudes uniform in [0, max]):
+#: the issue's injected errors of up to 1 cm / 2 degrees.
+PERTURB_TRANSLATION_M = 0.01
+PERTURB_ROTATION_RAD = float(np.deg2rad(2.0))
 
 
 def _perturbed(views, centre_world, rng):
@@ -69,8 +70,8 @@ def _perturbed(views, centre_world, rng):
     out = []
     for index, T in views:
         axis, direction = rng.normal(size=(2, 3))
-        delta = geometry.from_rotvec(PERTURB_ROTATION_RAD * axis / np.linalg.norm(axis),
-                                     PERTURB_TRANSLATION_M * direction / np.linalg.norm(direction))
+        delta = geometry.from_rotvec(PERTURB_ROTATION_RAD * rng.uniform() * axis / np.linalg.norm(axis),
+                                     PERTURB_TRANSLATION_M * rng.uniform() * direction / np.linalg.norm(direction))
         out.append((index, T_c @ delta @ geometry.invert(T_c) @ T))
     return out
 
@@ -119,6 +120,15 @@ def _view_errors_mm(views_T: dict, gt_poses: np.ndarray, T_gt_map: np.ndarray, c
         errors.append(1000 * np.linalg.norm(geometry.transform_points(T_gt_map @ T, centre_camera)
                                             - geometry.transform_points(gt_poses[index], centre_camera)))
     return {"median": float(np.median(errors)), "mean": float(np.mean(errors)), "max": float(np.max(errors))}
+
+
+def _per_view_errors_mm(views_T: dict, gt_poses, T_gt_map, centre_world) -> dict:
+    out = {}
+    for index, T in views_T.items():
+        centre_camera = geometry.transform_points(geometry.invert(T), centre_world[None])
+        out[int(index)] = 1000 * float(np.linalg.norm(geometry.transform_points(T_gt_map @ T, centre_camera)
+                                                       - geometry.transform_points(gt_poses[index], centre_camera)))
+    return out
 
 
 def _metrics(mesh_gt_world: Mesh, gt_samples: np.ndarray, mesh_world: Mesh, rng, dataset, gt_poses) -> dict:
@@ -205,7 +215,12 @@ def evaluate(name: str, work: Path, rng: np.random.Generator) -> dict:
         out[label] = _metrics(mesh_gt, gt_samples, mesh_world, rng, dataset, gt_poses) | {
             "seconds": seconds, "watertight": result.meshing.watertight,
             "integrate_ms_per_view": result.fusion.timings_s["integrate_ms_per_view"]}
+        out[label]["timings_s"] = result.timings_s
         if label == "velvet":
+            # the stored (planner-ready, decimated) mesh above; the full-resolution one kept beside it
+            out["velvet_full_resolution"] = _metrics(mesh_gt, gt_samples,
+                                                     result.mesh_full.transformed(T_gt_map @ result.T_world_object),
+                                                     rng, dataset, gt_poses)
             out[label]["tracking"] = {k: v for k, v in result.fusion.tracking_report().items() if k != "per_view"}
             box = (result.box_min_support, result.box_max_support)
             refined_poses = result.fusion.T_world_camera
@@ -226,6 +241,14 @@ def evaluate(name: str, work: Path, rng: np.random.Generator) -> dict:
         out["perturbed_registration"][label]["view_error_at_object_mm"] = _view_errors_mm(
             result.fusion.T_world_camera, gt_poses, T_gt_map, centre)
         if label == "velvet":
+            before = _per_view_errors_mm(dict(degraded), gt_poses, T_gt_map, centre)
+            after = _per_view_errors_mm(result.fusion.T_world_camera, gt_poses, T_gt_map, centre)
+            common = sorted(set(before) & set(after))
+            change = np.array([after[i] - before[i] for i in common])
+            out["perturbed_registration"][label]["views_better_by_0_5mm"] = int(np.sum(change < -0.5))
+            out["perturbed_registration"][label]["views_worse_by_0_5mm"] = int(np.sum(change > 0.5))
+            out["perturbed_registration"][label]["seconds"] = result.timings_s
+        if label == "velvet":
             out["perturbed_registration"][label]["tracking"] = {
                 k: v for k, v in result.fusion.tracking_report().items() if k != "per_view"}
     p = out["perturbed_registration"]
@@ -240,7 +263,9 @@ def main() -> int:
     args = parser.parse_args()
     rng = np.random.default_rng(SEED)
     work = Path(tempfile.mkdtemp(prefix="eval_scan_"))
-    results: dict = {"voxel_size_m": TSDFConfig.voxel_size_m, "sensor_model": True, "samples": SAMPLES,
+    results: dict = {"load_average_1_5_15_at_start": list(os.getloadavg()),
+                     "stored_mesh_target_faces": TSDFConfig().mesh.target_faces,
+                     "voxel_size_m": TSDFConfig.voxel_size_m, "sensor_model": True, "samples": SAMPLES,
                      "fscore_threshold_m": FSCORE_M, "exclude_below_m": EXCLUDE_BELOW_M,
                      "goals": {"chamfer_mean_mm_max": 1.0, "fscore_2mm_min": 0.95}, "objects": {}}
     try:
@@ -258,13 +283,14 @@ def main() -> int:
     results["summary"] = {
         method: {"chamfer_mean_mm": float(np.mean([o[method]["chamfer_mean_mm"] for o in objs])),
                  "fscore_2mm": float(np.mean([o[method]["fscore_2mm"] for o in objs]))}
-        for method in ("velvet", "velvet_no_track", "open3d")} if results["objects"] else {}
+        for method in ("velvet", "velvet_full_resolution", "velvet_no_track", "open3d")} if results["objects"] else {}
     if results["objects"]:
         results["summary"]["perturbed_registration"] = {
             method: {"chamfer_mean_mm": float(np.mean([o["perturbed_registration"][method]["chamfer_mean_mm"]
                                                        for o in objs])),
                      "fscore_2mm": float(np.mean([o["perturbed_registration"][method]["fscore_2mm"] for o in objs]))}
             for method in ("velvet", "velvet_no_track")}
+    results["load_average_1_5_15_at_end"] = list(os.getloadavg())
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2) + "\n")
     print(json.dumps(results["summary"], indent=2))

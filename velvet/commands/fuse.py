@@ -65,6 +65,11 @@ def register(subparsers, parents) -> None:
     parser.add_argument("--min-component-fraction", type=float, default=0.0,
                         help="also remove connected pieces with fewer faces than this fraction of the largest "
                              "(default 0: a scene's smaller pieces, chairs and cups, are real)")
+    parser.add_argument("--fill-holes", action="store_true",
+                        help=f"close unobserved holes of up to {MeshConfig.max_hole_vertices} boundary vertices with "
+                             "fans (off by default: in a scene they invent surface, and fans over non-planar "
+                             "holes intersect the mesh: 1110 intersecting triangles on slambook2 ch5 at 3 cm, 3 "
+                             "without)")
     parser.add_argument("--keep-small-components", action="store_true",
                         help=f"keep even specks no larger than {MeshConfig.max_speck_voxels:g} voxels (removed by "
                              "default: stray measurements); the report counts what was removed")
@@ -128,6 +133,7 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
                         tracker=TrackerConfig(enabled=args.track),
                         mesh=MeshConfig(taubin_iterations=args.smooth, close_bottom=False, target_faces=0,
                                         min_component_fraction=args.min_component_fraction,
+                                        max_hole_vertices=MeshConfig.max_hole_vertices if args.fill_holes else 0,
                                         max_speck_voxels=0.0 if args.keep_small_components
                                         else MeshConfig.max_speck_voxels))
     dataset = open_dataset(args.dataset)
