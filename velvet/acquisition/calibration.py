@@ -80,6 +80,9 @@ OFFSET_SIGNIFICANCE_SIGMAS = 3.0
 CALIBRATION_MIN_SIDE_PX = 40.0
 #: ... unless too few are that large: then down to this size (and the report says so).
 CALIBRATION_FALLBACK_MIN_SIDE_PX = 20.0
+#: A radial depth term is reported as significant only if it also changes the range by this much
+#: (relative) at the widest image radius seen: 4x the edge-size bias measured on the renders.
+RADIAL_MIN_RELATIVE_EFFECT = 0.002
 #: Rounds of the search for markers of another size than the rest.
 OFF_SIZE_ROUNDS = 3
 #: Observations whose depth range is this close to the sensor's range limits are not used (m).
@@ -495,7 +498,10 @@ def radial_term_test(observations: Sequence, correction: DepthCorrection, config
     rel = (residual - k * regressor) / depth ** 2
     sigma = MAD_TO_SIGMA * float(np.median(np.abs(rel - np.median(rel))))
     k_sigma = float(sigma / np.sqrt(np.sum(w * regressor ** 2)))
-    significant = bool(abs(k) > OFFSET_SIGNIFICANCE_SIGMAS * k_sigma)
+    # significant statistically and in size: the synthetic renders, which have no radial term, show
+    # 3-8 sigma "terms" of ~0.05 % of range at the image border (the small markers' edge bias)
+    significant = bool(abs(k) > OFFSET_SIGNIFICANCE_SIGMAS * k_sigma
+                       and abs(k) * float(rho2.max()) > RADIAL_MIN_RELATIVE_EFFECT)
     return {"k_per_rho2": k, "k_sigma": k_sigma, "significant": significant, "observations": len(rows),
             "rho2_max": float(rho2.max()), "applied": False}
 
