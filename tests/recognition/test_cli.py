@@ -13,6 +13,7 @@ from velvet.datasets import DatasetWriter
 from velvet.datasets.bop import read_bop_results
 from velvet.datasets.synth.objects import make_object
 from velvet.db import ModelDatabase
+from velvet.fileio import config_path_for
 from velvet.recognition import FORMAT_VERSION, MODEL_KIND
 
 from .conftest import CAMERA, camera_pose, render_frame, yaw_pose
@@ -68,6 +69,7 @@ def test_recognize_writes_bop_csv_and_evidence(tmp_path, scenes, box_tall, capsy
     np.testing.assert_allclose(np.asarray(detection["T_camera_object"])[:3, 3], rows[0].t_m, atol=CSV_TOLERANCE_M)
     assert detection["evidence"]["feature_inliers"] > 0
     assert set(report["mean_timings_s"]) >= {"segmentation", "features", "matching", "hypotheses", "verification"}
+    assert json.loads(config_path_for(out).read_text())["type"] == "RecognitionConfig"
 
 
 def test_frame_without_the_object_gives_an_empty_result(tmp_path, scenes, box_tall):
@@ -107,7 +109,7 @@ def test_recognize_bad_input(tmp_path, scenes, box_tall, capsys, case, message):
     assert main(["recognize", str(paths["box"]), "--db", str(db), "--out", str(out), *extra]) == 2
     line = _error_line(capsys)
     assert line.startswith("velvet recognize: error:") and message in line
-    assert not out.exists() and not out.with_suffix(".json").exists()
+    assert not out.exists() and not out.with_suffix(".json").exists() and not config_path_for(out).exists()
 
 
 def test_recognize_refuses_a_scene_without_depth(tmp_path, scenes, box_tall, capsys):

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError, DatasetError
-from ..fileio import StagedOutputs, json_bytes, to_jsonable
+from ..fileio import StagedOutputs, config_path_for, json_bytes, to_jsonable
 from ..progress import track
 from ..viz import Recorder
 from . import COMMANDS
@@ -177,7 +177,7 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
     from ..recognition.pipeline import check_frame, warm_up
 
     json_path = args.json or args.out.with_suffix(".json")
-    check_outputs({"--out": args.out, "--json": json_path}, db=args.db)
+    check_outputs({"--out": args.out, "--json": json_path}, db=args.db, with_config=True)
     names = _parse_names(args.objects)
     frame_slice = _parse_frames(args.frames)
     if not args.db.exists():
@@ -229,6 +229,7 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
     }
     with StagedOutputs() as staged:
         staged.add(json_path, json_bytes(report))
+        staged.add(config_path_for(args.out), json_bytes({"type": "RecognitionConfig", "config": to_jsonable(config)}))
         write_bop_results(args.out, rows)
         staged.commit()
     print_json({"frames": len(results), "detections": len(rows), "seconds": round(total, 2),
