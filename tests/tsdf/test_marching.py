@@ -177,3 +177,22 @@ def test_decimation_keeps_a_sphere_closed_on_its_surface_with_its_colours():
     assert np.all(small.vertex_colors[top, 0] > small.vertex_colors[top, 2])
     assert np.all(small.vertex_colors[bottom, 2] > small.vertex_colors[bottom, 0])
     assert decimate(dense, target_faces=0) is dense and decimate(small, target_faces=10**6) is small
+
+
+def test_remove_components_takes_only_specks_unless_asked():
+    from velvet.tsdf.cleanup import remove_components
+
+    n = 64
+    g = _grid(n)
+    big = np.sqrt((g**2).sum(0)) - 14.0
+    small = np.sqrt(((g - np.array([22.0, 22.0, 0.0])[:, None, None, None]) ** 2).sum(0)) - 3.0  # a cup
+    speck = np.sqrt(((g - np.array([-24.0, 24.0, 0.0])[:, None, None, None]) ** 2).sum(0)) - 0.95
+    mesh = marching_tetrahedra(np.minimum(np.minimum(big, small), speck))
+    kept, info = remove_components(mesh, min_fraction=0.0, max_speck_extent=2.0)
+    assert info.components_removed == info.specks_removed == 1 and info.components_kept == 2
+    assert info.faces_removed == len(mesh.faces) - len(kept.faces) > 0
+    assert np.any(np.linalg.norm(kept.vertices - (n - 1) / 2.0 - [22.0, 22.0, 0.0], axis=1) < 4.0), "the cup stays"
+    cut, info = remove_components(mesh, min_fraction=0.05, max_speck_extent=2.0)
+    assert info.components_kept == 1 and info.components_removed == 2
+    same, info = remove_components(mesh, min_fraction=0.0, max_speck_extent=0.0)
+    assert same is mesh and info.faces_removed == 0
