@@ -2,7 +2,8 @@
 
 Everything is real: the velvet commands as child processes (synthetic recordings, scan, train, plan), the
 recogniser, pybullet + OMPL feasibility tests, the clear pipeline, matplotlib. Tiny: one object (box_flat),
-16-view marker and 10-view scan recordings, one S^I observation, one S^C scene, 2 grasps per flavour. At
+16-view marker and 10-view scan recordings, one S^I observation, one S^C scene, 2 grasps per flavour from 20
+sampled vertices. At
 load ~20 on 2 cores this takes minutes, not seconds (the offline stage alone runs 7 velvet processes).
 """
 
@@ -26,7 +27,7 @@ pytestmark = pytest.mark.slow
 
 #: The tiny study (see the module docstring).
 TINY = ["--quick", "--objects", "box_flat", "--grasps", "2", "--chunk", "1", "--marker-views", "16",
-        "--scan-views", "10", "--planner-steps", "3000", "--workers", "2"]
+        "--scan-views", "10", "--planner-steps", "3000", "--planner-vertices", "20", "--workers", "2"]
 #: Stages the resumed run must find finished (copied from the first run).
 REUSED = ("data", "scans", "train", "plan")
 #: Longest wait for the killed run to reach the feasibility stage, seconds (load ~20 here).

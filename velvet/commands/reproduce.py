@@ -38,6 +38,7 @@ def register(subparsers, parents) -> None:
     size.add_argument("--marker-views", type=int, default=None, help="frames of the marker-map recording")
     size.add_argument("--scan-views", type=int, default=None, help="frames per synthetic scan recording")
     size.add_argument("--planner-steps", type=int, default=None, help="annealing steps per planner chain")
+    size.add_argument("--planner-vertices", type=int, default=None, help="surface vertices the planner samples")
     size.add_argument("--chunk", type=int, default=None, help="grasps per feasibility task")
     size.add_argument("--clearing-scenes", type=int, default=None, help="S^C tables cleared per mode (0: none)")
     size.add_argument("--seed", type=int, default=None, help="seed of planning, feasibility and clearing")
@@ -50,7 +51,8 @@ def resolve_config(args: argparse.Namespace):
 
     base = QUICK if args.quick else FULL
     overrides = {"grasps_per_flavour": args.grasps, "isolated": args.isolated, "scenes": args.scenes,
-                 "scan_views": args.scan_views, "marker_views": args.marker_views, "planner_steps": args.planner_steps, "chunk_size": args.chunk,
+                 "scan_views": args.scan_views, "marker_views": args.marker_views, "planner_steps": args.planner_steps,
+                 "planner_max_vertices": args.planner_vertices, "chunk_size": args.chunk,
                  "clearing_scenes": args.clearing_scenes, "seed": args.seed}
     overrides = {k: v for k, v in overrides.items() if v is not None}
     if args.objects is not None:
@@ -70,7 +72,7 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
         raise ConfigError(f"--out {args.out}: is a file; give a folder")
     size = "quick" if args.quick else "full"
     if any(getattr(args, k) is not None for k in ("objects", "grasps", "isolated", "scenes", "scan_views", "marker_views",
-                                                  "planner_steps", "chunk", "clearing_scenes", "seed")):
+                                                  "planner_steps", "planner_vertices", "chunk", "clearing_scenes", "seed")):
         size += " (overridden)"
     markers = reproduce(args.out, config, spec=spec, size=size)
     if args.json:

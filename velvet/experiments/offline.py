@@ -101,7 +101,7 @@ def train_models(db: Path, *, log_path: Path) -> dict:
 
 
 def plan_grasps(db: Path, *, flavours: Sequence[str], count: int, energy: str, seed: int, steps: int | None,
-                workers: int, log_path: Path) -> dict:
+                max_vertices: int | None, workers: int, log_path: Path) -> dict:
     """``velvet plan --all`` once per flavour (each replaces only that flavour's grasps)."""
     seconds = {}
     for flavour in flavours:
@@ -109,5 +109,7 @@ def plan_grasps(db: Path, *, flavours: Sequence[str], count: int, energy: str, s
                 "--workers", workers, "--report", db.with_name(f"plan_{flavour}.json"), "-q"]
         if steps is not None:
             args += ["--steps", steps]
+        if max_vertices is not None:
+            args += ["--max-vertices", max_vertices]
         seconds[f"plan_{flavour}"] = run_velvet(args, log_path=log_path)
     return seconds

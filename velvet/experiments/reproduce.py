@@ -63,6 +63,9 @@ class ReproduceConfig:
         scenes: S^C scenes, each cleared one object at a time (paper: 15, = 60 observations).
         grasps_per_flavour: planned grasps per object and flavour (paper: 400).
         planner_steps: annealing steps per chain (None: the planner's default, Table I).
+        planner_max_vertices: surface vertices sampled per flavour (None: all). The planner's cost is
+            chains x steps with 4 chains per vertex, independent of the grasp count: box_flat's scan at
+            5000 steps took 67 s pinch / 207 s envelope at load ~20 here with all its 218 / 377 vertices.
         energy: the planner's energy ("paper" = Eq. 1 as published, for the reproduction).
         chunk_size: grasps per feasibility task (a task costs a cell set-up of ~0.5 s plus its grasps).
         ik_restarts: IK restarts per grasp (velvet.execution.kinematics.IKConfig).
@@ -83,6 +86,7 @@ class ReproduceConfig:
     scenes: int = 15
     grasps_per_flavour: int = 400
     planner_steps: int | None = None
+    planner_max_vertices: int | None = None
     energy: str = "paper"
     chunk_size: int = 50
     ik_restarts: int = 20
@@ -118,9 +122,11 @@ class ReproduceConfig:
 #: The paper's full study.
 FULL = ReproduceConfig()
 #: ``--quick``: a small study - one S^I observation per object, one S^C scene (4 observations), 20 grasps
-#: per flavour, 30-view marker and 24-view scan recordings, one table cleared per mode.
-QUICK = ReproduceConfig(marker_views=30, scan_views=24, supersampling=1, isolated=1, scenes=1, grasps_per_flavour=20, chunk_size=10,
-                        planner_steps=20000, clearing_scenes=1, clearing_max_looks=8)
+#: per flavour planned from 30 sampled vertices x 3000 annealing steps, 30-view marker and 24-view scan
+#: recordings, one table cleared per mode.
+QUICK = ReproduceConfig(marker_views=30, scan_views=24, supersampling=1, isolated=1, scenes=1, grasps_per_flavour=20,
+                        chunk_size=10, planner_steps=3000, planner_max_vertices=30, clearing_scenes=1,
+                        clearing_max_looks=8)
 
 
 # ------------------------------------------------------------------------------------------- stages
@@ -154,6 +160,7 @@ def _plan(config: ReproduceConfig, spec: ExecutorSpec) -> Callable[[StageContext
         workers = 1 if spec.cluster is not None else max(1, min(spec.workers, len(config.objects)))
         seconds = offline.plan_grasps(db, flavours=FEASIBILITY_FLAVOURS, count=config.grasps_per_flavour,
                                       energy=config.energy, seed=config.seed, steps=config.planner_steps,
+                                      max_vertices=config.planner_max_vertices,
                                       workers=workers, log_path=ctx.staging / offline.COMMAND_LOG)
         from ..db import ModelDatabase
 
@@ -352,7 +359,8 @@ def build_stages(config: ReproduceConfig, spec: ExecutorSpec, *, size: str = "cu
     """The DAG. Stage configs hold what changes their outputs (not the executor: results do not depend on it)."""
     offline_config = {k: getattr(config, k) for k in ("objects", "marker_views", "scan_views", "supersampling", "isolated", "scenes",
                                                       "markers_seed", "scan_seed", "clutter_seed")}
-    plan_config = {k: getattr(config, k) for k in ("grasps_per_flavour", "planner_steps", "energy", "seed")}
+    plan_config = {k: getattr(config, k) for k in ("grasps_per_flavour", "planner_steps", "planner_max_vertices",
+                                                   "energy", "seed")}
     feasibility_config = {k: getattr(config, k) for k in ("chunk_size", "ik_restarts", "motion_time_limit_s",
                                                           "seed")}
     clearing_config = {k: getattr(config, k) for k in ("clearing_scenes", "clearing_max_looks", "clearing_layout",
