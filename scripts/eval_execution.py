@@ -105,6 +105,27 @@ def run_table(db_path: Path, seed: int, *, per_table: int, pull_in: bool, noise:
     return report
 
 
+def outcome_baseline(db_path: Path, per_object: int) -> dict:
+    """velvet.execution.grasp_outcome (the floating gripper placed at the stored pose, no arm, no perception)
+    with pull-in on the first ``per_object`` pinch grasps of each object: what the gripper model holds."""
+    from velvet.execution.config import GraspTestConfig
+    from velvet.execution.grasp_test import grasp_outcome
+
+    out = {}
+    with ModelDatabase.open(db_path, readonly=True) as db:
+        jobs = {name: (db.get_object(name).mesh, db.grasps(name, flavour="pinch")[:per_object])
+                for name in object_names()}
+    for name, (mesh, grasps) in jobs.items():
+        rows = []
+        for grasp in grasps:
+            outcome = grasp_outcome(mesh, grasp.T_object_gripper, grasp.alpha_rad,
+                                    config=GraspTestConfig(pull_in=True, shake_cycles=0), name=name)
+            rows.append({"grasp_id": grasp.id, "success": outcome.success, "reason": outcome.reason})
+            log.info("outcome %s grasp %d: %s", name, grasp.id, outcome.reason or "held")
+        out[name] = {"tested": len(rows), "held": sum(r["success"] for r in rows), "grasps": rows}
+    return out
+
+
 def summarise(tables: list[dict]) -> dict:
     objects = sum(len(t["objects"]) for t in tables)
     retrieved = sum(len(t["retrieved"]) for t in tables)
@@ -149,6 +170,9 @@ def main() -> int:
     parser.add_argument("--grasps", type=int, default=GRASPS_PER_OBJECT, help="pinch grasps planned per object")
     parser.add_argument("--out", type=Path, default=ROOT / "docs/results/eval_execution.json")
     parser.add_argument("--conditions", default="pull_in,pull_in_noise,no_pull_in_noise")
+    parser.add_argument("--outcomes-only", type=int, default=None, metavar="K",
+                        help="only run the grasp-outcome baseline on K pinch grasps per object (into the work folder; "
+                             "the next evaluation run includes it)")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     for noisy in ("velvet.execution.motion", "velvet.execution.kinematics", "velvet.recognition"):
@@ -159,6 +183,10 @@ def main() -> int:
     load_start = os.getloadavg()
     started = time.perf_counter()
     built = build_database(db_path, grasps=args.grasps, views=TRAINING_VIEWS, seed=0)
+    if args.outcomes_only is not None:
+        atomic_write_json(args.work / "outcomes.json", {"per_object": args.outcomes_only, "loadavg": os.getloadavg(),
+                                                        "objects": outcome_baseline(db_path, args.outcomes_only)})
+        return 0
     conditions = {"pull_in": (True, False), "pull_in_noise": (True, True), "no_pull_in_noise": (False, True)}
     chosen = [c for c in args.conditions.split(",") if c]
     partial = args.work / f"tables_{tables}_{args.objects_per_table}.json"
@@ -183,7 +211,10 @@ def main() -> int:
                                                                                   else "partial"),
         "tables": tables, "objects_per_table": args.objects_per_table, "grasps_per_object": args.grasps,
         "training_views": TRAINING_VIEWS, "noise": {"m": NOISE_M, "deg": math.degrees(NOISE_RAD)},
-        "database_built": built, "results": results, "runs": runs,
+        "database_built": built, "results": results,
+        "grasp_outcome_baseline": json.loads((args.work / "outcomes.json").read_text())
+        if (args.work / "outcomes.json").exists() else None,
+        "runs": runs,
         "loadavg_start": list(load_start), "loadavg_end": list(os.getloadavg()), "cpu_count": os.cpu_count(),
         "python": platform.python_version(), "seconds": time.perf_counter() - started,
         "notes": "objects drawn per seed from the five paper objects; success = released over the bin area and "

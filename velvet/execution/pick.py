@@ -90,7 +90,8 @@ class PickConfig:
     Attributes:
         pull_in: run the pull-in after contact (the paper's strategy).
         flavour: use only grasps of this flavour (``"pinch"`` / ``"envelope"``), None: all.
-        max_candidates: grasps tried per object per look, in ranked order (each costs an IK search).
+        max_candidates: grasps tried per object per look, in ranked order (an unreachable one is refused in
+            ~1 ms by the reach test, one in collision costs an IK search of ~0.1-0.3 s).
         pose_noise_m / pose_noise_rad: the executor's grasp pose is perturbed by exactly this much (a
             translation of this length and a rotation of this angle about random directions in the gripper
             frame, drawn per candidate): issue 11's 1 cm / 5 deg experiments. 0: the ranked pose.
@@ -120,7 +121,7 @@ class PickConfig:
 
     pull_in: bool = True
     flavour: str | None = None
-    max_candidates: int = 12
+    max_candidates: int = 30
     pose_noise_m: float = 0.0
     pose_noise_rad: float = 0.0
     pregrasp_distance_m: float = 0.10
@@ -136,7 +137,7 @@ class PickConfig:
     look_target_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     settle_s: float = 0.3
     ik: IKConfig = field(default_factory=IKConfig)
-    motion: MotionConfig = field(default_factory=lambda: MotionConfig(time_limit_s=3.0))
+    motion: MotionConfig = field(default_factory=MotionConfig)
     collision: CollisionConfig = field(default_factory=CollisionConfig)
     linear_step_m: float = 0.01
     recognition: object | None = None
@@ -724,7 +725,8 @@ class PickSession:
             return attempt(False, "no_contact", "the fingers stalled without touching the object", pull)
         T_gripper_object = invert(g.T_world_gripper()) @ obj.pose()
         others = self._bodies(without=[body])
-        lift_checker = self._checker(obstacles=others, attached=[body], attached_may_touch=[self.cell.table_id])
+        # the straight lift may graze a neighbour the object stands (or was pushed) next to; the carry may not
+        lift_checker = self._checker(obstacles=others, attached=[body], attached_may_touch=others)
         T_now = self.arm.T_world_base @ fk_gripper(self.arm.config, self.arm.joint_positions())
         T_up = T_now.copy()
         T_up[2, 3] += c.lift_m
