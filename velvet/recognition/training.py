@@ -112,8 +112,27 @@ class _NodeBuilder:
             self.views[best].append(view_id)
 
 
-def _graph_edges(points: np.ndarray, views: list[list[int]], radius_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Edges between nodes closer than ``radius_m`` that share a training view."""
+def _visible_in_views(points: np.ndarray, renders: list, tolerance_m: float) -> np.ndarray:
+    """(N, V) bool: node n lies on the surface the model shows in view v (inside the image, at the rendered
+    depth there), whether or not its keypoint was detected in that view."""
+    visible = np.zeros((len(points), len(renders)), dtype=bool)
+    for v, (camera, T_object_camera, model_depth) in enumerate(renders):
+        points_camera = geometry.transform_points(geometry.invert(T_object_camera), points)
+        uv, z = camera.project(points_camera)
+        inside = np.isfinite(uv).all(axis=1) & (z > 0)
+        col = np.clip(np.rint(uv[:, 0]), 0, camera.width - 1).astype(np.int64)
+        row = np.clip(np.rint(uv[:, 1]), 0, camera.height - 1).astype(np.int64)
+        inside &= (uv[:, 0] > -0.5) & (uv[:, 0] < camera.width - 0.5) & (uv[:, 1] > -0.5) & \
+            (uv[:, 1] < camera.height - 0.5)
+        rendered = np.where(inside, model_depth[row, col], 0.0)
+        visible[:, v] = inside & (rendered > 0) & (np.abs(rendered - z) < tolerance_m)
+    return visible
+
+
+def _graph_edges(points: np.ndarray, views: list[list[int]], radius_m: float,
+                 visible: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Edges between nodes closer than ``radius_m`` that are seen together in a training view: both detected
+    there, or (``visible``, (N, V)) both on the surface the view shows."""
     from scipy.spatial import cKDTree
 
     if len(points) < 2:
@@ -125,6 +144,8 @@ def _graph_edges(points: np.ndarray, views: list[list[int]], radius_m: float) ->
     seen = np.zeros((len(points), n_views), dtype=bool)
     for node, node_views in enumerate(views):
         seen[node, node_views] = True
+    if visible is not None:
+        seen |= visible[:, :n_views]
     together = (seen[pairs[:, 0]] & seen[pairs[:, 1]]).any(axis=1)
     pairs = np.sort(pairs[together], axis=1)
     order = np.lexsort((pairs[:, 1], pairs[:, 0]))
@@ -140,7 +161,8 @@ def train_feature_model(name: str, mesh: Mesh, views: list[TrainingView], *,
 
     Per view: keypoints on the object's pixels (:func:`object_pixels`), lifted with the measured depth
     into the object frame with a covariance from the depth noise model; merged across views into nodes
-    (nearby and similar descriptors); edges between nearby nodes seen together.
+    (nearby and similar descriptors); edges between nearby nodes seen together: both on the surface one view
+    shows (a keypoint is often detected in one view only, so co-detection alone would miss most pairs).
     Raises RecognitionError when no view shows enough of the object or no feature was found.
     """
     from ..tsdf.cleanup import decimate
@@ -150,8 +172,9 @@ def train_feature_model(name: str, mesh: Mesh, views: list[TrainingView], *,
     builder = _NodeBuilder(config, binary=config.features.detector == "orb")
     used = 0
     features_total = 0
+    renders = []  # (camera, T_object_camera, rendered model depth) of every used view, for co-visibility
     for view in views:
-        mask, _ = object_pixels(render_mesh, view, tolerance_m=config.object_depth_tolerance_m)
+        mask, model_depth = object_pixels(render_mesh, view, tolerance_m=config.object_depth_tolerance_m)
         if mask.sum() < _MIN_OBJECT_PIXELS:
             log.debug("%s: view %d shows %d object pixels, skipped", name, view.index, int(mask.sum()))
             continue
@@ -168,6 +191,7 @@ def train_feature_model(name: str, mesh: Mesh, views: list[TrainingView], *,
         points_object = geometry.transform_points(view.T_object_camera, points_camera)
         covariances_object = R[None] @ covariances_camera @ R.T[None]
         builder.add_view(used, points_object, covariances_object, keypoints.descriptors)
+        renders.append((view.camera, np.asarray(view.T_object_camera), model_depth.astype(np.float32)))
         if recorder.enabled:
             recorder.set_frame(view.index)
             recorder.points2d(f"train/{name}/image/keypoints", keypoints.uv)
@@ -188,7 +212,8 @@ def train_feature_model(name: str, mesh: Mesh, views: list[TrainingView], *,
     for new, old in enumerate(keep):
         descriptors.extend(builder.descriptors[old])
         descriptor_node.extend([new] * len(builder.descriptors[old]))
-    edges, lengths = _graph_edges(points, views_kept, config.edge_radius_m)
+    visible = _visible_in_views(points, renders, config.object_depth_tolerance_m)
+    edges, lengths = _graph_edges(points, views_kept, config.edge_radius_m, visible)
     model = FeatureModel(
         name=name, detector=config.features.detector, points_object=points, covariances=covariances,
         view_counts=counts[keep], descriptors=np.ascontiguousarray(np.stack(descriptors)),
