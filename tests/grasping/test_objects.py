@@ -27,6 +27,12 @@ PLANE_TOLERANCE_M = 1e-5
 #: Measured: p90 0.42, p99 0.54.
 ENERGY_P90 = 0.5
 ENERGY_P99 = 1.0
+#: The velvet energy adds the friction-cone term (6 per radian) on surface normals: the grid's
+#: gradient smooths the distance field's kink over about a voxel at the box's edges, so the normals
+#: of contacts within ~3 mm of an edge differ by tens of degrees there. Measured on the same states
+#: (p50 / p90 / p99): 0.26 / 1.40 / 6.1; away from edges the two agree like Eq. 1's.
+VELVET_ENERGY_P50 = 0.5
+VELVET_ENERGY_P90 = 2.0
 
 
 def _shell_points(geometry, rng, n):
@@ -84,12 +90,13 @@ def test_points_beyond_the_grid_are_flagged(sphere):
     assert valid.tolist() == [False, True]
 
 
-def test_grid_energy_tracks_the_exact_energy_on_legal_states():
+@pytest.mark.parametrize("energy", ["paper", "velvet"])
+def test_grid_energy_tracks_the_exact_energy_on_legal_states(energy):
     from velvet.grasping.planner import GraspProblem, PlannerConfig, _base_frames
 
     tm = trimesh.creation.box(extents=(0.06, 0.08, 0.12))
     geometry = prepare_object(Mesh(tm.vertices, tm.faces), name="box")
-    problem = GraspProblem(geometry, "envelope", PlannerConfig())
+    problem = GraspProblem(geometry, "envelope", PlannerConfig(energy=energy))
     rng = np.random.default_rng(0)
     n = 6000
     problem.set_bases(_base_frames(geometry, rng.integers(len(geometry.mesh.vertices), size=n), 0.95))
@@ -102,8 +109,12 @@ def test_grid_energy_tracks_the_exact_energy_on_legal_states():
     near = exact <= 40.0
     assert near.sum() >= 50
     error = np.abs(problem.energy(states, chains) - exact)[near]
-    assert np.percentile(error, 90) <= ENERGY_P90
-    assert np.percentile(error, 99) <= ENERGY_P99
+    if energy == "paper":
+        assert np.percentile(error, 90) <= ENERGY_P90
+        assert np.percentile(error, 99) <= ENERGY_P99
+    else:
+        assert np.percentile(error, 50) <= VELVET_ENERGY_P50
+        assert np.percentile(error, 90) <= VELVET_ENERGY_P90
 
 
 #: The working copy of a 20k-face sphere simplified to 2k faces stays within this of the full

@@ -74,3 +74,26 @@ def test_unknown_object_is_refused_with_the_names_there(tmp_path, capsys):
     assert code == 2
     err = capsys.readouterr().err
     assert "mug" in err and "small_box" in err
+
+
+def test_plan_verify_stores_simulated_outcomes_and_energy_choice(tmp_path, capsys):
+    db_path = tmp_path / "models.db"
+    _database(db_path)
+    report = tmp_path / "plan.json"
+    code = main(["plan", "--db", str(db_path), "--object", "small_box", "--flavor", "pinch", "--count", "3",
+                 "--verify", "1", "--energy", "paper", "--report", str(report), *FAST])
+    assert code == 0
+    data = json.loads(report.read_text())
+    verified = data["objects"]["small_box"]["verified"]
+    assert verified["pinch"]["tested"] == 1 and verified["pinch"]["held"] in (0, 1)
+    config = json.loads((tmp_path / "plan.json.config.json").read_text())
+    assert config["config"]["energy"] == "paper"
+    with ModelDatabase.open(db_path, readonly=True) as db:
+        stored = db.grasps("small_box")
+        with_outcome = [g for g in stored if g.outcome is not None]
+        # The lowest-energy grasp carries its outcome; the others none.
+        assert len(with_outcome) == 1
+        assert with_outcome[0].energy == min(g.energy for g in stored)
+        assert with_outcome[0].outcome["success"] == bool(verified["pinch"]["held"])
+    assert "lowest-energy grasps hold in simulation" in capsys.readouterr().out
+    assert main(["plan", "--db", str(db_path), "--object", "small_box", "--verify", "-1"]) == 2

@@ -16,8 +16,9 @@ from velvet.grasping.objects import prepare_object
 from velvet.grasping.planner import GraspProblem, PlannerConfig, plan_grasps
 from velvet.mesh import Mesh
 
-#: Small budgets keep the module near 40 s on 2 cores; the checks hold for any budget.
-TEST_CONFIG = PlannerConfig(annealing=AnnealingConfig(steps=150), chains_per_round=96)
+#: Small budgets keep the module near 40 s on 2 cores; the checks hold for any budget. Algorithm 1
+#: with the paper's Eq. 1 (the energy checks below are Eq. 1's; velvet's energy: test_velvet_energy.py).
+TEST_CONFIG = PlannerConfig(annealing=AnnealingConfig(steps=150), chains_per_round=96, energy="paper")
 #: Float slack on angle / box checks (the states are exact; transforms are float64 products).
 ANGLE_SLACK_RAD = 1e-9
 #: Independent collision check: samples this far apart on the boxes shrunk by the tolerance.

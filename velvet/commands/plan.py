@@ -18,6 +18,7 @@ import numpy as np
 from ..errors import DatabaseError, PlanningError
 from ..fileio import StagedOutputs, config_path_for, json_bytes, to_jsonable
 from ..grasping.annealing import AnnealingConfig
+from ..grasping.energy import ENERGIES
 from ..grasping.planner import FLAVOURS, MODES, PlannerConfig, PlanningResult, split_counts, plan_grasps
 from ..mesh import Mesh
 from ..progress import track
@@ -43,9 +44,10 @@ def register(subparsers, parents) -> None:
     parser = subparsers.add_parser(
         "plan", parents=parents, help=COMMANDS["plan"],
         description=(
-            "Plan grasps for the Velvet Fingers gripper (energy of Eq. 1 minimised by simulated annealing over "
-            "wrist distance, roll, pitch and opening, Algorithm 1 with Table I defaults) for one or more objects of "
-            "a model database and store them there, replacing that object's grasps of the planned flavours. "
+            "Plan grasps for the Velvet Fingers gripper (a contact energy, velvet's or the paper's Eq. 1, minimised "
+            "by simulated annealing over wrist distance, roll, pitch and opening, Algorithm 1 with Table I defaults) "
+            "for one or more objects of a model database and store them there, replacing that object's grasps of "
+            "the planned flavours; --verify N tests the N best per flavour in simulation and stores the outcomes. "
             "Writes a JSON report (and its resolved config). Several objects are planned in a process pool."),
     )
     parser.add_argument("--db", type=Path, required=True, metavar="DB", help="the model database file")
@@ -68,6 +70,12 @@ def register(subparsers, parents) -> None:
                         help="JSON report (default: <DB>.plan.json next to the database)")
     parser.add_argument("--json", action="store_true",
                         help="print a one-line JSON summary on stdout instead of the text lines")
+    parser.add_argument("--energy", choices=ENERGIES, default=PlannerConfig.energy,
+                        help="energy minimised: velvet (Eq. 1 recalibrated + a friction-cone term across the fingers) "
+                             "or paper (Eq. 1 as published, for the reproduction; default: %(default)s)")
+    parser.add_argument("--verify", type=int, default=0, metavar="N",
+                        help="close, lift and shake the simulated gripper at the N lowest-energy grasps per flavour "
+                             "(pybullet) and store each outcome with its grasp (default: 0 = none)")
     add_busy_timeout(parser)
     parser.set_defaults(func=run)
 
@@ -150,12 +158,40 @@ def merge_results(name: str, mode: str, parts: list[PlanningResult]) -> Planning
                           seconds=sum(p.seconds for p in parts))
 
 
+def verify_grasps(mesh: Mesh, name: str, result: PlanningResult, n: int, *, seed: int) -> dict:
+    """{index into result.grasps: outcome dict} of the simulated closing-and-lift test
+    (velvet.execution.grasp_test) on the ``n`` lowest-energy grasps per flavour."""
+    from ..execution.grasp_test import grasp_outcome
+
+    chosen = []
+    for flavour in FLAVOURS:
+        of_flavour = [k for k, g in enumerate(result.grasps) if g.flavour == flavour]
+        chosen += sorted(of_flavour, key=lambda k: result.grasps[k].energy)[:n]
+    outcomes = {}
+    for k in track(chosen, description=f"verifying {name}", total=len(chosen), unit="grasp"):
+        g = result.grasps[k]
+        outcomes[k] = grasp_outcome(mesh, g.T_object_gripper, g.alpha_rad, name=name, seed=seed).to_dict()
+    return outcomes
+
+
+def _verification_summary(result: PlanningResult, ids: list[int], outcomes: dict) -> dict:
+    """{flavour: {tested, held}} of the verified grasps."""
+    flavour_of = {grasp_id: g.flavour for grasp_id, g in zip(ids, result.grasps)}
+    summary: dict[str, dict] = {}
+    for grasp_id, outcome in outcomes.items():
+        entry = summary.setdefault(flavour_of[grasp_id], {"tested": 0, "held": 0})
+        entry["tested"] += 1
+        entry["held"] += int(bool(outcome.get("success")))
+    return summary
+
+
 def _check_arguments(args: argparse.Namespace) -> None:
     at_least(args.count, "--count", 1, "0 would plan nothing and delete the stored grasps (remove an object's "
              "grasps with `velvet db remove` or re-plan with a positive count)")
     at_least(args.workers, "--workers", 1)
     at_least(args.steps, "--steps", 1)
     at_least(args.max_vertices, "--max-vertices", 1, "0 would try no vertex and replace the stored grasps with none")
+    at_least(args.verify, "--verify", 0)
     check_seed(args.seed)
 
 
@@ -195,7 +231,7 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
     _check_arguments(args)
     timeout_s = busy_timeout(args)
     config = PlannerConfig(grasps_per_flavour=args.count, max_vertices=args.max_vertices,
-                           annealing=replace(AnnealingConfig(), steps=args.steps))
+                           annealing=replace(AnnealingConfig(), steps=args.steps), energy=args.energy)
     report_path = args.report or args.db.with_name(args.db.name + ".plan.json")
     started = time.perf_counter()
     with ModelDatabase.open(args.db, create=False, readonly=True) as db:
@@ -231,11 +267,15 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
         "failed": failures,
     }
     planner_config = {"config": to_jsonable(config), "mode": args.flavour, "seed": args.seed}
+    # the simulated tests take seconds per grasp: run before the database is locked for writing
+    tested = {name: verify_grasps(meshes[name], name, result, args.verify, seed=args.seed)
+              for name, result in results.items()} if args.verify else {}
     with StagedOutputs() as outputs:
         # written beside their targets before the database changes: a full disk stops here
         outputs.add(report_path, json_bytes(report), reserve=REPORT_RESERVE_BYTES_PER_OBJECT * (1 + len(results)))
         outputs.add(config_path_for(report_path), json_bytes({"type": type(config).__name__, "config": config}))
         stored = {}
+        verified: dict[str, dict] = {}
         if results:
             with ModelDatabase.open(args.db, create=False, busy_timeout_s=timeout_s) as db:
                 for name, result in list(results.items()):
@@ -253,8 +293,14 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
                         del results[name]
                         continue
                     stored[name] = len(ids)
+                    if name in tested:  # simulated before the database was opened for writing
+                        outcomes = {ids[k]: outcome for k, outcome in tested[name].items()}
+                        db.set_grasp_outcomes(name, outcomes)
+                        verified[name] = _verification_summary(result, ids, outcomes)
         # the report says what was stored (an object refused above leaves the list)
-        report["objects"] = {name: {**r.report(), "stored": stored[name]} for name, r in results.items()}
+        report["objects"] = {name: {**r.report(), "stored": stored[name],
+                                    **({"verified": verified[name]} if name in verified else {})}
+                             for name, r in results.items()}
         report["failed"] = failures
         outputs.rewrite(report_path, json_bytes(report))
         outputs.commit()
@@ -271,6 +317,8 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
     for name, result in results.items():
         found = ", ".join(f"{result.count(f)} {f}" for f in counts)
         print(f"{name}: {found} grasps stored ({result.seconds:.1f} s)")
+        for flavour, summary in verified.get(name, {}).items():
+            print(f"  {flavour}: {summary['held']} of the {summary['tested']} lowest-energy grasps hold in simulation")
         for reason in result.reasons:
             print(f"  {reason}")
     for name, message in failures.items():

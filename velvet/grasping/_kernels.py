@@ -5,7 +5,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["trilinear", "grid_closest_points", "state_transforms", "grid_contact_energy",
+__all__ = ["trilinear", "grid_closest_points", "state_transforms", "grid_contact_energy", "grid_velvet_energy",
            "legal_states_nested"]
 
 
@@ -315,3 +315,102 @@ def legal_states_nested(T, alpha, signs, q, joints, box_signs, box_q, box_joints
                 if not ok:
                     break
         out[m] = ok
+
+
+@numba.njit(cache=True, inline="always")
+def _antipodal_side(mx, my, mz, ux, uy, uz, cone_rad):  # pragma: no cover - compiled
+    """Angle (rad) by which the surface normal (mx, my, mz) lies outside the friction cone about u."""
+    c = mx * ux + my * uy + mz * uz
+    c = min(1.0, max(-1.0, c))
+    return max(0.0, np.arccos(c) - cone_rad)
+
+
+@numba.njit(cache=True)
+def grid_velvet_energy(T, alpha, signs, q, joints, normals_q, pair_plus, pair_minus, values, origin, inv_voxel,
+                       inv_scale, alignment_weight, cone_rad, antipodal_weight, touch_epsilon,
+                       out):  # pragma: no cover - compiled
+    """The velvet energy (velvet.grasping.energy.velvet_energy) of M states on the signed-distance grid.
+
+    Arguments as :func:`grid_contact_energy`, plus ``pair_plus`` / ``pair_minus`` (P,) contact
+    indices of the opposing pairs, the alignment weight, the friction cone's half angle (rad) and
+    the antipodal weight (per radian outside the cone). Surface normals at the closest points are
+    the grid's normalised gradient (beyond the grid: -o / |o|).
+    """
+    nx_, ny_, nz_ = values.shape
+    n_c = signs.shape[0]
+    qx = np.empty(n_c)
+    qy = np.empty(n_c)
+    qz = np.empty(n_c)
+    mx = np.empty(n_c)
+    my = np.empty(n_c)
+    mz = np.empty(n_c)
+    for m in range(T.shape[0]):
+        a = alpha[m]
+        cp = np.cos(a)
+        sp = np.sin(a)
+        total = 0.0
+        for k in range(n_c):
+            x, y, z = _to_object(T, m, signs[k], sp, cp, q, joints, k)
+            ok, d, gx, gy, gz = _sample_gradient(values, origin, inv_voxel, x, y, z)
+            norm = np.sqrt(gx * gx + gy * gy + gz * gz)
+            if ok and norm > 0.0:
+                gx /= norm
+                gy /= norm
+                gz /= norm
+                ox = -d * gx
+                oy = -d * gy
+                oz = -d * gz
+                mx[k] = gx
+                my[k] = gy
+                mz[k] = gz
+            else:
+                cx = min(max(x, origin[0]), origin[0] + (nx_ - 1) / inv_voxel)
+                cy = min(max(y, origin[1]), origin[1] + (ny_ - 1) / inv_voxel)
+                cz = min(max(z, origin[2]), origin[2] + (nz_ - 1) / inv_voxel)
+                ok, dc, gx, gy, gz = _sample_gradient(values, origin, inv_voxel, cx, cy, cz)
+                norm = np.sqrt(gx * gx + gy * gy + gz * gz)
+                if norm > 0.0:
+                    dc /= norm
+                ox = cx - dc * gx - x
+                oy = cy - dc * gy - y
+                oz = cz - dc * gz - z
+                on = np.sqrt(ox * ox + oy * oy + oz * oz) + 1e-300
+                mx[k] = -ox / on
+                my[k] = -oy / on
+                mz[k] = -oz / on
+            qx[k] = x + ox
+            qy[k] = y + oy
+            qz[k] = z + oz
+            dist = np.sqrt(ox * ox + oy * oy + oz * oz)
+            if dist > touch_epsilon:
+                sg = signs[k]
+                if sg == 0:
+                    nx = normals_q[k, 0]
+                    ny = normals_q[k, 1]
+                else:
+                    sn = sp * sg
+                    nx = cp * normals_q[k, 0] - sn * normals_q[k, 1]
+                    ny = sn * normals_q[k, 0] + cp * normals_q[k, 1]
+                nz = normals_q[k, 2]
+                wx = T[m, 0, 0] * nx + T[m, 0, 1] * ny + T[m, 0, 2] * nz
+                wy = T[m, 1, 0] * nx + T[m, 1, 1] * ny + T[m, 1, 2] * nz
+                wz = T[m, 2, 0] * nx + T[m, 2, 1] * ny + T[m, 2, 2] * nz
+                cos = (wx * ox + wy * oy + wz * oz) / dist
+                total += alignment_weight * (1.0 - cos)
+            total += dist * inv_scale
+        for p in range(pair_plus.shape[0]):
+            i = pair_plus[p]
+            j = pair_minus[p]
+            ux = qx[i] - qx[j]
+            uy = qy[i] - qy[j]
+            uz = qz[i] - qz[j]
+            un = np.sqrt(ux * ux + uy * uy + uz * uz)
+            if un > touch_epsilon:
+                ux /= un
+                uy /= un
+                uz /= un
+                total += antipodal_weight * (_antipodal_side(mx[i], my[i], mz[i], ux, uy, uz, cone_rad)
+                                             + _antipodal_side(mx[j], my[j], mz[j], -ux, -uy, -uz, cone_rad))
+            else:  # both contacts meet the surface at one point: no grip across the object
+                total += antipodal_weight * 2.0 * (0.5 * np.pi - cone_rad)
+        out[m] = total

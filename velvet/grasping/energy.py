@@ -12,15 +12,28 @@ most 15 mm (pinch) or 12 mm (envelope) when aligned, and rejects one that is 2 c
 (E = 26.7 pinch, 33.3 envelope) whatever its alignment: E_max then means "within about a finger
 thickness of touching". GraspIt's CONTACT_ENERGY has the same shape with s = 50 mm, averaged over
 contacts; with that weighting E_max = 20 would accept contacts a metre away.
+
+The planner's default is the velvet energy (:class:`VelvetEnergyConfig`, :func:`velvet_energy`):
+Eq. 1 with the alignment weighed as much as a few millimetres, plus a friction-cone term that asks
+the surface normals at opposing contacts to lie within atan(mu) of the axis between them (what
+Eq. 1 lacks: it accepts fingertips resting splayed on one face). ``PlannerConfig(energy="paper")``
+keeps Eq. 1 as published.
 """
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 
-__all__ = ["DEFAULT_DISTANCE_SCALE_M", "contact_energy_terms", "contact_energy"]
+__all__ = ["DEFAULT_DISTANCE_SCALE_M", "ENERGIES", "VelvetEnergyConfig", "contact_energy_terms", "contact_energy",
+           "antipodal_terms", "distance_field_normals", "velvet_energy"]
+
+#: Energies the planner can minimise: the paper's Eq. 1, or velvet's (Eq. 1 recalibrated plus an
+#: antipodal friction-cone term, see :class:`VelvetEnergyConfig`).
+ENERGIES = ("paper", "velvet")
 
 #: s of Eq. 1 (see the module docstring for why 3 mm).
 DEFAULT_DISTANCE_SCALE_M = 0.003
@@ -68,3 +81,109 @@ def contact_energy(contacts: np.ndarray, normals: np.ndarray,
     closest = closest_points(contacts.reshape(-1, 3)).reshape(contacts.shape)
     alignment, dist = contact_energy_terms(contacts, normals, closest, distance_scale_m=distance_scale_m)
     return (alignment + dist / distance_scale_m).sum(axis=-1)
+
+
+@dataclass(frozen=True)
+class VelvetEnergyConfig:
+    """The velvet energy: Eq. 1 with recalibrated weights plus a friction-cone (antipodal) term.
+
+        E = sum_c ( w_a (1 - n_c . o_c / |o_c|) + |o_c| / s )
+            + w_f sum_(i, j) ( max(0, angle(m_i, u_ij) - atan mu) + max(0, angle(m_j, -u_ij) - atan mu) )
+
+    (i, j) are the opposing contact pairs (same place on the plus and the minus finger), q their
+    closest surface points, u_ij = (q_i - q_j) / |q_i - q_j| the grasp axis and m the outward surface
+    normals at q. A pair squeezes the object only if both surface normals lie in the friction cone
+    about that axis; the paper's energy never asks for it (on box_flat its best pinches rest splayed
+    fingertips on one face, which needs mu >= cot alpha ~ 1.15 to lift, issue 15).
+
+    Attributes:
+        distance_scale_m: s (5 mm instead of 3 mm: with w_a it lets the alignment weigh as much as a
+            few millimetres, where at 3 mm it was 2-12 % of the energy).
+        alignment_weight: w_a (4: a contact 41 deg off its normal costs as much as 5 mm of distance).
+        friction_mu: mu of the cone (0.5, below the simulated belt-object 0.8 for a margin: the
+            cone half-angle is 26.6 deg).
+        antipodal_weight: w_f per radian outside the cone (6: fingertips splayed on one face, 63 deg
+            outside on both sides, add 13 of E_max = 20; an antipodal pair adds 0).
+        palm_lift_m: the envelope's palm contact sits this far above the proximal joints' height
+            (None: the belt inset, i.e. the belt surface of the open fingers' roots, the deepest an
+            object can reach between them; the paper's contact at the joint height is 12-14 mm below
+            anything the box or the ball can touch and supplied half of every envelope energy).
+    """
+
+    distance_scale_m: float = 0.005
+    alignment_weight: float = 4.0
+    friction_mu: float = 0.5
+    antipodal_weight: float = 6.0
+    palm_lift_m: float | None = None
+
+    def __post_init__(self) -> None:
+        from ..errors import ConfigError
+
+        if self.distance_scale_m <= 0 or self.alignment_weight < 0 or self.friction_mu < 0 \
+                or self.antipodal_weight < 0:
+            raise ConfigError("VelvetEnergyConfig: distance_scale_m must be > 0, the weights and mu >= 0")
+
+    @property
+    def cone_rad(self) -> float:
+        """Friction cone half-angle atan(mu), radians."""
+        return math.atan(self.friction_mu)
+
+
+def antipodal_terms(closest: np.ndarray, surface_normals: np.ndarray, pairs: np.ndarray, *,
+                    cone_rad: float) -> np.ndarray:
+    """(..., P) radians by which each opposing pair's surface normals leave the friction cone (summed
+    over its two sides; see :class:`VelvetEnergyConfig`).
+
+    Args:
+        closest: (..., C, 3) closest surface points of the contacts.
+        surface_normals: (..., C, 3) outward unit surface normals there.
+        pairs: (P, 2) contact indices (plus finger, minus finger).
+    """
+    qi, qj = closest[..., pairs[:, 0], :], closest[..., pairs[:, 1], :]
+    mi, mj = surface_normals[..., pairs[:, 0], :], surface_normals[..., pairs[:, 1], :]
+    u = qi - qj
+    length = np.linalg.norm(u, axis=-1)
+    unit = np.divide(u, length[..., None], out=np.zeros_like(u), where=length[..., None] > TOUCH_EPSILON_M)
+    side_i = np.arccos(np.clip(np.einsum("...i,...i->...", mi, unit), -1.0, 1.0))
+    side_j = np.arccos(np.clip(-np.einsum("...i,...i->...", mj, unit), -1.0, 1.0))
+    terms = np.maximum(side_i - cone_rad, 0.0) + np.maximum(side_j - cone_rad, 0.0)
+    return np.where(length > TOUCH_EPSILON_M, terms, 2.0 * (0.5 * math.pi - cone_rad))
+
+
+def distance_field_normals(points: np.ndarray, closest: np.ndarray, face_normals: np.ndarray) -> np.ndarray:
+    """(..., 3) outward unit normals of the distance field at (..., 3) points: the direction from the
+    closest point to the point (its opposite inside), the face normal where the point touches.
+
+    At an edge or a corner the closest triangle's normal is one of several; the distance field's
+    direction is unique there and is what the planner's distance grid approximates (its gradient).
+    """
+    o = np.asarray(points, dtype=np.float64) - closest
+    length = np.linalg.norm(o, axis=-1, keepdims=True)
+    direction = np.divide(o, length, out=np.zeros_like(o), where=length > TOUCH_EPSILON_M)
+    outside = np.einsum("...i,...i->...", direction, face_normals)[..., None] >= 0.0
+    direction = np.where(outside, direction, -direction)
+    return np.where(length > TOUCH_EPSILON_M, direction, face_normals)
+
+
+def velvet_energy(contacts: np.ndarray, normals: np.ndarray,
+                  closest_points_and_normals: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+                  pairs: np.ndarray, *, config: VelvetEnergyConfig = VelvetEnergyConfig()) -> np.ndarray:
+    """The velvet energy (:class:`VelvetEnergyConfig`) of a batch of states.
+
+    Args:
+        contacts / normals: (..., C, 3) contact points and outward unit contact normals, object frame.
+        closest_points_and_normals: maps (N, 3) points to their closest surface points and the
+            outward unit surface normals there (e.g. :meth:`ObjectGeometry.closest_points_and_normals`).
+        pairs: (P, 2) indices of the opposing contacts (plus finger, minus finger).
+
+    Returns:
+        (...,) energies (dimensionless, >= 0).
+    """
+    contacts = np.asarray(contacts, dtype=np.float64)
+    closest, face_normals = closest_points_and_normals(contacts.reshape(-1, 3))
+    closest = closest.reshape(contacts.shape)
+    surface_normals = distance_field_normals(contacts, closest, face_normals.reshape(contacts.shape))
+    alignment, dist = contact_energy_terms(contacts, normals, closest)
+    energy = (config.alignment_weight * alignment + dist / config.distance_scale_m).sum(axis=-1)
+    antipodal = antipodal_terms(closest, surface_normals, np.asarray(pairs), cone_rad=config.cone_rad)
+    return energy + config.antipodal_weight * antipodal.sum(axis=-1)

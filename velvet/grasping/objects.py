@@ -3,7 +3,7 @@
 :func:`prepare_object` checks and repairs a mesh (trimesh) and builds an :class:`ObjectGeometry`:
 open3d's RaycastingScene for exact closest points (the energy) and unsigned distances, the mesh's
 generalised winding number (velvet.grasping.winding) for inside/outside, and a signed-distance grid
-(occupancy + Euclidean distance transform) for the fast legality tests of annealing. All
+(exact distances signed by the winding number) for the fast legality tests of annealing. All
 coordinates are metres in the object frame.
 
 Inside/outside never comes from open3d's ``compute_occupancy`` / ``compute_signed_distance``: they
@@ -51,12 +51,6 @@ class ObjectGeometryConfig:
             the annealing's energy reads closest points from the grid (see
             :meth:`ObjectGeometry.grid_closest_points`), and a contact 4 cm off alone adds 13 of the
             E_max = 20; contacts beyond the grid fall back to open3d.
-        sdf_exact_band_voxels: voxels closer to the surface than this many voxel sizes get the exact
-            distance to the mesh (open3d) instead of the distance transform's voxel-accurate one; 2.5
-            covers every trilinear cell that straddles the surface.
-        sdf_exact_outside_m: outside voxels up to this far from the surface get the exact distance
-            too (3 cm: where the energy's contacts search, a contact 3 cm off adds 10 to E; beyond
-            it the transform's error of up to about a voxel is 1 in E per contact at s = 3 mm).
         support_plane: the object rests on a table at its lowest point (the scan's object frame: z up,
             base on the table); grasps must not put the gripper below that plane.
         planning_faces: a (repaired) mesh with more faces is simplified to about this many (open3d
@@ -79,8 +73,6 @@ class ObjectGeometryConfig:
     sdf_voxel_m: float = 0.003
     sdf_max_voxels: int = 2_000_000
     sdf_margin_m: float = 0.04
-    sdf_exact_band_voxels: float = 2.5
-    sdf_exact_outside_m: float = 0.03
     support_plane: bool = True
     planning_faces: int = 20_000
     max_simplification_error_m: float = 0.001
@@ -219,6 +211,16 @@ class ObjectGeometry:
         result = self._scene.compute_closest_points(o3d.core.Tensor(points), nthreads=self.nthreads)
         return result["points"].numpy().astype(np.float64)
 
+    def closest_points_and_normals(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) closest points on the mesh to (N, 3) query points and (N, 3) the outward unit
+        normals of the triangles they lie on (open3d RaycastingScene)."""
+        import open3d as o3d
+
+        points = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
+        self.closest_point_queries += len(points)
+        result = self._scene.compute_closest_points(o3d.core.Tensor(points), nthreads=self.nthreads)
+        return result["points"].numpy().astype(np.float64), result["primitive_normals"].numpy().astype(np.float64)
+
     def winding_numbers(self, points: np.ndarray) -> np.ndarray:
         """(N,) generalised winding numbers of (N, 3) points: about 1 inside, 0 outside."""
         if self._winding is None:
@@ -278,8 +280,8 @@ class ObjectGeometry:
 
     def grid_closest_points(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Approximate closest surface points from the signed-distance grid: c = p - sdf(p) g / |g|,
-        with sdf trilinear and g its analytic gradient (the annealing's energy; exact values within
-        ``sdf_exact_outside_m`` outside and ``sdf_exact_band_voxels`` inside).
+        with sdf trilinear and g its analytic gradient (the annealing's energy; the grid holds exact
+        signed distances at its points).
 
         Accuracy (tests/grasping/test_objects.py, 3 mm voxels): on planes exact up to float
         rounding; elsewhere the trilinear error of about voxel^2 / (8 R) on a surface of curvature
@@ -349,13 +351,54 @@ def simplify_for_planning(mesh: Mesh, *, config: ObjectGeometryConfig, name: str
     return simplified, error_m, note
 
 
+#: Grid points of a connected region farther than this many voxels from the surface share one side
+#: of it: a 6-neighbour segment crossing the surface has an end within half a voxel of it (0.5),
+#: plus slack for open3d's float32 distances.
+FAR_REGION_VOXELS = 0.6
+#: Winding numbers evaluated per far region (first, middle and last of its points) and majority-voted.
+FAR_REGION_SAMPLES = 3
+
+
+def grid_signed_distance(scene, tree: WindingTree, grid: np.ndarray, *, nthreads: int = 0
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """Exact unsigned distances and inside/outside of a (nx, ny, nz, 3) regular grid of points.
+
+    The distance is open3d's (every point); the side is the winding number's, evaluated only where
+    it is needed: at points within ``FAR_REGION_VOXELS`` voxels of the surface, and at a few points
+    of each connected region of the others (6-connectivity), which lie wholly on one side. Returns
+    ``(distance (nx, ny, nz) m, inside (nx, ny, nz) bool)``.
+    """
+    import open3d as o3d
+    from scipy import ndimage
+
+    shape = grid.shape[:3]
+    flat = grid.reshape(-1, 3)
+    voxel = float(np.linalg.norm(grid[1, 0, 0] - grid[0, 0, 0])) if shape[0] > 1 else 1.0
+    distance = scene.compute_distance(o3d.core.Tensor(flat.astype(np.float32)), nthreads=nthreads).numpy()
+    distance = distance.astype(np.float64)
+    near = distance <= FAR_REGION_VOXELS * voxel
+    inside = np.zeros(len(flat), dtype=bool)
+    inside[near] = winding_numbers(tree, flat[near], nthreads=nthreads) >= INSIDE_THRESHOLD
+    labels, n_regions = ndimage.label(~near.reshape(shape))
+    labels = labels.reshape(-1)
+    if n_regions:
+        order = np.argsort(labels, kind="stable")
+        starts = np.searchsorted(labels[order], np.arange(1, n_regions + 1))
+        ends = np.searchsorted(labels[order], np.arange(1, n_regions + 1), side="right") - 1
+        picks = np.stack([starts, (starts + ends) // 2, ends], axis=1)[:, :FAR_REGION_SAMPLES]
+        votes = winding_numbers(tree, flat[order[picks.reshape(-1)]], nthreads=nthreads) >= INSIDE_THRESHOLD
+        region_inside = votes.reshape(n_regions, -1).sum(axis=1) * 2 > picks.shape[1]
+        far = labels > 0
+        inside[far] = region_inside[labels[far] - 1]
+    return distance.reshape(shape), inside.reshape(shape)
+
+
 def prepare_object(mesh: Mesh, *, name: str = "object",
                    config: ObjectGeometryConfig = ObjectGeometryConfig(), nthreads: int = 0) -> ObjectGeometry:
     """Repair ``mesh`` (or refuse it), simplify a large one (the planner's working copy, see
     :class:`ObjectGeometryConfig`.planning_faces) and build the query structures for planning."""
     import open3d as o3d
     import trimesh
-    from scipy import ndimage
 
     repaired, repairs = repair_mesh(mesh, config=config, name=name)
     source_faces = len(repaired.faces)
@@ -389,22 +432,11 @@ def prepare_object(mesh: Mesh, *, name: str = "object",
     axes_xyz = [lo[i] + voxel * np.arange(counts[i]) for i in range(3)]
     grid = np.stack(np.meshgrid(*axes_xyz, indexing="ij"), axis=-1)
     tree = build_winding_tree(repaired.vertices, repaired.faces)
-    inside = winding_numbers(tree, grid.reshape(-1, 3), nthreads=nthreads) >= INSIDE_THRESHOLD
-    inside = inside.reshape(tuple(counts))
-    grid = grid.astype(np.float32)
+    distance, inside = grid_signed_distance(scene, tree, grid, nthreads=nthreads)
     if not inside.any():
         raise PlanningError(f"object {name!r}: no {voxel * 1000:.1f} mm voxel lies inside the mesh; the object "
                             "is thinner than the planner's distance grid (set a smaller sdf_voxel_m)")
-    outside_d = ndimage.distance_transform_edt(~inside) * voxel
-    inside_d = ndimage.distance_transform_edt(inside) * voxel
-    # The surface lies between an inside and an outside voxel centre: shift by half a voxel.
-    sdf = np.where(inside, -(inside_d - 0.5 * voxel), outside_d - 0.5 * voxel)
-    # Near the surface (where legality is decided) replace the transform's +-half-voxel estimate by
-    # the exact distance to the mesh, signed by the occupancy.
-    band = (np.abs(sdf) < config.sdf_exact_band_voxels * voxel) | (~inside & (sdf < config.sdf_exact_outside_m))
-    band_points = grid[band]
-    exact = scene.compute_distance(o3d.core.Tensor(band_points), nthreads=nthreads).numpy().astype(np.float64)
-    sdf[band] = np.where(inside[band], -exact, exact)
+    sdf = np.where(inside, -distance, distance)
     support = float(repaired.vertices[:, 2].min()) if config.support_plane else None
     return ObjectGeometry(name=name, mesh=repaired, repairs=repairs, vertex_normals=normals,
                           principal_axes=axes, centroid=centroid, support_z_m=support,

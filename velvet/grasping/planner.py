@@ -1,4 +1,5 @@
-"""Algorithm 1: grasp planning for the Velvet Fingers by simulated annealing of Eq. 1.
+"""Algorithm 1: grasp planning for the Velvet Fingers by simulated annealing of a contact energy
+(PlannerConfig.energy: velvet's, the default, or the paper's Eq. 1).
 
 State of a chain (Table I): x = (d, phi, psi, alpha) around a sampled surface vertex p with outward
 normal n. The chain's base frame B has its origin at p, +y = -n (the approach), +x normal to the
@@ -36,15 +37,16 @@ from ..errors import ConfigError, PlanningError
 from ..mesh import Mesh
 from ..viz import Recorder
 from .annealing import AnnealingConfig, anneal_stream
-from .energy import DEFAULT_DISTANCE_SCALE_M, contact_energy
-from ._kernels import grid_contact_energy, legal_states_nested, state_transforms
-from .energy import TOUCH_EPSILON_M
+from .energy import (DEFAULT_DISTANCE_SCALE_M, ENERGIES, TOUCH_EPSILON_M, VelvetEnergyConfig, contact_energy,
+                     velvet_energy)
+from ._kernels import grid_contact_energy, grid_velvet_energy, legal_states_nested, state_transforms
 from .gripper import (ContactSet, SurfaceSamples, VelvetFingersModel, box_corners, collision_boxes, contact_set,
                       contacts_gripper, link_frames, surface_samples)
 from .objects import ObjectGeometry, ObjectGeometryConfig, prepare_object
 
 __all__ = ["FLAVOURS", "MODES", "STATE_NAMES", "PlannerConfig", "Grasp", "PlanningResult", "GraspProblem",
-           "plan_grasps", "plan_flavour", "split_counts", "grasp_collides", "gripper_transforms"]
+           "plan_grasps", "plan_flavour", "split_counts", "grasp_collides", "gripper_transforms",
+           "planning_contacts", "opposing_pairs", "energy_of_contacts"]
 
 log = logging.getLogger(__name__)
 
@@ -81,8 +83,13 @@ class PlannerConfig:
         rolls: n_J, initial rolls per vertex (paper: 4).
         roll_half_range_rad / pitch_half_range_rad / distance_half_range_m: Table I boxes
             (+-pi/10, +-pi/10, +-0.4 m) around the initial state.
-        energy_max: E_max, largest energy kept (paper: 20), with ``distance_scale_m`` (s of Eq. 1).
-        distance_scale_m: s of Eq. 1 (3 mm, see velvet.grasping.energy).
+        energy: the energy minimised and stored: ``"velvet"`` (default: Eq. 1 recalibrated plus a
+            friction-cone term across opposing contacts, the envelope's palm contact where an
+            object can meet it; ``velvet_energy``) or ``"paper"`` (Eq. 1 as published with
+            ``distance_scale_m`` and the preset contacts of Fig. 2, for the reproduction).
+        energy_max: E_max, largest energy kept (paper: 20), for either energy.
+        distance_scale_m: s of Eq. 1 with ``energy="paper"`` (3 mm, see velvet.grasping.energy).
+        velvet_energy: the weights of ``energy="velvet"``.
         initial_alpha_rad: opening alpha_0 of the initial state per flavour, (pinch, envelope):
             half-open for pinch (the fingertips reach past the sampled point), fully open for
             envelope (the belts face the object, the palm contact a finger thickness behind them).
@@ -123,8 +130,10 @@ class PlannerConfig:
     roll_half_range_rad: float = math.pi / 10
     pitch_half_range_rad: float = math.pi / 10
     distance_half_range_m: float = 0.4
+    energy: str = "velvet"
     energy_max: float = 20.0
     distance_scale_m: float = DEFAULT_DISTANCE_SCALE_M
+    velvet_energy: VelvetEnergyConfig = field(default_factory=VelvetEnergyConfig)
     initial_alpha_rad: tuple[float, float] = (math.pi / 4, 0.0)
     initial_standoff_m: float = 0.01
     max_jump: tuple[float, float, float, float] = (0.05, math.pi / 10, math.pi / 10, math.pi / 4)
@@ -151,6 +160,8 @@ class PlannerConfig:
             raise ConfigError("PlannerConfig.chains_per_round must be at least `rolls`")
         if self.distance_scale_m <= 0 or self.energy_max <= 0:
             raise ConfigError("PlannerConfig: distance_scale_m and energy_max must be positive")
+        if self.energy not in ENERGIES:
+            raise ConfigError(f"PlannerConfig.energy {self.energy!r} is not one of {ENERGIES}")
         if self.energy_model not in ENERGY_MODELS:
             raise ConfigError(f"PlannerConfig.energy_model {self.energy_model!r} is not one of {ENERGY_MODELS}")
         if len(self.max_jump) != len(STATE_NAMES):
@@ -298,6 +309,42 @@ def gripper_reach_m(model: VelvetFingersModel, alpha_rad: float) -> float:
     return reach
 
 
+def planning_contacts(config: PlannerConfig, flavour: str) -> ContactSet:
+    """The contacts the configured energy uses: Fig. 2's preset contacts (``energy="paper"``), or
+    with ``energy="velvet"`` the envelope's palm contact lifted to where an object can meet it
+    (:class:`VelvetEnergyConfig`.palm_lift_m)."""
+    contacts = contact_set(config.gripper, flavour)
+    if config.energy != "velvet":
+        return contacts
+    lift = config.velvet_energy.palm_lift_m
+    lift = config.gripper.belt_inset_m if lift is None else lift
+    points = contacts.points_local.copy()
+    points[contacts.finger_sign == 0, 1] += lift
+    return replace(contacts, points_local=points)
+
+
+def opposing_pairs(contacts: ContactSet) -> np.ndarray:
+    """(P, 2) indices (plus finger, minus finger) of contacts facing each other across the grasp:
+    the minus finger's contact at the mirror image of the plus finger's (finger-local z negated, so
+    the same z in the gripper frame)."""
+    pairs = []
+    minus = np.flatnonzero(contacts.finger_sign < 0)
+    for i in np.flatnonzero(contacts.finger_sign > 0):
+        target = contacts.points_local[i] * np.array([1.0, 1.0, -1.0])
+        j = minus[np.argmin(np.linalg.norm(contacts.points_local[minus] - target, axis=1))]
+        pairs.append((i, j))
+    return np.array(pairs, dtype=np.int64).reshape(-1, 2)
+
+
+def energy_of_contacts(geometry: ObjectGeometry, points: np.ndarray, normals: np.ndarray, pairs: np.ndarray,
+                       config: PlannerConfig) -> np.ndarray:
+    """(...,) exact energies (``config.energy``) of (..., C, 3) object-frame contacts and normals."""
+    if config.energy == "velvet":
+        return velvet_energy(points, normals, geometry.closest_points_and_normals, pairs,
+                             config=config.velvet_energy)
+    return contact_energy(points, normals, geometry.closest_points, distance_scale_m=config.distance_scale_m)
+
+
 class GraspProblem:
     """Energy and legality of gripper states for one object and one flavour (vectorised).
 
@@ -310,7 +357,8 @@ class GraspProblem:
         self.flavour = flavour
         self.config = config
         self.model = config.gripper
-        self.contacts: ContactSet = contact_set(config.gripper, flavour)
+        self.contacts: ContactSet = planning_contacts(config, flavour)
+        self.pairs = opposing_pairs(self.contacts)
         tol = config.collision_tolerance_m
         self._samples = surface_samples(
             config.gripper, spacing_m=config.legality_spacing_m, palm_spacing_m=config.palm_legality_spacing_m,
@@ -352,9 +400,16 @@ class GraspProblem:
         out = np.empty(len(states))
         g = self.geometry
         signs, q, joints = self._contact_arrays
-        grid_contact_energy(T, np.ascontiguousarray(states[:, _ALPHA]), signs, q, joints, self._contact_normals,
-                            g.sdf_values, g.sdf_origin, 1.0 / g.sdf_voxel_m, 1.0 / self.config.distance_scale_m,
-                            TOUCH_EPSILON_M, out)
+        alpha = np.ascontiguousarray(states[:, _ALPHA])
+        if self.config.energy == "velvet":
+            v = self.config.velvet_energy
+            grid_velvet_energy(T, alpha, signs, q, joints, self._contact_normals, self.pairs[:, 0].copy(),
+                               self.pairs[:, 1].copy(), g.sdf_values, g.sdf_origin, 1.0 / g.sdf_voxel_m,
+                               1.0 / v.distance_scale_m, v.alignment_weight, v.cone_rad, v.antipodal_weight,
+                               TOUCH_EPSILON_M, out)
+        else:
+            grid_contact_energy(T, alpha, signs, q, joints, self._contact_normals, g.sdf_values, g.sdf_origin,
+                                1.0 / g.sdf_voxel_m, 1.0 / self.config.distance_scale_m, TOUCH_EPSILON_M, out)
         beyond = np.flatnonzero(np.isnan(out))
         if len(beyond):  # a contact beyond the grid: open3d for those states
             self.exact_fallbacks += len(beyond)
@@ -362,9 +417,9 @@ class GraspProblem:
         return out
 
     def exact_energy(self, states: np.ndarray, chains: np.ndarray) -> np.ndarray:
-        """(M,) Eq. 1 energies with exact closest points (open3d RaycastingScene)."""
+        """(M,) energies (``config.energy``) with exact closest points (open3d RaycastingScene)."""
         p, n = self.contacts_object(states, chains)
-        return contact_energy(p, n, self.geometry.closest_points, distance_scale_m=self.config.distance_scale_m)
+        return energy_of_contacts(self.geometry, p, n, self.pairs, self.config)
 
     def legal(self, states: np.ndarray, chains: np.ndarray) -> np.ndarray:
         """(M,) bool: no collision-box surface sample is deeper than the tolerance inside the object
