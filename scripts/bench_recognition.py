@@ -19,12 +19,10 @@ import argparse
 import json
 import os
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from velvet import geometry
 from velvet.datasets import open_dataset
 from velvet.datasets.bop import read_bop_scene
 from velvet.db import ModelDatabase
@@ -110,7 +108,6 @@ def main() -> None:
         model_names = {n: db.model_alignment(n).model_name for n in names}
         views = {n: (db.scan_views(n), db.scans(n)[-1].dataset) for n in names}
     by_model = {v: k for k, v in model_names.items()}
-    rng = np.random.default_rng(0)
     from velvet.evaluation.pose_errors import metric_points
 
     points = {n: metric_points(records[n].mesh, max_points=ADDS_POINTS) for n in names}
