@@ -83,6 +83,10 @@ CALIBRATION_FALLBACK_MIN_SIDE_PX = 20.0
 #: A radial depth term is reported as significant only if it also changes the range by this much
 #: (relative) at the widest image radius seen: 4x the edge-size bias measured on the renders.
 RADIAL_MIN_RELATIVE_EFFECT = 0.002
+#: Systematic relative error of the edge-fitted sizes (markers >= 40 px on the synthetic renders:
+#: the nominal 60-view recordings gave scales 0.9996 / 0.9997 +- 0.0001): added to the scale's
+#: variance, and the scale left at 1 within 3 such sigmas (with no significant offset).
+SIZE_SYSTEMATIC_RELATIVE = 0.0003
 #: Rounds of the search for markers of another size than the rest.
 OFF_SIZE_ROUNDS = 3
 #: Observations whose depth range is this close to the sensor's range limits are not used (m).
@@ -537,8 +541,11 @@ def estimate_depth_correction(observations: Sequence, config: AcquisitionConfig)
     offset = -a / b
     J = np.array([[0.0, -1.0 / b ** 2], [-1.0 / b, a / b ** 2]])  # d(scale, offset) / d(a, b)
     c = J @ cov @ J.T
+    c[0, 0] += SIZE_SYSTEMATIC_RELATIVE ** 2  # the edge sizes' own bias, not in the residual scatter
     sig = np.sqrt(np.maximum(np.diag(c), 0.0))
     corr = float(c[0, 1] / (sig[0] * sig[1])) if sig[0] > 0 and sig[1] > 0 else 0.0
+    if not offset_fitted and abs(scale - 1.0) <= OFFSET_SIGNIFICANCE_SIGMAS * sig[0]:
+        scale = 1.0  # no depth error the data can tell from the sizes' own bias: leave the depth alone
     return DepthCorrection(scale=float(scale), offset_m=float(offset), scale_sigma=float(sig[0]),
                            offset_sigma_m=float(sig[1]), correlation=corr, observations=int(len(size)),
                            residual_relative_sigma=float(rel_sigma), offset_fitted=bool(offset_fitted),

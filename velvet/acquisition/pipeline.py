@@ -506,10 +506,29 @@ def build_marker_map(dataset, *, config: AcquisitionConfig = AcquisitionConfig()
     report = {"mode": "build", "dataset": str(dataset.root), "detection": obs_set.report() | {"timings_s": timings},
               "depth_calibration": calibrated.report, "graph": registration.report,
               "unregistered": {str(k): v for k, v in registration.unregistered.items()}}
-    registration = Registration(registration.marker_map, registration.views, registration.unregistered, report,
+    marker_map = _with_scale_uncertainty(registration.marker_map, calibrated.depth_correction)
+    registration = Registration(marker_map, registration.views, registration.unregistered, report,
                                 calibrated.depth_correction)
     log_registration(recorder, registration, dataset.camera)
     return registration
+
+
+def _with_scale_uncertainty(marker_map: MarkerMap, correction: DepthCorrection | None) -> MarkerMap:
+    """The map with the depth scale's uncertainty added to its covariances: the whole map scales
+    with the depth about the reference marker, so a scale error e moves marker m by e t_m (t_m its
+    position in the world = reference frame) - common to all observations, which the graph's
+    covariances (independent observations) cannot contain. Marker-frame translation block."""
+    if correction is None or not correction.scale_sigma > 0:
+        return marker_map
+    variance = correction.scale_sigma ** 2
+    covariance = {}
+    for m, T in marker_map.T_world_marker.items():
+        t_marker = T[:3, :3].T @ T[:3, 3]  # the displacement e t_world, in the marker frame
+        cov = np.array(marker_map.covariance[m], dtype=np.float64, copy=True)
+        cov[3:, 3:] += variance * np.outer(t_marker, t_marker)
+        covariance[m] = cov
+    return MarkerMap(marker_map.reference_id, marker_map.T_world_marker, covariance, marker_map.lengths_m,
+                     marker_map.dictionary)
 
 
 def register_views(dataset, marker_map: MarkerMap, *, config: AcquisitionConfig = AcquisitionConfig(),
