@@ -9,9 +9,7 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
 from numba import njit
-from scipy.sparse.csgraph import connected_components
 
 from ..mesh import Mesh
 
@@ -21,14 +19,105 @@ __all__ = ["remove_small_components", "remove_components", "ComponentRemoval", "
            "BottomClosure"]
 
 
-def _vertex_adjacency(mesh: Mesh) -> sp.csr_matrix:
-    f = mesh.faces
-    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0]])
-    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2]])
-    n = len(mesh.vertices)
-    A = sp.csr_matrix((np.ones(len(rows), dtype=np.float64), (rows, cols)), shape=(n, n))
-    A.data[:] = 1.0  # duplicates summed by csr: back to a 0/1 adjacency
-    return A
+@njit(cache=True)
+def _find(parent, x):
+    root = x
+    while parent[root] != root:
+        root = parent[root]
+    while parent[x] != root:  # path compression
+        parent[x], x = root, parent[x]
+    return root
+
+
+@njit(cache=True)
+def _vertex_labels(faces, n_vertices):
+    """Connected-component label per vertex (union-find over the faces' edges), labels 0..k-1."""
+    parent = np.arange(n_vertices)
+    for f in range(faces.shape[0]):
+        a = _find(parent, faces[f, 0])
+        for c in range(1, 3):
+            b = _find(parent, faces[f, c])
+            if a != b:
+                parent[b] = a
+    labels = np.full(n_vertices, -1, dtype=np.int64)
+    count = 0
+    for v in range(n_vertices):
+        r = _find(parent, v)
+        if labels[r] < 0:
+            labels[r] = count
+            count += 1
+        labels[v] = labels[r]
+    return count, labels
+
+
+@njit(cache=True)
+def _neighbours(faces, n_vertices):
+    """CSR (start (V + 1,), neighbour ids) of the unique vertex neighbours over the faces' edges, and
+    (V,) bool: on the border (an edge used by one face only)."""
+    degree = np.zeros(n_vertices + 1, dtype=np.int64)
+    for f in range(faces.shape[0]):
+        for c in range(3):
+            degree[faces[f, c] + 1] += 2
+    start = np.cumsum(degree)
+    fill = start[:-1].copy()
+    raw = np.empty(start[-1], dtype=np.int64)
+    for f in range(faces.shape[0]):
+        for c in range(3):
+            a, b = faces[f, c], faces[f, (c + 1) % 3]
+            raw[fill[a]] = b
+            fill[a] += 1
+            raw[fill[b]] = a
+            fill[b] += 1
+    # unique per vertex (sort each short list in place, keep first of runs)
+    out_start = np.zeros(n_vertices + 1, dtype=np.int64)
+    out = np.empty(start[-1], dtype=np.int64)
+    times = np.zeros(start[-1], dtype=np.int64)
+    border = np.zeros(n_vertices, dtype=np.bool_)
+    k = 0
+    for v in range(n_vertices):
+        first = k
+        for i in range(start[v], start[v + 1]):  # ~12 entries: a linear scan beats a sort
+            w = raw[i]
+            seen = False
+            for j in range(first, k):
+                if out[j] == w:
+                    times[j] += 1
+                    seen = True
+                    break
+            if not seen:
+                out[k] = w
+                times[k] = 1
+                k += 1
+        for j in range(first, k):
+            if times[j] == 1:  # an edge of one face only
+                border[v] = True
+        out_start[v + 1] = k
+    return out_start, out[:k], border
+
+
+@njit(cache=True)
+def _taubin(vertices, start, neighbours, movable, iterations, lam, mu):
+    v = vertices.copy()
+    nxt = np.empty_like(v)
+    n = v.shape[0]
+    for _ in range(iterations):
+        for step in (lam, mu):
+            for i in range(n):
+                d = start[i + 1] - start[i]
+                if not movable[i] or d == 0:
+                    nxt[i] = v[i]
+                    continue
+                sx = sy = sz = 0.0
+                for k in range(start[i], start[i + 1]):
+                    j = neighbours[k]
+                    sx += v[j, 0]
+                    sy += v[j, 1]
+                    sz += v[j, 2]
+                nxt[i, 0] = v[i, 0] + step * (sx / d - v[i, 0])
+                nxt[i, 1] = v[i, 1] + step * (sy / d - v[i, 1])
+                nxt[i, 2] = v[i, 2] + step * (sz / d - v[i, 2])
+            v, nxt = nxt, v
+    return v
 
 
 def _subset(mesh: Mesh, face_keep: np.ndarray) -> Mesh:
@@ -62,7 +151,7 @@ def remove_components(mesh: Mesh, *, min_fraction: float = 0.0, max_speck_extent
     the volume can resolve). 0 switches either test off."""
     if mesh.is_empty:
         return mesh, ComponentRemoval(0, 0, 0)
-    n_comp, labels = connected_components(_vertex_adjacency(mesh), directed=False)
+    n_comp, labels = _vertex_labels(mesh.faces, len(mesh.vertices))
     if n_comp <= 1:
         return mesh, ComponentRemoval(0, 0, n_comp)
     face_label = labels[mesh.faces[:, 0]]
@@ -119,20 +208,11 @@ def taubin_smooth(mesh: Mesh, *, iterations: int, lam: float, mu: float, fix_bou
     """
     if iterations <= 0 or mesh.is_empty:
         return mesh
-    A = _vertex_adjacency(mesh)
-    degree = np.asarray(A.sum(axis=1)).ravel()
-    degree[degree == 0] = 1.0
-    W = sp.diags(1.0 / degree) @ A
-    movable = np.ones(len(mesh.vertices), dtype=bool)
-    if fix_boundary:
-        movable[_boundary_edges(mesh.faces).ravel()] = False
+    start, neighbours, border = _neighbours(mesh.faces, len(mesh.vertices))
+    movable = ~border if fix_boundary else np.ones(len(mesh.vertices), dtype=bool)
     if fixed is not None:
         movable &= ~np.asarray(fixed, dtype=bool)
-    factor = movable[:, None].astype(np.float64)
-    v = mesh.vertices.copy()
-    for _ in range(iterations):
-        for step in (lam, mu):
-            v = v + step * factor * (W @ v - v)
+    v = _taubin(mesh.vertices, start, neighbours, movable, int(iterations), float(lam), float(mu))
     return Mesh(v, mesh.faces, mesh.vertex_colors)
 
 
