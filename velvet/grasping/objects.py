@@ -57,11 +57,12 @@ class ObjectGeometryConfig:
             quadric decimation) for the planner's own working copy: every query (distance grid,
             closest points, winding number, the exact collision check's vertex and edge tests) then
             runs on the copy, whose cost grows with the face count (``velvet scan`` stores
-            200k-400k faces). 0 = never simplify. Why 20 000 (scripts/bench_planner.py,
-            "simplification"): on marched scans of the paper's five objects (245k-395k faces) the
-            copy deviates by at most ``simplification_error_m`` (measured <= 0.3 mm, far below the
-            2 mm collision tolerance), and the energies of planned grasps recomputed on the full
-            mesh differ by a median of about 0.01-0.1 (E_max = 20).
+            200k-400k faces). 0 = never simplify. Why 20 000: on marched scans of the paper's five
+            objects (245k-328k faces, scripts/bench_planner.py) the copy deviates by 0.01-0.23 mm
+            (``simplification_error_m``), a tenth of the 2 mm collision tolerance and well inside
+            the 3 mm distance grid, so the exact checks run on the copy with that tolerance. The
+            energy's change against the full mesh was not measured yet (bench_planner.py
+            --simplification does it).
         max_simplification_error_m: the copy is used only if the full mesh's vertices lie within
             this distance of it (1 mm: half the collision tolerance); otherwise the full mesh is
             kept (and a log line says why).
