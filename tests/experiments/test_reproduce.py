@@ -3,8 +3,8 @@
 Everything is real: the velvet commands as child processes (synthetic recordings, scan, train, plan), the
 recogniser, pybullet + OMPL feasibility tests, the clear pipeline, matplotlib. Tiny: one object (box_flat),
 16-view marker and 10-view scan recordings, one S^I observation, one S^C scene, 2 grasps per flavour from 20
-sampled vertices. At
-load ~20 on 2 cores this takes minutes, not seconds (the offline stage alone runs 7 velvet processes).
+sampled vertices. At load ~20 on 2 cores this takes minutes, not seconds (the offline stage alone runs 7
+velvet processes; the first version of this file took 13.5 min here).
 """
 
 from __future__ import annotations

@@ -3,7 +3,8 @@
 One task per (S^C scene, pull-in on/off). Layout (``layout``):
 
 - ``"seeded"`` (default): the cell's own seeded table (velvet.execution.scene.seeded_table, as ``velvet
-  clear --seed``) with the scene's seed. The S^C layouts spread the objects over a 0.25 m radius, wider
+  clear --seed``) with the scene's seed, in :data:`SEEDED_REGION`; when the objects do not fit there in
+  its draws, the scene's layout (below), said in the result's notes. The S^C layouts spread the objects over a 0.25 m radius, wider
   than the pick cell's look camera sees (x < -0.2 m is out of its image): on the first quick run the flat
   box of an S^C layout at x = -0.15 m (reaching to -0.26 m) was never detected, so the table was "clear"
   with the box still on it.
@@ -21,7 +22,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +33,11 @@ from .feasibility import T_cell_synth
 __all__ = ["ClearingTask", "clearing_task", "scene_layout"]
 
 log = logging.getLogger(__name__)
+
+#: The seeded tables' placement region: the cell's default (x within +-0.12 m, 4 cm gaps) does not hold the
+#: five paper objects (the flat box alone is 0.33 m across its corners); x within +-0.15 m stays inside
+#: the look camera's view (x < -0.2 m is outside it), gaps of 1 cm as in the S^C scenes.
+SEEDED_REGION = {"region_x_m": (-0.15, 0.15), "region_y_m": (-0.28, 0.28), "clearance_m": 0.01}
 
 
 @dataclass(frozen=True)
@@ -90,7 +96,7 @@ def clearing_task(task: ClearingTask) -> dict:
     from ..db import ModelDatabase
     from ..execution.config import ObjectConfig
     from ..execution.pick import ClearConfig, PickConfig, load_table_objects, open_session
-    from ..execution.scene import CellConfig, seeded_table
+    from ..execution.scene import CellConfig, SceneError, seeded_table
 
     started = time.perf_counter()
     rng = np.random.default_rng(task.seed)
@@ -104,7 +110,16 @@ def clearing_task(task: ClearingTask) -> dict:
             poses, notes = [None] * len(names), [f"seeded table (seed {task.seed})"]
         table_objects = load_table_objects(db, names)
         if any(p is None for p in poses):
-            fallback = seeded_table([(t.name, t.mesh) for t in table_objects], rng=rng, config=cell_config)
+            try:
+                fallback = seeded_table([(t.name, t.mesh) for t in table_objects], rng=rng,
+                                        config=replace(cell_config, **SEEDED_REGION))
+            except SceneError as error:  # the five objects need more room than the camera's region
+                if task.layout == "scene":
+                    raise
+                notes.append(f"seeded table impossible ({error}); the S^C scene's layout instead")
+                poses, more = scene_layout(Path(task.clutter), task.scene_id, db, names)
+                notes += more
+                fallback = [None] * len(names)
             poses = [p if p is not None else f for p, f in zip(poses, fallback)]
         session = open_session(db, names, poses, config=config, cell_config=cell_config, rng=rng,
                                table_objects=table_objects)
