@@ -42,7 +42,7 @@ from .energy import (DEFAULT_DISTANCE_SCALE_M, ENERGIES, TOUCH_EPSILON_M, Velvet
 from ._kernels import grid_contact_energy, grid_velvet_energy, legal_states_nested, state_transforms
 from .gripper import (ContactSet, SurfaceSamples, VelvetFingersModel, box_corners, collision_boxes, contact_set,
                       contacts_gripper, link_frames, surface_samples)
-from .objects import ObjectGeometry, ObjectGeometryConfig, prepare_object
+from .objects import ObjectGeometry, ObjectGeometryConfig, min_width_m, prepare_object
 
 __all__ = ["FLAVOURS", "MODES", "STATE_NAMES", "PlannerConfig", "Grasp", "PlanningResult", "GraspProblem",
            "plan_grasps", "plan_flavour", "split_counts", "grasp_collides", "gripper_transforms",
@@ -728,15 +728,21 @@ def plan_grasps(mesh: Mesh | ObjectGeometry, mode: str, *, rng: np.random.Genera
     """
     started = time.perf_counter()
     requested = split_counts(mode, config.grasps_per_flavour if count is None else int(count))
-    geometry = mesh if isinstance(mesh, ObjectGeometry) else prepare_object(mesh, name=name, config=config.geometry,
-                                                                            nthreads=nthreads)
+    opening = config.gripper.max_opening_m()
+    if isinstance(mesh, ObjectGeometry):
+        geometry, width = mesh, mesh.min_width_m
+    else:
+        # Too wide for the gripper: say so without building the object's query structures (seconds to
+        # minutes for a large object).
+        width = min_width_m(mesh.vertices) if len(mesh.vertices) >= 4 else 0.0
+        geometry = None if width > opening else prepare_object(mesh, name=name, config=config.geometry,
+                                                               nthreads=nthreads)
     reasons: list[str] = []
     grasps: list[Grasp] = []
     stats: dict = {}
     traces: dict = {}
-    opening = config.gripper.max_opening_m()
-    if geometry.min_width_m > opening:
-        reasons.append(f"object {name!r} is {geometry.min_width_m:.3f} m wide in its narrowest direction; the "
+    if width > opening:
+        reasons.append(f"object {name!r} is {width:.3f} m wide in its narrowest direction; the "
                        f"gripper opens at most {opening:.3f} m between the fingertips, so it cannot grasp it "
                        "(zero grasps)")
         log.warning(reasons[-1])
@@ -756,9 +762,9 @@ def plan_grasps(mesh: Mesh | ObjectGeometry, mode: str, *, rng: np.random.Genera
                     "rejected by the exact collision check)")
                 log.warning("object %r: %s", name, reasons[-1])
     result = PlanningResult(object_name=name, mode=mode, requested=requested, grasps=tuple(grasps), stats=stats,
-                            reasons=tuple(reasons), repairs=tuple(geometry.repairs), traces=traces,
-                            seconds=time.perf_counter() - started)
-    if recorder is not None and recorder.enabled:
+                            reasons=tuple(reasons), repairs=tuple(geometry.repairs) if geometry else (),
+                            traces=traces, seconds=time.perf_counter() - started)
+    if recorder is not None and recorder.enabled and geometry is not None:
         from .visualize import log_planning_result
 
         log_planning_result(recorder, geometry.mesh, result, model=config.gripper)
