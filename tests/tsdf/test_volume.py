@@ -51,6 +51,18 @@ def test_fused_surface_within_half_a_voxel(fused):
     assert np.percentile(d, 99) < HALF_VOXEL * config.voxel_size_m
 
 
+def test_meshing_shows_live_stage_progress_only_when_asked(fused, capsys, monkeypatch):
+    volume = fused[3]
+    config = MeshConfig(taubin_iterations=0, close_bottom=False)
+    monkeypatch.setenv("VELVET_PROGRESS", "1")  # what a terminal gets
+    extract_mesh(volume, config=config)
+    shown = capsys.readouterr().err
+    assert "meshing" in shown and "marching tetrahedra" in shown and "clean-up" in shown
+    monkeypatch.setenv("VELVET_PROGRESS", "0")  # what a pipe or CI gets
+    extract_mesh(volume, config=config)
+    assert capsys.readouterr().err == ""
+
+
 def test_trilinear_lookup_matches_the_scene(fused):
     _, _, config, volume = fused
     rng = np.random.default_rng(3)

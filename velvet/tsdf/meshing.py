@@ -14,6 +14,7 @@ from scipy import ndimage
 
 from ..errors import ReconstructionError
 from ..mesh import Mesh
+from ..progress import Stages, stages
 from . import _kernels
 from .cleanup import BottomClosure, ComponentRemoval, decimate, fill_small_holes, remove_components, taubin_smooth
 from .config import MeshConfig
@@ -224,20 +225,30 @@ def extract_mesh(volume: TSDFVolume, *, config: MeshConfig = MeshConfig(), suppo
     cap is moved onto the support plane. Otherwise no surface crosses unobserved voxels and only small
     holes are filled. Raises ReconstructionError when the volume holds no surface.
     """
+    with stages(description="meshing", total=4) as bar:
+        return _extract_mesh(volume, config=config, support_z=support_z, threads=threads,
+                             visibility_flags=visibility_flags, bar=bar)
+
+
+def _extract_mesh(volume: TSDFVolume, *, config: MeshConfig, support_z: float | None, threads: int,
+                  visibility_flags: np.ndarray | None, bar: Stages) -> MeshResult:
     closing = config.close_bottom and support_z is not None
     filled = 0
     t0 = time.perf_counter()
     with _kernels.threads(threads):
         if closing:
+            bar.start("deciding unobserved voxels")
             sdf, filled = fill_unobserved(volume.sdf, volume.weight,
                                           min_weight=max(config.min_weight, config.fill_min_weight),
                                           inside_m=volume.truncation_neg_m, outside_m=volume.truncation_m,
                                           visibility_flags=visibility_flags)
             sdf, cavities = fill_cavities(sdf, inside_m=volume.truncation_neg_m)
             filled += cavities
+            bar.start("marching tetrahedra")
             raw = marching_tetrahedra(sdf, voxel_size=volume.voxel_size_m, origin=volume.origin_volume,
                                       color=volume.color)
         else:
+            bar.start("marching tetrahedra")
             raw = marching_tetrahedra(volume.sdf, weight=volume.weight, min_weight=config.min_weight,
                                       voxel_size=volume.voxel_size_m, origin=volume.origin_volume,
                                       color=volume.color)
@@ -247,6 +258,7 @@ def extract_mesh(volume: TSDFVolume, *, config: MeshConfig = MeshConfig(), suppo
             "surface: no view saw anything inside the box; check the poses, the box (--box) and the depth units"
         )
     t1 = time.perf_counter()
+    bar.start("clean-up")
     mesh, components = remove_components(raw, min_fraction=config.min_component_fraction,
                                          max_speck_extent=config.max_speck_voxels * volume.voxel_size_m)
     if components.faces_removed:
@@ -275,6 +287,7 @@ def extract_mesh(volume: TSDFVolume, *, config: MeshConfig = MeshConfig(), suppo
     full = mesh
     # the bottom stays on the support plane (the object frame's z = 0 is where the object stands)
     pinned = (full.vertices[:, 2] == float(support_z)) if closing else None
+    bar.start("decimation")
     mesh = decimate(full, target_faces=config.target_faces, scale=volume.voxel_size_m, pinned=pinned)
     t3 = time.perf_counter()
     return MeshResult(mesh=mesh, raw_faces=len(raw.faces), bottom=bottom, watertight=is_watertight(mesh),
