@@ -7,7 +7,8 @@ from dataclasses import dataclass, field
 from ..errors import ConfigError
 
 __all__ = ["DETECTORS", "FeatureConfig", "DepthNoiseConfig", "TrainingConfig", "SegmentationConfig",
-           "MatchingConfig", "HypothesisConfig", "RefinementConfig", "VerificationConfig", "RecognitionConfig"]
+           "MatchingConfig", "HypothesisConfig", "RefinementConfig", "VerificationConfig", "GeometricConfig", "GEOMETRIC_MODES",
+           "RecognitionConfig"]
 
 #: Local feature detectors: SIFT (default, most distinctive) and ORB (the fast option; AKAZE is gone from OpenCV 5).
 DETECTORS = ("sift", "orb")
@@ -240,6 +241,65 @@ class VerificationConfig:
     model_faces: int = 8000
 
 
+#: When the geometric (FPFH) hypothesis source runs: never, for models with too few feature nodes, or for all.
+GEOMETRIC_MODES = ("off", "auto", "always")
+
+
+@dataclass(frozen=True)
+class GeometricConfig:
+    """Shape-only hypotheses (velvet/recognition/geometric.py) for models without usable appearance.
+
+    Attributes:
+        mode: ``"off"``, ``"auto"`` (models with fewer than :attr:`min_feature_nodes` nodes, e.g. trained on
+            renders of an untextured mesh) or ``"always"`` (every model, besides its feature hypotheses).
+        min_feature_nodes: in ``"auto"`` mode, models with fewer feature nodes get geometric hypotheses.
+        fpfh_radius_m: FPFH neighbourhood radius (about 5-6 grid cells at table-top distances: enough
+            surface to tell an edge from a corner from a cylinder, small enough to stay on one object).
+        model_samples, model_voxel_m: model surface samples, thinned to this voxel (about the scene grid's
+            cell spacing at ~1 m with downsample 4).
+        max_keypoints: keypoints per frame: the cells whose FPFH differs most from the frame's median
+            histogram (that of flat surfaces, which match every plane of every model).
+        neighbours: model points matched per keypoint (nearest FPFH; shape descriptors are ambiguous).
+        neighbour_rings: patches this many adjacency steps away join a patch's group.
+        max_group_size, max_groups: group sizes / count per model (clique search is O(n^2)).
+        distance_tolerance_m: pairwise distance agreement of two correspondences (depth noise at 1-1.5 m).
+        min_pair_distance_m: pairs closer than this in the scene carry no rotation: not consistent.
+        min_clique: correspondences needed for a hypothesis.
+        min_thickness_m: rms spread of the clique off its best plane, at least (else a plane-on-plane fit).
+        inlier_distance_m: a correspondence agrees with a pose within this.
+        explained_fraction: groups mostly explained by earlier hypotheses are skipped.
+        max_hypotheses_per_model, max_hypotheses: hypotheses kept per model / per frame.
+        min_patch_coverage: a geometric detection must cover at least this much of the patches it lands on
+            (:func:`.geometric.patch_coverage`; a right pose covers its object's patches almost entirely).
+    """
+
+    mode: str = "auto"
+    min_feature_nodes: int = 30
+    fpfh_radius_m: float = 0.03
+    model_samples: int = 12000
+    model_voxel_m: float = 0.005
+    max_keypoints: int = 1500
+    neighbours: int = 8
+    neighbour_rings: int = 2
+    max_group_size: int = 500
+    max_groups: int = 12
+    distance_tolerance_m: float = 0.008
+    min_pair_distance_m: float = 0.01
+    min_clique: int = 5
+    min_thickness_m: float = 0.002
+    inlier_distance_m: float = 0.012
+    explained_fraction: float = 0.7
+    max_hypotheses_per_model: int = 6
+    max_hypotheses: int = 30
+    min_patch_coverage: float = 0.6
+
+    def __post_init__(self) -> None:
+        if self.mode not in GEOMETRIC_MODES:
+            raise ConfigError(f"geometric mode {self.mode!r} is not one of {', '.join(GEOMETRIC_MODES)}")
+        if self.min_clique < 3 or self.neighbours < 1 or self.max_keypoints < 1:
+            raise ConfigError("GeometricConfig: min_clique >= 3, neighbours >= 1 and max_keypoints >= 1")
+
+
 @dataclass(frozen=True)
 class RecognitionConfig:
     """The whole per-frame recognition pipeline."""
@@ -251,3 +311,4 @@ class RecognitionConfig:
     hypotheses: HypothesisConfig = field(default_factory=HypothesisConfig)
     refinement: RefinementConfig = field(default_factory=RefinementConfig)
     verification: VerificationConfig = field(default_factory=VerificationConfig)
+    geometric: GeometricConfig = field(default_factory=GeometricConfig)

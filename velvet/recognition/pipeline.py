@@ -65,8 +65,8 @@ def _segmentation_image(segmentation: Segmentation) -> np.ndarray:
 
 
 def recognize(frame: RGBDFrame, models: ModelLibrary | Sequence[ObjectModel], *,
-              config: RecognitionConfig = RecognitionConfig(), recorder: Recorder = NullRecorder()
-              ) -> RecognitionResult:
+              config: RecognitionConfig = RecognitionConfig(), recorder: Recorder = NullRecorder(),
+              geometric=None) -> RecognitionResult:
     """Detect the ``models`` in one RGB-D frame.
 
     Stages: depth/normal-aware over-segmentation into patches; keypoints (the models' detector) lifted
@@ -75,6 +75,11 @@ def recognize(frame: RGBDFrame, models: ModelLibrary | Sequence[ObjectModel], *,
     rendering the model at the pose (depth agreement, free space, colour); non-maximum suppression across
     hypotheses and objects. Pass a prebuilt :class:`ModelLibrary` when calling per frame (the descriptor
     index is built once). A frame where nothing is found gives an empty result.
+
+    Models without usable appearance (``config.geometric``: fewer feature nodes than its threshold, or every
+    model in mode "always") also get shape-only hypotheses (FPFH, :mod:`.geometric`), refined and verified
+    the same way; pass a prebuilt :class:`.geometric.GeometricLibrary` as ``geometric`` when calling per
+    frame (else their FPFH models are built in this call).
 
     Raises RecognitionError when the frame has no depth or no models are given.
     """
@@ -111,6 +116,23 @@ def recognize(frame: RGBDFrame, models: ModelLibrary | Sequence[ObjectModel], *,
     hypotheses, hypothesis_counts = generate_hypotheses(matches, library, segmentation.adjacency,
                                                         config=config.hypotheses)
     timings["hypotheses"] = time.perf_counter() - t
+    # every hypothesis as (obj, T_camera_object, clique size, model points (object frame), scene points (camera))
+    proposals = [(h.obj, h.T_camera_object, len(h.clique),
+                  library.objects[h.obj].features.points_object[matches.node[h.inliers]],
+                  matches.points_camera[h.inliers], False) for h in hypotheses]
+    geometric_counts = {}
+    if config.geometric.mode != "off":
+        from .geometric import GeometricLibrary, geometric_hypotheses
+
+        t = time.perf_counter()
+        if geometric is None:
+            geometric = GeometricLibrary.build(library, config=config.geometric)
+        if geometric.models:
+            shape_hypotheses, geometric_counts = geometric_hypotheses(segmentation, geometric.models,
+                                                                      config=config.geometric)
+            proposals += [(h.obj, h.T_camera_object, h.clique_size, h.model_points, h.scene_points, True)
+                          for h in shape_hypotheses]
+        timings["geometric"] = time.perf_counter() - t
 
     grid_points = segmentation.points_camera if segmentation.downsample == step else None
     if grid_points is None:
@@ -123,10 +145,8 @@ def recognize(frame: RGBDFrame, models: ModelLibrary | Sequence[ObjectModel], *,
     t_refine = 0.0
     t_verify = 0.0
     candidates = []
-    for hypothesis in hypotheses:
-        model = library.objects[hypothesis.obj]
-        node_points = model.features.points_object[matches.node[hypothesis.inliers]]
-        observed = matches.points_camera[hypothesis.inliers]
+    for obj, T_hypothesis, clique_size, node_points, observed, from_shape in proposals:
+        model = library.objects[obj]
 
         def evaluate(T):
             verification = verify_pose(model, T, grid_points, grid_color, camera_grid, config=config.verification,
@@ -136,10 +156,10 @@ def recognize(frame: RGBDFrame, models: ModelLibrary | Sequence[ObjectModel], *,
             return verification, inliers, score_of(verification, inliers)
 
         t = time.perf_counter()
-        best = evaluate(hypothesis.T_camera_object) + (hypothesis.T_camera_object, None, None)
+        best = evaluate(T_hypothesis) + (T_hypothesis, None, None)
         t_verify += time.perf_counter() - t
         t = time.perf_counter()
-        T, fitness, rmse = refine_pose(model, hypothesis.T_camera_object, grid_points[best[0].near],
+        T, fitness, rmse = refine_pose(model, T_hypothesis, grid_points[best[0].near],
                                        config=config.refinement)
         t_refine += time.perf_counter() - t
         if fitness is not None:
@@ -149,15 +169,22 @@ def recognize(frame: RGBDFrame, models: ModelLibrary | Sequence[ObjectModel], *,
             if refined[2] >= best[2]:  # ICP may slide along a symmetry or onto a neighbour: keep what verifies
                 best = refined
         verification, feature_inliers, score, T, fitness, rmse = best
-        evidence = Evidence(feature_inliers=feature_inliers, clique_size=len(hypothesis.clique),
+        evidence = Evidence(feature_inliers=feature_inliers, clique_size=clique_size,
                             depth_inlier_fraction=verification.inlier_fraction,
                             free_space_fraction=verification.free_fraction,
                             visible_fraction=verification.visible_fraction,
                             occluded_fraction=verification.occluded_fraction, visible_cells=verification.agree,
                             color_agreement=verification.color_agreement, icp_fitness=fitness, icp_rmse_m=rmse)
         log.debug("hypothesis %s: score %.3f %s", model.name, score, evidence)
+        if from_shape and segmentation.downsample == step:
+            from .geometric import patch_coverage
+
+            coverage = patch_coverage(verification.mask, segmentation.labels)
+            log.debug("geometric hypothesis %s: patch coverage %.2f", model.name, coverage)
+            if coverage < config.geometric.min_patch_coverage:
+                continue
         if accepted(verification, feature_inliers, score, config.verification):
-            candidates.append((score, hypothesis.obj, T, verification.mask, evidence))
+            candidates.append((score, obj, T, verification.mask, evidence))
     t = time.perf_counter()
     kept = suppress_duplicates(candidates, library.objects, iou=config.verification.nms_iou)
     t_verify += time.perf_counter() - t
@@ -170,8 +197,9 @@ def recognize(frame: RGBDFrame, models: ModelLibrary | Sequence[ObjectModel], *,
     # so it measures the pipeline's cost independently of how busy the machine is
     timings["total_cpu"] = time.process_time() - cpu_start
     counts = {"patches": segmentation.n_patches, "features": len(keypoints), "matches": len(matches),
-              "groups": hypothesis_counts["groups"], "hypotheses": len(hypotheses), "verified": len(candidates),
-              "detections": len(detections)}
+              "groups": hypothesis_counts["groups"], "hypotheses": len(proposals), "verified": len(candidates),
+              "detections": len(detections),
+              **{f"geometric_{k}": v for k, v in geometric_counts.items()}}
     if recorder.enabled:
         _log(recorder, frame, library, segmentation, keypoints.uv, matches, hypotheses, detections)
     return RecognitionResult(detections, timings, counts, frame.index)
