@@ -31,6 +31,7 @@ from .config import AcquisitionConfig
 from .detection import FrameDetections, detect_markers, load_dictionary, make_detector, split_detections
 from .markermap import MarkerMap, Registration
 from .calibration import DepthCorrection, DepthNoiseEstimate
+from .diagnosis import FaultDiagnosis, diagnose_range_mismatch
 from .observation import MarkerObservation, RejectedObservation, marker_corners_marker, observe_marker
 
 log = logging.getLogger(__name__)
@@ -333,15 +334,24 @@ def calibrated_observations(dataset, *, config: AcquisitionConfig = AcquisitionC
         report["depth_sigma_scale_used"] = final_config.depth_sigma_constant_m / config.depth_sigma_constant_m
     if config.calibrate_depth and config.use_depth:
         correction = estimate_depth_correction(first.observations + first.rejected, config)
+        lengths = sorted({round(o.length_m, 9) for o in first.observations + first.rejected
+                          if hasattr(o, "length_m")}) or sorted({round(v, 9) for v in
+                                                                  _marker_spec(dataset).marker_lengths_m.values()})
         if correction is None:
+            _diagnose_missing_depth(dataset, first, first_config, report, lengths)
             report["warnings"].append("depth not self-calibrated: too few marker observations with both edge-fitted "
                                       f"corners and depth (need {config.depth_calibration_min_observations})")
             log.warning("%s: %s", dataset.root, report["warnings"][-1])
         else:
-            lengths = sorted({round(o.length_m, 9) for o in first.observations + first.rejected
-                              if hasattr(o, "length_m")}) or sorted({round(v, 9) for v in
-                                                                      _marker_spec(dataset).marker_lengths_m.values()})
-            _judge_correction(dataset, correction, config, report, lengths)
+            diagnosis = diagnose_range_mismatch(first.observations + first.rejected, depth_scale=dataset.depth_scale,
+                                                lengths_m=lengths)
+            report["fault_diagnosis"] = None if diagnosis is None else diagnosis.to_dict()
+            _judge_correction(dataset, correction, config, report, lengths, diagnosis)
+            if diagnosis is not None and diagnosis.likely == "intrinsics":
+                # a scale near 1 can hide intrinsics that bend every ray: say so, with the figure
+                message = f"marker sizes and depth disagree from marker to marker - {diagnosis.describe()}"
+                report["warnings"].append(message)
+                log.warning("%s: %s", dataset.root, message)
             correction = replace(correction, applied=True)
             log.info("%s: %s", dataset.root, correction.describe())
             radial = radial_term_test(first.observations, correction, config, dataset.camera)
@@ -359,13 +369,42 @@ def calibrated_observations(dataset, *, config: AcquisitionConfig = AcquisitionC
     return CalibratedObservations(second, final_config, correction, noise, report)
 
 
+#: Range limits of the diagnostic pass when no observation had usable depth: wide enough that depth in
+#: wrong units (2x, 5x, 10x off) still gives a plane to compare with the markers.
+DIAGNOSIS_DEPTH_RANGE_M = (0.02, 50.0)
+
+
+def _diagnose_missing_depth(dataset, first, config: AcquisitionConfig, report: dict, lengths: list[float]) -> None:
+    """Markers were seen but (almost) none had usable depth: find out whether the depth units are wrong.
+
+    The observation model runs once more on the same detections with the sensor's range limits lifted;
+    a common, round depth-to-marker range ratio is refused as wrong depth units (the scan would fuse
+    depth that is off by that factor), anything else is reported with the evidence.
+    """
+    wide = replace(config, depth_min_range_m=DIAGNOSIS_DEPTH_RANGE_M[0], depth_max_range_m=DIAGNOSIS_DEPTH_RANGE_M[1])
+    probe = reobserve(dataset, first, config=wide, depth_correction=None)
+    diagnosis = diagnose_range_mismatch(probe.observations + probe.rejected, depth_scale=dataset.depth_scale,
+                                        lengths_m=lengths)
+    report["fault_diagnosis"] = None if diagnosis is None else diagnosis.to_dict()
+    if diagnosis is None:
+        return
+    if diagnosis.likely == "depth_scale":
+        raise AcquisitionError(f"{dataset.root / 'camera.json'}: the depth does not fit the markers - "
+                               f"{diagnosis.describe()}")
+    if abs(diagnosis.ratio - 1.0) > config.depth_scale_warn:
+        message = f"the depth does not fit the markers - {diagnosis.describe()}"
+        report["warnings"].append(message)
+        log.warning("%s: %s", dataset.root, message)
+
+
 def _implied_lengths(lengths: list[float], scale: float) -> str:
     return ", ".join(f"a {1000 * L:.1f} mm marker {1000 * L * scale:.1f} mm" for L in lengths[:3])
 
 
 def _judge_correction(dataset, correction: DepthCorrection, config: AcquisitionConfig, report: dict,
-                      lengths: list[float]) -> None:
+                      lengths: list[float], diagnosis: FaultDiagnosis | None = None) -> None:
     scale, offset = correction.scale, correction.offset_m
+    verdict = "" if diagnosis is None else f" ({diagnosis.describe()})"
     if not config.depth_scale_min <= scale <= config.depth_scale_max or abs(offset) > config.depth_offset_max_m:
         raise AcquisitionError(
             f"{dataset.root}: implausible depth self-calibration, {correction.describe()}: beyond depth scale "
@@ -373,13 +412,13 @@ def _judge_correction(dataset, correction: DepthCorrection, config: AcquisitionC
             f"A wrong marker length in markers.json, or wrong depth units: if the depth is right, every marker is "
             f"{100 * (1 / scale - 1):+.1f} % off its length in markers.json (the depth-measured range makes "
             f"{_implied_lengths(lengths, scale)}); measure the printed black square and fix marker_length_m, "
-            "or check depth_scale in camera.json")
+            "or check depth_scale in camera.json" + verdict)
     if abs(scale - 1) > config.depth_scale_warn or abs(offset) > config.depth_offset_warn_m:
         message = (f"large depth error measured: {correction.describe()} (warning limits +-"
                    f"{100 * config.depth_scale_warn:.1f} %, +-{config.depth_offset_warn_m * 1000:.0f} mm); the depth is "
                    f"corrected. If the sensor is in fact right, the markers are {100 * (1 / scale - 1):+.1f} % off their "
                    f"markers.json length (the depth-measured range makes {_implied_lengths(lengths, scale)}) - "
-                   "measure one")
+                   "measure one" + verdict)
         report["warnings"].append(message)
         log.warning("%s: %s", dataset.root, message)
 
