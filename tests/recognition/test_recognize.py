@@ -50,6 +50,15 @@ def test_scene_without_the_object_gives_no_detection(box_tall_object):
     assert result.counts["features"] > 0  # the frame was looked at, it just holds no box
 
 
+def test_frame_without_a_single_keypoint_gives_no_detection(box_tall_object):
+    # a bare, evenly lit surface (what the wrist camera sees once the table is cleared)
+    frame = render_frame([], camera_pose([0, 0, 0], distance_m=0.8, elevation_deg=60, azimuth_deg=0),
+                         rng=np.random.default_rng(5))
+    flat = RGBDFrame(np.full_like(frame.color, 128), frame.depth_m, frame.camera)
+    result = recognize(flat, [box_tall_object])
+    assert result.detections == () and result.counts["features"] == 0
+
+
 def test_occluded_object_is_found_next_to_an_occluder(box_tall, box_tall_object):
     mesh, texture, _ = box_tall
     drum_mesh, drum_texture = make_object("drum")

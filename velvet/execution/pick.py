@@ -573,18 +573,8 @@ class PickSession:
 
     def _recognize(self, rgbd, config) -> tuple:
         from ..recognition import recognize
-        from ..recognition.features import detect_features
 
-        try:
-            return recognize(rgbd, self.library, config=config).detections
-        except ValueError:
-            # velvet.recognition (as of this writing) fails on a frame without a single keypoint on depth
-            # (a bare table): that frame shows no object
-            mask = np.isfinite(rgbd.depth_m) & (rgbd.depth_m > 0)
-            features = replace(config.features, detector=self.library.detector)
-            if len(detect_features(rgbd.color, config=features, mask=mask)) == 0:
-                return ()
-            raise
+        return recognize(rgbd, self.library, config=config).detections
 
     def match_body(self, name: str, T_world_object: np.ndarray) -> tuple[str | None, float]:
         """The simulated object a detection is (for the simulated sensors and the report): the named object

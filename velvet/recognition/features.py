@@ -87,7 +87,7 @@ def lift_keypoints(uv: np.ndarray, depth_m: np.ndarray, camera: PinholeCamera) -
     offsets = np.arange(-_DEPTH_WINDOW_PX, _DEPTH_WINDOW_PX + 1)
     uu = np.clip(u[:, None, None] + offsets[None, None, :], 0, w - 1)
     vv = np.clip(v[:, None, None] + offsets[None, :, None], 0, h - 1)
-    window = np.asarray(depth_m, dtype=np.float64)[vv, uu].reshape(len(uv), -1)
+    window = np.asarray(depth_m, dtype=np.float64)[vv, uu].reshape(len(uv), offsets.size ** 2)
     window = np.where(np.isfinite(window) & (window > 0), window, np.nan)
     valid = np.isfinite(window).any(axis=1)
     z = np.full(len(uv), np.nan)
