@@ -4,7 +4,7 @@ Everything is real: the velvet commands as child processes (synthetic recordings
 recogniser, pybullet + OMPL feasibility tests, the clear pipeline, matplotlib. Tiny: one object (box_flat),
 16-view marker and 10-view scan recordings, one S^I observation, one S^C scene, 2 grasps per flavour from 20
 sampled vertices. At load ~20 on 2 cores this takes minutes, not seconds (the offline stage alone runs 7
-velvet processes; this file took 13.5 min at load ~20 with 60-vertex plans, 3 min at load ~7 now).
+velvet processes; this file took 13.5 min at load ~20 with all-vertex plans, 3 min at load ~7 now).
 """
 
 from __future__ import annotations
