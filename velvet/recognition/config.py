@@ -253,12 +253,13 @@ class GeometricConfig:
         mode: ``"off"``, ``"auto"`` (models with fewer than :attr:`min_feature_nodes` nodes, e.g. trained on
             renders of an untextured mesh) or ``"always"`` (every model, besides its feature hypotheses).
         min_feature_nodes: in ``"auto"`` mode, models with fewer feature nodes get geometric hypotheses.
-        fpfh_radius_m: FPFH neighbourhood radius (about 5-6 grid cells at table-top distances: enough
-            surface to tell an edge from a corner from a cylinder, small enough to stay on one object).
+        fpfh_radius_m: FPFH neighbourhood radius (about 10 grid cells at 1 m: enough surface to tell an edge
+            from a corner from a cylinder under Xtion noise; on the YCB-Video demo frames 5 cm gave larger
+            cliques than 3 cm).
         model_samples, model_voxel_m: model surface samples, thinned to this voxel (about the scene grid's
-            cell spacing at ~1 m with downsample 4).
-        max_keypoints: keypoints per frame: the cells whose FPFH differs most from the frame's median
-            histogram (that of flat surfaces, which match every plane of every model).
+            cell spacing at ~1 m with downsample 4: 1067 px / 4 at 1 m is 3.7 mm).
+        max_keypoints: keypoints per frame (a uniform random subset of the patch cells; ranking cells by how
+            unusual their FPFH is picks depth-border artefacts).
         neighbours: model points matched per keypoint (nearest FPFH; shape descriptors are ambiguous).
         neighbour_rings: patches this many adjacency steps away join a patch's group.
         max_group_size, max_groups: group sizes / count per model (clique search is O(n^2)).
@@ -269,16 +270,18 @@ class GeometricConfig:
         inlier_distance_m: a correspondence agrees with a pose within this.
         explained_fraction: groups mostly explained by earlier hypotheses are skipped.
         max_hypotheses_per_model, max_hypotheses: hypotheses kept per model / per frame.
+        icp_correspondence_m: ICP stages for shape hypotheses (coarser than feature ones: start wider); the
+            scene points within the widest of them of the model at the hypothesis are ICP's input.
         min_patch_coverage: a geometric detection must cover at least this much of the patches it lands on
             (:func:`.geometric.patch_coverage`; a right pose covers its object's patches almost entirely).
     """
 
     mode: str = "auto"
     min_feature_nodes: int = 30
-    fpfh_radius_m: float = 0.03
+    fpfh_radius_m: float = 0.05
     model_samples: int = 12000
     model_voxel_m: float = 0.005
-    max_keypoints: int = 1500
+    max_keypoints: int = 2000
     neighbours: int = 8
     neighbour_rings: int = 2
     max_group_size: int = 500
@@ -291,6 +294,7 @@ class GeometricConfig:
     explained_fraction: float = 0.7
     max_hypotheses_per_model: int = 6
     max_hypotheses: int = 30
+    icp_correspondence_m: tuple[float, ...] = (0.03, 0.015, 0.008)
     min_patch_coverage: float = 0.6
 
     def __post_init__(self) -> None:

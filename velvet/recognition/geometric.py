@@ -30,11 +30,13 @@ class GeometricModel:
     """FPFH descriptors of one model's surface (object frame).
 
     Attributes:
-        points: (P, 3) surface samples, metres; descriptors: (P, 33) float32 FPFH histograms.
+        points: (P, 3) surface samples, metres; normals: (P, 3) their outward unit normals.
+        descriptors: (P, 33) float32 FPFH histograms.
         index: a scipy cKDTree over ``descriptors``.
     """
 
     points: np.ndarray
+    normals: np.ndarray
     descriptors: np.ndarray
     index: object
 
@@ -70,7 +72,11 @@ def _fpfh(points: np.ndarray, normals: np.ndarray, radius_m: float) -> np.ndarra
 
 def geometric_model(model: ObjectModel, *, config: GeometricConfig = GeometricConfig(), seed: int = 0
                     ) -> GeometricModel:
-    """FPFH of ``model``'s surface sampled at about the scene's cell spacing (build once per model)."""
+    """FPFH of ``model``'s whole surface sampled at about the scene's cell spacing (build once per model).
+
+    (Histograms from renders of the model, one-sided like the scene's, were tried: on the YCB-Video demo frames
+    they found nothing, where these find the tomato soup can; kept simple.)
+    """
     from scipy.spatial import cKDTree
 
     from .library import _sample_surface
@@ -81,7 +87,7 @@ def geometric_model(model: ObjectModel, *, config: GeometricConfig = GeometricCo
     _, first = np.unique(keys, axis=0, return_index=True)
     points, normals = points[np.sort(first)], normals[np.sort(first)]
     descriptors = _fpfh(points, normals, config.fpfh_radius_m)
-    return GeometricModel(points, descriptors, cKDTree(descriptors))
+    return GeometricModel(points, normals, descriptors, cKDTree(descriptors))
 
 
 @dataclass(frozen=True, eq=False)
@@ -144,13 +150,26 @@ def geometric_hypotheses(segmentation: Segmentation, models: dict[int, tuple[Obj
     # descriptors need every valid cell as neighbourhood; only curved cells become keypoints
     all_points, all_normals = points_grid[valid], normals_grid[valid]
     descriptors = _fpfh(all_points, all_normals, config.fpfh_radius_m)
-    # keypoints: the cells whose histogram differs most from the frame's typical one (flat surfaces, which
-    # match every plane of every model; depth noise makes a normal-angle test flag table cells as curved)
-    typical = np.median(descriptors, axis=0)
-    distinct = np.linalg.norm(descriptors - typical, axis=1)
-    key = np.sort(np.argsort(-distinct, kind="stable")[: config.max_keypoints])
-    key_points, key_descriptors = all_points[key], descriptors[key]
+    # keypoints: a uniform random subset of the cells (ranking cells by how unusual their histogram is picks
+    # depth-border artefacts: measured, no keypoint on a synthetic box that way)
+    key = np.arange(len(all_points))
+    if len(key) > config.max_keypoints:
+        key = np.sort(rng.choice(key, config.max_keypoints, replace=False))
+    key_points, key_normals, key_descriptors = all_points[key], all_normals[key], descriptors[key]
     key_patch = labels[valid][key]
+    # groups: each patch with its neighbours; a flat group (a table top) yields no pose (see min_thickness_m),
+    # so the groups are ranked by how far their keypoints spread off their best plane
+    rings = {}
+    for patch in np.unique(key_patch):
+        ring = _rings(segmentation.adjacency, int(patch), config.neighbour_rings)
+        inside = np.flatnonzero(np.isin(key_patch, list(ring)))
+        if len(inside) < config.min_clique:
+            continue
+        spread = np.linalg.svd(key_points[inside] - key_points[inside].mean(0), compute_uv=False)[-1]
+        thickness = spread / np.sqrt(len(inside))
+        if thickness >= config.min_thickness_m:
+            rings[inside.tobytes()] = (thickness, ring)
+    ranked = [ring for _, ring in sorted(rings.values(), key=lambda item: -item[0])]
     hypotheses: list[GeometricHypothesis] = []
     n_matches = 0
     groups_examined = 0
@@ -160,13 +179,12 @@ def geometric_hypotheses(segmentation: Segmentation, models: dict[int, tuple[Obj
         query = np.repeat(np.arange(len(key)), nearest.shape[1])
         node = nearest.reshape(-1)
         descriptor_distance = distance.reshape(-1)
-        model_points = geo.points[node]
-        scene_points = key_points[query]
+        model_points, model_normals = geo.points[node], geo.normals[node]
+        scene_points, scene_normals = key_points[query], key_normals[query]
         patches = key_patch[query]
         n_matches += len(query)
         groups = {}
-        for patch in np.unique(patches):
-            ring = _rings(segmentation.adjacency, int(patch), config.neighbour_rings)
+        for ring in ranked:
             members = np.flatnonzero(np.isin(patches, list(ring)))
             if len(members) < config.min_clique:
                 continue
@@ -174,7 +192,7 @@ def geometric_hypotheses(segmentation: Segmentation, models: dict[int, tuple[Obj
                 members = np.sort(members[np.argsort(descriptor_distance[members], kind="stable")
                                           [: config.max_group_size]])
             groups[members.tobytes()] = members
-        ordered = sorted(groups.values(), key=len, reverse=True)[: config.max_groups]
+        ordered = list(groups.values())[: config.max_groups]
         found: list[GeometricHypothesis] = []
         explained = np.zeros(len(query), dtype=bool)
         for members in ordered:

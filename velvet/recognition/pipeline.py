@@ -155,12 +155,21 @@ def recognize(frame: RGBDFrame, models: ModelLibrary | Sequence[ObjectModel], *,
             inliers = int(np.sum(np.linalg.norm(moved - observed, axis=1) < config.hypotheses.inlier_distance_m))
             return verification, inliers, score_of(verification, inliers)
 
+        def evaluate_band(T, band_m):
+            return verify_pose(model, T, grid_points, grid_color, camera_grid, config=config.verification,
+                               noise=config.noise, near_m=band_m).near
+
         t = time.perf_counter()
         best = evaluate(T_hypothesis) + (T_hypothesis, None, None)
         t_verify += time.perf_counter() - t
         t = time.perf_counter()
-        T, fitness, rmse = refine_pose(model, T_hypothesis, grid_points[best[0].near],
-                                       config=config.refinement)
+        # shape hypotheses are coarser than feature ones: ICP starts with wider correspondences for them
+        refinement = replace(config.refinement, max_correspondence_m=config.geometric.icp_correspondence_m) \
+            if from_shape else config.refinement
+        near = best[0].near
+        if from_shape:
+            near = evaluate_band(T_hypothesis, max(refinement.max_correspondence_m))
+        T, fitness, rmse = refine_pose(model, T_hypothesis, grid_points[near], config=refinement)
         t_refine += time.perf_counter() - t
         if fitness is not None:
             t = time.perf_counter()
