@@ -63,6 +63,9 @@ def register(subparsers, parents) -> None:
                         help="only these frames (a Python-style slice of the frame list)")
     parser.add_argument("--detector", choices=DETECTORS, default=None,
                         help="must match the models' detector (default: theirs)")
+    parser.add_argument("--geometric", choices=("off", "auto", "always"), default="auto",
+                        help="shape-only (FPFH) hypotheses: for models with too few feature nodes (auto, e.g. "
+                             "trained --from-mesh on an untextured mesh), for every model, or never")
     parser.set_defaults(func=run)
 
 
@@ -171,7 +174,8 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
     from ..datasets.bop import BopResult, write_bop_results
     from ..db import ModelDatabase
     from ..recognition import RecognitionConfig, recognize
-    from ..recognition.config import FeatureConfig
+    from ..recognition.config import FeatureConfig, GeometricConfig
+    from ..recognition.geometric import GeometricLibrary
     from ..recognition.library import ModelLibrary, load_models
     from ..recognition.model import RecognitionError
     from ..recognition.pipeline import check_frame, warm_up
@@ -198,7 +202,9 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
     if args.detector is not None and args.detector != library.detector:
         raise ConfigError(f"--detector {args.detector}: the models were trained with {library.detector}; retrain "
                           f"them with `velvet train --detector {args.detector}` or drop the option")
-    config = RecognitionConfig(features=FeatureConfig(detector=library.detector))
+    config = RecognitionConfig(features=FeatureConfig(detector=library.detector),
+                               geometric=GeometricConfig(mode=args.geometric))
+    geometric = GeometricLibrary.build(library, config=config.geometric) if args.geometric != "off" else None
     check_frame(frames[0][2](), source=f"{args.scene}: frame {frames[0][1]}")
     warm_up(library)  # the time column then measures recognition, not library loading
     rows, results = [], []
@@ -206,7 +212,7 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
     for scene_id, im_id, load in track(frames, description="recognising", total=len(frames), unit="frame"):
         frame = load()
         t0 = time.perf_counter()
-        result = recognize(frame, library, config=config, recorder=recorder)
+        result = recognize(frame, library, config=config, recorder=recorder, geometric=geometric)
         seconds = time.perf_counter() - t0
         results.append((scene_id, im_id, result, seconds))
         for detection in result.detections:
