@@ -63,8 +63,8 @@ def register(subparsers, parents) -> None:
                         help="only these frames (a Python-style slice of the frame list)")
     parser.add_argument("--detector", choices=DETECTORS, default=None,
                         help="must match the models' detector (default: theirs)")
-    parser.add_argument("--geometric", choices=("off", "auto", "always"), default="auto",
-                        help="shape-only (FPFH) hypotheses: for models with too few feature nodes (auto, e.g. "
+    parser.add_argument("--geometric", choices=("off", "auto", "always"), default="off",
+                        help="shape-only (FPFH) hypotheses, experimental (default off): for models with too few feature nodes (auto, e.g. "
                              "trained --from-mesh on an untextured mesh), for every model, or never")
     parser.set_defaults(func=run)
 

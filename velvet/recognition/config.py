@@ -276,7 +276,9 @@ class GeometricConfig:
             (:func:`.geometric.patch_coverage`; a right pose covers its object's patches almost entirely).
     """
 
-    mode: str = "auto"
+    #: off by default: on the YCB-Video demo frames it found 1 of ~11 objects, and a plain box rendered alone
+    #: not at all (tests/recognition/test_geometric.py), so it is opt-in until it works
+    mode: str = "off"
     min_feature_nodes: int = 30
     fpfh_radius_m: float = 0.05
     model_samples: int = 12000
