@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DatabaseError, PlanningError
+from ..experiments.executor import SerialExecutor  # the one in-process executor (also `reproduce`'s)
 from ..fileio import StagedOutputs, config_path_for, json_bytes, to_jsonable
 from ..grasping.annealing import AnnealingConfig
 from ..grasping.energy import ENERGIES
@@ -78,18 +79,6 @@ def register(subparsers, parents) -> None:
                              "(pybullet) and store each outcome with its grasp (default: 0 = none)")
     add_busy_timeout(parser)
     parser.set_defaults(func=run)
-
-
-class SerialExecutor(cf.Executor):
-    """A concurrent.futures executor that runs each task at submit time (``--workers 1``)."""
-
-    def submit(self, fn, /, *args, **kwargs):
-        future: cf.Future = cf.Future()
-        try:
-            future.set_result(fn(*args, **kwargs))
-        except BaseException as error:  # delivered through the future, like a pool would
-            future.set_exception(error)
-        return future
 
 
 def _watch_parent(parent_pid: int) -> None:
