@@ -16,9 +16,9 @@ from velvet.render import mesh_depth
 #: ADD-S of a correct detection: the issue's pose criterion, 0.1 x the object diameter.
 ADDS_FRACTION = 0.1
 CAMERA = PinholeCamera(640, 480, 570.3, 570.3, 319.5, 239.5)
-#: Fewer RANSAC iterations than the default 100000 keep the test at a few seconds; an exact depth image of
-#: one object needs far fewer.
-FAST = Open3DBaselineConfig(ransac_max_iterations=20000, model_points=8000)
+#: Open3D's default 100000 RANSAC iterations: its multi-threaded RANSAC does not repeat exactly even when
+#: seeded, and at 20000 iterations 1 run in 3 found no pose (measured); a smaller model keeps it fast.
+FAST = Open3DBaselineConfig(ransac_max_iterations=100000, model_points=8000)
 
 
 def _table_scene(mesh: Mesh, T_world_object: np.ndarray) -> tuple[RGBDFrame, np.ndarray]:

@@ -18,6 +18,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from velvet.experiments.dag import MARKER_NAME, read_marker
@@ -45,6 +46,19 @@ def _run(*args) -> str:
     output, _ = process.communicate()
     assert process.returncode == 0, output
     return output
+
+
+#: Detections of two runs agree to this (relative and absolute): float64 rounding of a reordered sum.
+SAME_RESULT_TOLERANCE = 1e-9
+
+
+def _same_detections(a: list[list[dict]], b: list[list[dict]]) -> bool:
+    if [[d["name"] for d in frame] for frame in a] != [[d["name"] for d in frame] for frame in b]:
+        return False
+    return all(np.allclose(x["T_world_object"], y["T_world_object"], rtol=SAME_RESULT_TOLERANCE,
+                           atol=SAME_RESULT_TOLERANCE)
+               and abs(x["score"] - y["score"]) <= SAME_RESULT_TOLERANCE
+               for frame_a, frame_b in zip(a, b) for x, y in zip(frame_a, frame_b))
 
 
 def _rows(out: Path) -> list[dict]:
@@ -118,4 +132,5 @@ def test_killed_midway_then_resumed_gives_the_same_result(tiny_run, tmp_path):
     assert _rows(out) == _rows(tiny_run)
     recognised = json.loads((out / "recognition" / "recognition.json").read_text())["observations"]
     first = json.loads((tiny_run / "recognition" / "recognition.json").read_text())["observations"]
-    assert [o["detections"] for o in recognised] == [o["detections"] for o in first]
+    # the same detections; two processes' multi-threaded reductions (OpenCV, Open3D) may differ in the last bits
+    assert _same_detections([o["detections"] for o in recognised], [o["detections"] for o in first])
