@@ -141,6 +141,20 @@ def to_jsonable(value: Any) -> Any:
     return value
 
 
+def read_json_file(path: str | Path, *, missing: str) -> Any:
+    """The JSON document in ``path``; ConfigError naming the file when it is missing (``"{path}: {missing}"``)
+    or is not readable JSON."""
+    from .errors import ConfigError
+
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: {missing}") from None
+    except (OSError, json.JSONDecodeError) as error:
+        raise ConfigError(f"{path}: not a readable JSON file ({error})") from None
+
+
 def json_bytes(value: Any, *, indent: int = 2) -> bytes:
     """``value`` (dataclasses and numpy allowed) as the JSON text :func:`atomic_write_json` writes."""
     return (json.dumps(to_jsonable(value), indent=indent) + "\n").encode("utf-8")

@@ -204,18 +204,10 @@ def corrected_dataset(dataset, correction: DepthCorrection | None):
 def load_depth_correction(path) -> DepthCorrection:
     """The depth correction of a ``velvet markers`` report (or registration report, or a scan
     report), or of a JSON object {"scale": s, "offset_m": o}; raises ConfigError naming the file."""
-    import json
-    from pathlib import Path
-
     from ..errors import ConfigError
+    from ..fileio import read_json_file
 
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: depth correction file not found (give the report `velvet markers` wrote)") from None
-    except (OSError, json.JSONDecodeError) as error:
-        raise ConfigError(f"{path}: not a readable JSON file ({error})") from None
+    data = read_json_file(path, missing="depth correction file not found (give the report `velvet markers` wrote)")
     found = None
     for candidate in (data.get("registration", {}) if isinstance(data, dict) else {}, data):
         if isinstance(candidate, dict) and isinstance(candidate.get("depth_calibration"), dict):

@@ -240,16 +240,9 @@ class AcquisitionConfig:
     @classmethod
     def load(cls, path) -> "AcquisitionConfig":
         """Read a JSON config file (e.g. the resolved config a previous run saved)."""
-        import json
-        from pathlib import Path
+        from ..fileio import read_json_file
 
-        path = Path(path)
-        try:
-            data = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"{path}: acquisition config not found") from None
-        except (OSError, json.JSONDecodeError) as error:
-            raise ConfigError(f"{path}: not a readable JSON file ({error})") from None
+        data = read_json_file(path, missing="acquisition config not found")
         if isinstance(data, dict) and isinstance(data.get("acquisition"), dict):
             data = data["acquisition"]  # a resolved-config file of a command holds it under this key
         return cls.from_dict(data, source=str(path))
