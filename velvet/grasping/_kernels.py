@@ -57,6 +57,23 @@ def _to_object(T, m, sg, sp, cp, q, joints, k):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, inline="always")
+def _normal_to_object(T, m, sg, sp, cp, normals_q, k):  # pragma: no cover - compiled
+    """Object-frame direction of finger-local contact normal k of state m (the rotation of :func:`_to_object`)."""
+    if sg == 0:
+        nx = normals_q[k, 0]
+        ny = normals_q[k, 1]
+    else:
+        sn = sp * sg
+        nx = cp * normals_q[k, 0] - sn * normals_q[k, 1]
+        ny = sn * normals_q[k, 0] + cp * normals_q[k, 1]
+    nz = normals_q[k, 2]
+    wx = T[m, 0, 0] * nx + T[m, 0, 1] * ny + T[m, 0, 2] * nz
+    wy = T[m, 1, 0] * nx + T[m, 1, 1] * ny + T[m, 1, 2] * nz
+    wz = T[m, 2, 0] * nx + T[m, 2, 1] * ny + T[m, 2, 2] * nz
+    return wx, wy, wz
+
+
+@numba.njit(cache=True, inline="always")
 def _sample_gradient(values, origin, inv_voxel, x, y, z):  # pragma: no cover - compiled
     """Trilinear value and its analytic gradient (per metre) at (x, y, z); ``inside`` False beyond the grid."""
     nx, ny, nz = values.shape
@@ -197,18 +214,7 @@ def grid_contact_energy(T, alpha, signs, q, joints, normals_q, values, origin, i
                 gz = -oz
             dist = abs(d)
             if dist > touch_epsilon:
-                sg = signs[k]
-                if sg == 0:
-                    nx = normals_q[k, 0]
-                    ny = normals_q[k, 1]
-                else:
-                    sn = sp * sg
-                    nx = cp * normals_q[k, 0] - sn * normals_q[k, 1]
-                    ny = sn * normals_q[k, 0] + cp * normals_q[k, 1]
-                nz = normals_q[k, 2]
-                wx = T[m, 0, 0] * nx + T[m, 0, 1] * ny + T[m, 0, 2] * nz
-                wy = T[m, 1, 0] * nx + T[m, 1, 1] * ny + T[m, 1, 2] * nz
-                wz = T[m, 2, 0] * nx + T[m, 2, 1] * ny + T[m, 2, 2] * nz
+                wx, wy, wz = _normal_to_object(T, m, signs[k], sp, cp, normals_q, k)
                 norm = np.sqrt(gx * gx + gy * gy + gz * gz)
                 cos = 0.0
                 if norm > 0.0:
@@ -383,18 +389,7 @@ def grid_velvet_energy(T, alpha, signs, q, joints, normals_q, pair_plus, pair_mi
             qz[k] = z + oz
             dist = np.sqrt(ox * ox + oy * oy + oz * oz)
             if dist > touch_epsilon:
-                sg = signs[k]
-                if sg == 0:
-                    nx = normals_q[k, 0]
-                    ny = normals_q[k, 1]
-                else:
-                    sn = sp * sg
-                    nx = cp * normals_q[k, 0] - sn * normals_q[k, 1]
-                    ny = sn * normals_q[k, 0] + cp * normals_q[k, 1]
-                nz = normals_q[k, 2]
-                wx = T[m, 0, 0] * nx + T[m, 0, 1] * ny + T[m, 0, 2] * nz
-                wy = T[m, 1, 0] * nx + T[m, 1, 1] * ny + T[m, 1, 2] * nz
-                wz = T[m, 2, 0] * nx + T[m, 2, 1] * ny + T[m, 2, 2] * nz
+                wx, wy, wz = _normal_to_object(T, m, signs[k], sp, cp, normals_q, k)
                 cos = (wx * ox + wy * oy + wz * oz) / dist
                 total += alignment_weight * (1.0 - cos)
             total += dist * inv_scale
