@@ -57,6 +57,21 @@ def _to_object(T, m, sg, sp, cp, q, joints, k):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, inline="always")
+def _offset_beyond_grid(values, origin, inv_voxel, x, y, z):  # pragma: no cover - compiled
+    """o = (closest surface point of the grid point c nearest to p) - p for a point p outside the grid:
+    |o| <= |p - c| + |sdf(c)|, an upper bound of the true offset."""
+    nx_, ny_, nz_ = values.shape
+    cx = min(max(x, origin[0]), origin[0] + (nx_ - 1) / inv_voxel)
+    cy = min(max(y, origin[1]), origin[1] + (ny_ - 1) / inv_voxel)
+    cz = min(max(z, origin[2]), origin[2] + (nz_ - 1) / inv_voxel)
+    ok, dc, gx, gy, gz = _sample_gradient(values, origin, inv_voxel, cx, cy, cz)
+    norm = np.sqrt(gx * gx + gy * gy + gz * gz)
+    if norm > 0.0:
+        dc /= norm
+    return cx - dc * gx - x, cy - dc * gy - y, cz - dc * gz - z
+
+
+@numba.njit(cache=True, inline="always")
 def _normal_to_object(T, m, sg, sp, cp, normals_q, k):  # pragma: no cover - compiled
     """Object-frame direction of finger-local contact normal k of state m (the rotation of :func:`_to_object`)."""
     if sg == 0:
@@ -185,7 +200,6 @@ def grid_contact_energy(T, alpha, signs, q, joints, normals_q, values, origin, i
 
     With o = c - p = -sdf(p) g/|g|: |o| = |sdf(p)| and cos(n, o) = -sign(sdf) n . g/|g|.
     """
-    nx_, ny_, nz_ = values.shape
     for m in range(T.shape[0]):
         a = alpha[m]
         cp = np.cos(a)
@@ -195,18 +209,8 @@ def grid_contact_energy(T, alpha, signs, q, joints, normals_q, values, origin, i
             x, y, z = _to_object(T, m, signs[k], sp, cp, q, joints, k)
             ok, d, gx, gy, gz = _sample_gradient(values, origin, inv_voxel, x, y, z)
             if not ok:
-                # Beyond the grid: o = (closest point of the clamped point c) - p, i.e. |o| <= |p - c| + |sdf(c)|
-                # (an upper bound, > margin / s in E anyway; the returned grasps are rechecked exactly).
-                cx = min(max(x, origin[0]), origin[0] + (nx_ - 1) / inv_voxel)
-                cy = min(max(y, origin[1]), origin[1] + (ny_ - 1) / inv_voxel)
-                cz = min(max(z, origin[2]), origin[2] + (nz_ - 1) / inv_voxel)
-                ok, dc, gx, gy, gz = _sample_gradient(values, origin, inv_voxel, cx, cy, cz)
-                norm = np.sqrt(gx * gx + gy * gy + gz * gz)
-                if norm > 0.0:
-                    dc /= norm
-                ox = cx - dc * gx - x
-                oy = cy - dc * gy - y
-                oz = cz - dc * gz - z
+                # Beyond the grid: an upper bound of o (> margin / s in E anyway; returned grasps are rechecked exactly).
+                ox, oy, oz = _offset_beyond_grid(values, origin, inv_voxel, x, y, z)
                 d = np.sqrt(ox * ox + oy * oy + oz * oz)
                 # Express o as -d * g so the common code below applies (g along -o, d > 0).
                 gx = -ox
@@ -342,7 +346,6 @@ def grid_velvet_energy(T, alpha, signs, q, joints, normals_q, pair_plus, pair_mi
     the antipodal weight (per radian outside the cone). Surface normals at the closest points are
     the grid's normalised gradient (beyond the grid: -o / |o|).
     """
-    nx_, ny_, nz_ = values.shape
     n_c = signs.shape[0]
     qx = np.empty(n_c)
     qy = np.empty(n_c)
@@ -370,16 +373,7 @@ def grid_velvet_energy(T, alpha, signs, q, joints, normals_q, pair_plus, pair_mi
                 my[k] = gy
                 mz[k] = gz
             else:
-                cx = min(max(x, origin[0]), origin[0] + (nx_ - 1) / inv_voxel)
-                cy = min(max(y, origin[1]), origin[1] + (ny_ - 1) / inv_voxel)
-                cz = min(max(z, origin[2]), origin[2] + (nz_ - 1) / inv_voxel)
-                ok, dc, gx, gy, gz = _sample_gradient(values, origin, inv_voxel, cx, cy, cz)
-                norm = np.sqrt(gx * gx + gy * gy + gz * gz)
-                if norm > 0.0:
-                    dc /= norm
-                ox = cx - dc * gx - x
-                oy = cy - dc * gy - y
-                oz = cz - dc * gz - z
+                ox, oy, oz = _offset_beyond_grid(values, origin, inv_voxel, x, y, z)
                 on = np.sqrt(ox * ox + oy * oy + oz * oz) + 1e-300
                 mx[k] = -ox / on
                 my[k] = -oy / on
