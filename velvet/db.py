@@ -72,6 +72,7 @@ __all__ = [
     "ScanView",
     "ModelAlignment",
     "InvalidRecordError",
+    "MeshChangedError",
     "mesh_sha256",
     "validate_symmetries",
     "FLAVOURS",
@@ -204,6 +205,10 @@ _MIGRATIONS = {
 def mesh_sha256(ply_bytes: bytes) -> str:
     """Hex SHA-256 of a mesh's stored PLY bytes: the identity a plan is bound to."""
     return hashlib.sha256(bytes(ply_bytes)).hexdigest()
+
+
+class MeshChangedError(DatabaseError):
+    """Grasps planned on a mesh that is no longer the object's stored mesh (it was replaced meanwhile)."""
 
 
 class InvalidRecordError(DatabaseError, ValueError):
@@ -999,7 +1004,7 @@ class ModelDatabase:
                 clear a flavour for which the planner found nothing.
             mesh_sha256: the :attr:`ObjectRecord.mesh_sha256` of the mesh the grasps were planned on. If the
                 object's mesh has changed since (e.g. ``velvet scan --replace`` ran meanwhile), nothing is
-                stored and DatabaseError says so. None binds the grasps to the current mesh unchecked.
+                stored and :class:`MeshChangedError` says so. None binds the grasps to the current mesh unchecked.
         """
         name = validate_name(name)
         grasps = list(grasps)
@@ -1015,7 +1020,7 @@ class ModelDatabase:
             object_id = self._object_id(conn, name)
             current_sha = conn.execute("SELECT mesh_sha256 FROM objects WHERE id = ?", (object_id,)).fetchone()[0]
             if mesh_sha256 is not None and mesh_sha256 != current_sha:
-                raise DatabaseError(
+                raise MeshChangedError(
                     f"{self.path}: the mesh of {name!r} changed while its grasps were planned (planned on mesh "
                     f"{str(mesh_sha256)[:12]}, stored mesh is now {str(current_sha)[:12]}, e.g. after "
                     "`velvet scan --replace`); nothing was stored — plan again on the new mesh")

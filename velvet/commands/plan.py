@@ -214,7 +214,7 @@ def _plan_all(tasks: list[tuple], workers: int, parts: dict, failures: dict) -> 
 
 
 def run(args: argparse.Namespace, recorder: Recorder) -> int:
-    from ..db import ModelDatabase
+    from ..db import MeshChangedError, ModelDatabase
     from ..grasping.visualize import log_planning_result
 
     _check_arguments(args)
@@ -273,7 +273,7 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
                                             planner_config=planner_config, replace=True, flavours=list(counts),
                                             mesh_sha256=mesh_shas[name])
                     except DatabaseError as error:
-                        if db.has_object(name) and db.get_object(name).mesh_sha256 == mesh_shas[name]:
+                        if not isinstance(error, MeshChangedError) and db.has_object(name):
                             raise
                         # the mesh changed (or the object went) while planning: this object is refused, the
                         # others are stored
