@@ -49,7 +49,11 @@ class WorldConfig:
     """The pybullet world.
 
     Attributes:
-        time_step_s: physics step (pybullet's default 1/240 s; the belt reset trick was tested there).
+        time_step_s: physics step, s. 1/480 s, half pybullet's default: Bullet's iterative solver does not
+            converge on a box pinched between the fingertips at 1/240 s (the object crept 3.5 mm/s out
+            of a 47 N squeeze and "slipped 21 mm" although friction could hold 8x its weight); at 1/480 s
+            with friction anchors it held with 5.4 mm total slip, at 1/1000 s 3.2 mm, at twice the solver
+            iterations and 1/240 s 3.7 mm at 1.4x the cost of 1/480 s (scripts/eval_grasps.py cases).
         gravity_mps2: magnitude of gravity along world -z.
         solver_iterations: constraint solver iterations per step (pybullet's default is 50; with it the
             belts pulling a box squeezed between the distal phalanges ran unevenly (one finger's belts
@@ -62,7 +66,7 @@ class WorldConfig:
         table_friction: lateral friction coefficient of the table surface (assumption: wood/laminate).
     """
 
-    time_step_s: float = 1.0 / 240.0
+    time_step_s: float = 1.0 / 480.0
     gravity_mps2: float = STANDARD_GRAVITY_MPS2
     solver_iterations: int = 150
     table_size_m: tuple[float, float, float] = (1.2, 0.8, 0.04)
@@ -104,6 +108,10 @@ class ContactConfig:
             (assumption: a 15 N squeeze sinks ~1 mm into rubber belts).
         contact_damping_nspm: normal damping of soft contacts, N s/m (about critical for a 0.3-1 kg
             object on that stiffness).
+        friction_anchor: Bullet's friction anchors on the gripper's links, objects and the table: a
+            sticking contact keeps its anchor point between steps instead of being re-created, so static
+            friction holds without creep (without them the pinched box above crept out at any time step
+            or contact stiffness tried: 1.5e4-1e6 N/m, 1/240-1/1000 s).
     """
 
     belt_friction: float = 1.0
@@ -114,6 +122,7 @@ class ContactConfig:
     restitution: float = 0.0
     contact_stiffness_npm: float = 1.5e4
     contact_damping_nspm: float = 200.0
+    friction_anchor: bool = True
 
     def __post_init__(self) -> None:
         _positive("ContactConfig", belt_friction=self.belt_friction, gripper_friction=self.gripper_friction,

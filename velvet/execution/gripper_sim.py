@@ -277,7 +277,8 @@ class SimulatedGripper:
             friction = c.belt_friction if link in belt_links else c.gripper_friction
             self._b.changeDynamics(self.body_id, link, lateralFriction=friction, rollingFriction=c.rolling_friction,
                                    spinningFriction=c.spinning_friction, restitution=c.restitution,
-                                   contactStiffness=c.contact_stiffness_npm, contactDamping=c.contact_damping_nspm)
+                                   contactStiffness=c.contact_stiffness_npm, contactDamping=c.contact_damping_nspm,
+                                   frictionAnchor=int(c.friction_anchor))
 
     def reset(self, alpha_rad: float, *, distal_rad: float = 0.0) -> None:
         """Teleport the fingers to opening ``alpha_rad`` (distal at ``distal_rad``, belts at 0), motors idle."""

@@ -281,7 +281,8 @@ def add_object(world: SimWorld, mesh: Mesh, *, name: str = "object", T_world_obj
                      collisionMargin=config.collision_margin_m,
                      lateralFriction=contact.object_friction, rollingFriction=contact.rolling_friction,
                      spinningFriction=contact.spinning_friction, restitution=contact.restitution,
-                     contactStiffness=contact.contact_stiffness_npm, contactDamping=contact.contact_damping_nspm)
+                     contactStiffness=contact.contact_stiffness_npm, contactDamping=contact.contact_damping_nspm,
+                     frictionAnchor=int(contact.friction_anchor))
     obj = SimObject(name, body, properties, mesh, len(parts), b)
     obj.set_pose(resting_pose(mesh, world) if T_world_object is None else T_world_object)
     return obj

@@ -152,7 +152,8 @@ class SimWorld:
                                  basePosition=[0.0, 0.0, c.table_height_m - half[2]])
         b.changeDynamics(body, -1, lateralFriction=c.table_friction, restitution=self.contact.restitution,
                          rollingFriction=self.contact.rolling_friction,
-                         spinningFriction=self.contact.spinning_friction)
+                         spinningFriction=self.contact.spinning_friction,
+                         frictionAnchor=int(self.contact.friction_anchor))
         return body
 
     @property
