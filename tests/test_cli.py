@@ -150,3 +150,65 @@ def test_top_level_help_imports_no_command_module():
             "print(sorted(loaded))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip().splitlines()[-1] == "[]"
+
+
+def _parsers_under(parser):
+    """Every parser in the tree under ``parser`` (itself included), with its subcommand path."""
+    import argparse
+
+    found = [((), parser)]
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, child in action.choices.items():
+                found += [((name, *path), p) for path, p in _parsers_under(child)]
+    return found
+
+
+def test_common_options_at_every_level_of_every_command():
+    # `velvet synth --rerun X scan` dropped --rerun: the inner level's default overwrote it
+    from velvet.cli import build_parser
+    from velvet.commands import COMMANDS
+
+    nested = []
+    for name in COMMANDS:
+        command_parser = build_parser(name)
+        for path, parser in _parsers_under(command_parser):
+            if path and path[0] != name:
+                continue  # the other commands are one-line placeholders until chosen
+            options = {o for action in parser._actions for o in action.option_strings}
+            assert {"--rerun", "--rerun-spawn", "-v", "-q"} <= options, f"velvet {' '.join(path)}"
+            if len(path) == 2:
+                nested.append(path[0])
+    assert {"synth", "db", "eval", "convert"} <= set(nested)
+
+
+@pytest.mark.parametrize("argv, rerun, verbose", [
+    (["synth", "--rerun", "x.rrd", "scan", "--out", "o"], "x.rrd", 0),
+    (["synth", "scan", "--out", "o", "--rerun", "x.rrd"], "x.rrd", 0),
+    (["--rerun", "x.rrd", "-v", "synth", "-v", "scan", "--out", "o"], "x.rrd", 2),
+    (["synth", "--rerun", "outer.rrd", "scan", "--out", "o", "--rerun", "inner.rrd", "-vv"], "inner.rrd", 2),
+    (["db", "--rerun", "x.rrd", "-q", "show", "--db", "d.sqlite", "box"], "x.rrd", 0),
+    (["db", "show", "--db", "d.sqlite", "box"], None, 0),
+    (["eval", "-v", "recognition", "r.csv", "--gt", "g"], None, 1),
+    (["convert", "--rerun", "x.rrd", "pcd", "cloud.pcd", "--out", "o"], "x.rrd", 0),
+])
+def test_common_options_before_or_after_the_subcommand(argv, rerun, verbose):
+    from pathlib import Path
+
+    from velvet.cli import _chosen_command, build_parser, merge_common_options
+
+    args = merge_common_options(build_parser(_chosen_command(argv)).parse_args(argv))
+    assert args.rerun == (Path(rerun) if rerun else None)
+    assert args.verbose == verbose
+    assert args.quiet == ("-q" in argv)
+    assert not [key for key in vars(args) if "@" in key]  # per-level keys never reach the commands
+
+
+def test_synth_rerun_before_the_kind_writes_the_recording(tmp_path, capsys):
+    from rerun.chunk import RrdReader
+
+    recording = tmp_path / "synth.rrd"
+    assert main(["synth", "--rerun", str(recording), "-q", "scan", "--out", str(tmp_path / "scan"),
+                 "--views", "1", "--supersampling", "1"]) == 0
+    paths = {chunk.entity_path for chunk in RrdReader(recording).stream()}
+    assert {"/world/cameras/0", "/world/cameras/0/image"} <= paths

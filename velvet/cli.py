@@ -22,22 +22,98 @@ from .viz import open_recorder
 
 from .commands import COMMANDS
 
+#: The common options every level of the parser accepts, by destination.
+COMMON_DESTS = ("rerun", "rerun_spawn", "verbose", "quiet")
+#: Separates an option's destination from the parser (level) it was given at in the namespace.
+_LEVEL_SEP = "@"
+
+
+class _PerLevel(argparse.Action):
+    """Stores a common option under ``<dest>@<prog>`` of the parser that saw it.
+
+    argparse parses a subcommand into a fresh namespace and then copies every key of it over the
+    parent's, so one option declared at two levels (``velvet synth --rerun X scan``) was overwritten
+    by the inner level's default. Keyed per level and defaulting to nothing, no level can clobber
+    another; :func:`merge_common_options` combines them after parsing.
+    """
+
+    def __init__(self, option_strings, dest, *, kind: str, **kwargs) -> None:
+        self.kind = kind
+        nargs = 0 if kind in ("flag", "count") else None
+        super().__init__(option_strings, dest, nargs=nargs, default=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        key = f"{self.dest}{_LEVEL_SEP}{parser.prog}"
+        if self.kind == "count":
+            setattr(namespace, key, getattr(namespace, key, 0) + 1)
+        elif self.kind == "flag":
+            setattr(namespace, key, True)
+        else:
+            setattr(namespace, key, values)
+
+
+def _add_common_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("logging")
+    group.add_argument("--rerun", metavar="FILE.rrd", type=Path, dest="rerun", action=_PerLevel, kind="value",
+                       help="save a rerun recording of what this command did (open with `rerun FILE.rrd`)")
+    group.add_argument("--rerun-spawn", dest="rerun_spawn", action=_PerLevel, kind="flag",
+                       help="stream to a rerun viewer started now")
+    group.add_argument("-v", "--verbose", dest="verbose", action=_PerLevel, kind="count",
+                       help="more log output (-vv for debug)")
+    group.add_argument("-q", "--quiet", dest="quiet", action=_PerLevel, kind="flag",
+                       help="only warnings and errors")
+
+
 def _common_options() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
-    group = common.add_argument_group("logging")
-    group.add_argument("--rerun", metavar="FILE.rrd", type=Path,
-                       help="save a rerun recording of what this command did (open with `rerun FILE.rrd`)")
-    group.add_argument("--rerun-spawn", action="store_true", help="stream to a rerun viewer started now")
-    group.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
-    group.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
+    _add_common_options(common)
     return common
+
+
+def merge_common_options(args: argparse.Namespace) -> argparse.Namespace:
+    """Combine the common options given at any level into ``rerun``, ``rerun_spawn``, ``verbose``, ``quiet``.
+
+    ``-v`` counts add up over the levels and flags are set if given anywhere; ``--rerun`` given at
+    two levels takes the innermost (the last on the command line, as argparse does for a repeated
+    option). The per-level keys are removed, so ``vars(args)`` holds the merged values only.
+    """
+    given: dict[str, list[tuple[int, object]]] = {dest: [] for dest in COMMON_DESTS}
+    for key in [k for k in vars(args) if _LEVEL_SEP in k]:
+        dest, prog = key.split(_LEVEL_SEP, 1)
+        if dest in given:
+            given[dest].append((len(prog.split()), getattr(args, key)))
+            delattr(args, key)
+    rerun = sorted(given["rerun"], key=lambda level_value: level_value[0])
+    args.rerun = rerun[-1][1] if rerun else None
+    args.rerun_spawn = any(value for _, value in given["rerun_spawn"])
+    args.verbose = sum(value for _, value in given["verbose"])
+    args.quiet = any(value for _, value in given["quiet"])
+    return args
+
+
+def _subparser_actions(parser: argparse.ArgumentParser):
+    # argparse keeps a parser's subcommands in a _SubParsersAction among its actions (no public accessor)
+    return [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+
+
+def _give_every_level_the_common_options(parser: argparse.ArgumentParser) -> None:
+    """Add the common options to ``parser`` and each parser under it that lacks them (``velvet db``,
+    ``velvet eval``, ``velvet convert`` register them on their leaves only), so they work before or
+    after any subcommand word."""
+    if not any("--rerun" in a.option_strings for a in parser._actions):
+        _add_common_options(parser)
+    for action in _subparser_actions(parser):
+        for child in set(action.choices.values()):
+            _give_every_level_the_common_options(child)
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The ``velvet`` parser with the full parser of ``command`` only.
 
     Other subcommands get a placeholder that only lists their summary, so that running one
-    command imports one command module and ``velvet --help`` imports none.
+    command imports one command module and ``velvet --help`` imports none. The common options
+    (--rerun, --rerun-spawn, -v, -q) are accepted at every level: ``velvet -v synth --rerun X scan``
+    is ``velvet synth scan --rerun X -v`` (see :func:`merge_common_options`).
     """
     parser = argparse.ArgumentParser(
         prog="velvet",
@@ -47,20 +123,27 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         ),
     )
     parser.add_argument("--version", action="version", version=f"velvet {__version__}")
+    _add_common_options(parser)
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     parents = [_common_options()]
     for name, summary in COMMANDS.items():
         if name == command:
             importlib.import_module(f"velvet.commands.{name}").register(subparsers, parents)
+            _give_every_level_the_common_options(subparsers.choices[name])
         else:
             subparsers.add_parser(name, help=summary, add_help=False)
     return parser
 
 
 def _chosen_command(argv: list[str]) -> str | None:
-    """The subcommand named in argv (the first non-option word), if it is one of ours."""
-    word = next((a for a in argv if not a.startswith("-")), None)
-    return word if word in COMMANDS else None
+    """The subcommand named in argv (the first word that is neither an option nor an option's value)."""
+    words = iter(argv)
+    for word in words:
+        if word == "--rerun":  # the only common option that takes a value
+            next(words, None)
+        elif not word.startswith("-"):
+            return word if word in COMMANDS else None
+    return None
 
 
 def _configure_logging(verbose: int, quiet: bool) -> None:
@@ -104,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     command = _chosen_command(argv)
     parser = build_parser(command)
-    args = parser.parse_args(argv)
+    args = merge_common_options(parser.parse_args(argv))
     if not getattr(args, "func", None):
         parser.print_help()
         return 0
