@@ -119,7 +119,8 @@ def test_a_belt_pulls_a_pressed_box_at_the_belt_speed_beyond_its_joint_travel():
     assert moved / duration == pytest.approx(CONFIG.belt_speed_mps, rel=BELT_SPEED_RTOL)
     assert moved > MODEL.belt_travel_m  # longer than one belt link's joint travel
     np.testing.assert_allclose(travel * PULL_IN_SIGN, CONFIG.belt_speed_mps * duration, rtol=BELT_SPEED_RTOL)
-    assert limit_seen <= CONFIG.belt_reset_m + LIMIT_SLACK_M < MODEL.belt_travel_m  # never at the joint limit
+    # never beyond half a reset from rest: the belt box (belt_overhang_m past its phalanx) covers it
+    assert limit_seen <= 0.5 * CONFIG.belt_reset_m + LIMIT_SLACK_M <= MODEL.belt_overhang_m + LIMIT_SLACK_M
     assert max(abs(d) for d in distal) < EXTENDED_TOLERANCE_RAD
 
 

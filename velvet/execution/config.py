@@ -169,8 +169,11 @@ class GripperSimConfig:
         belt_speed_mps: belt speed when driven (NOTES.md: the 2015 driver pulls in at 60 mm/s).
         belt_force_n: belt motor force limit, N (below the URDF's 50 N effort; assumption: 30 N,
             with 10 N belts slipped under a box wedged between the fingers instead of pulling it).
-        belt_reset_m: a belt link is put back by this travel whenever it has moved that far,
-            keeping its velocity (NOTES.md: ~1 cm; the link's range is +-belt_travel_m of the model).
+        belt_reset_m: a belt link is put back by this travel whenever it is half of it away from its
+            rest position, keeping its velocity, so it stays within +-belt_reset_m / 2 of rest and never
+            reaches its joint limit (NOTES.md: ~1 cm). 2 mm: the belt box then never uncovers its
+            phalanx (the model's belt_overhang_m must be at least half of it, checked); with 1 cm
+            resets from rest, a belt pulling in uncovered up to 1 cm of the fingertip.
         belt_hold_force_n: force limit holding a belt (sticky mode), N.
         pull_in_timeout_s: pull-in gives up after this (NOTES.md: 15 s).
         pull_in_wrap_rad: pull-in stops when both distal phalanges are wrapped beyond this (0.2 rad).
@@ -196,7 +199,7 @@ class GripperSimConfig:
     distal_transmission: float = 0.2
     belt_speed_mps: float = 0.06
     belt_force_n: float = 30.0
-    belt_reset_m: float = 0.01
+    belt_reset_m: float = 0.002
     belt_hold_force_n: float = 50.0
     pull_in_timeout_s: float = 15.0
     pull_in_wrap_rad: float = 0.2

@@ -16,8 +16,9 @@ Mechanism model (pybullet ignores URDF <mimic>):
   stays extended, and when the proximal phalanx is blocked the motor torque rises to the threshold
   and the distal phalanx keeps wrapping (the underactuation).
 - Belts: a prismatic link on each phalanx (NOTES.md). DRIVE = velocity control at the belt speed,
-  the link reset back by ``belt_reset_m`` whenever it has travelled that far, keeping its velocity, so
-  it never reaches its joint limit; HOLD = position control (sticky); FREE = no motor (slippy, reset
+  the link put back by ``belt_reset_m`` whenever it is half that far from rest, keeping its velocity,
+  so it never reaches its joint limit and its box (``belt_overhang_m`` longer than the phalanx at both
+  ends) always covers the phalanx; HOLD = position control (sticky); FREE = no motor (slippy, reset
   the same way). :data:`~velvet.execution.config.PULL_IN_SIGN` is the velocity sign of "towards the palm".
 - The 2015 driver's routine (:meth:`SimulatedGripper.grasp`): close under the contact threshold until
   the opening angle stalls; if not fully closed, pull in (belts inward at 60 mm/s until the object is
@@ -38,6 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import ConfigError
 from ..geometry import to_quat_xyzw
 from ..grasping.gripper import FINGER_NAMES, FINGER_SIGNS, VelvetFingersModel, belt_boxes, collision_boxes, urdf_text
 from .config import PULL_IN_SIGN, BeltMode, GripperSimConfig
@@ -219,6 +221,11 @@ class SimulatedGripper:
             raise SimulationError(f"body {body_id} has no gripper joint(s) {', '.join(missing)}; build it with "
                                   "velvet.grasping.gripper.urdf_text / urdf_body_xml and pass "
                                   "GripperJoints.for_prefix(<its prefix>)")
+        if 0.5 * config.belt_reset_m > model.belt_overhang_m + 1e-12:
+            raise ConfigError(f"GripperSimConfig.belt_reset_m {config.belt_reset_m} m moves a belt up to "
+                              f"{0.5 * config.belt_reset_m} m from rest, beyond the model's belt_overhang_m "
+                              f"{model.belt_overhang_m} m: the belt would uncover its phalanx; lower belt_reset_m "
+                              "or raise belt_overhang_m")
         self._proximal = [by_name[n] for n in joints.proximal]
         self._distal = [by_name[n] for n in joints.distal]
         self._belts = [by_name[n] for n in joints.belts]
@@ -414,7 +421,7 @@ class SimulatedGripper:
         for i, state in enumerate(belts):
             q = state[0]
             self._belt_travel[i] += q - self._belt_previous[i]
-            if self._belt_modes[i] is not BeltMode.HOLD and abs(q) >= c.belt_reset_m:
+            if self._belt_modes[i] is not BeltMode.HOLD and abs(q) >= 0.5 * c.belt_reset_m:
                 # Put the link back by one reset step keeping its velocity: the surface runs on, the
                 # link never reaches its +-belt_travel_m limit.
                 q -= math.copysign(c.belt_reset_m, q)

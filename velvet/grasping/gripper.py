@@ -82,6 +82,12 @@ class VelvetFingersModel:
         alpha_min_rad / alpha_max_rad: proximal joint range (VF2: 0 open, pi/2 closed parallel).
         distal_max_rad: distal joint range in the URDF (assumption: wraps up to a right angle).
         belt_travel_m: belt prismatic joint range +- (the simulation resets it every ~1 cm of travel).
+        belt_overhang_m: the URDF's belt boxes reach this far past both ends of their phalanx, so a
+            belt link moved by up to this along the phalanx still covers the phalanx body below it
+            (the simulation keeps every belt within +-belt_overhang_m by its resets). With belts
+            exactly the phalanx's length, a belt run towards the palm uncovered the fingertip's last
+            millimetres, and a box pinched at the fingertips rested on the bare phalanx (friction
+            0.4, no drive) for most of a pull-in instead of on the belt.
         palm_mass_kg / finger_mass_kg / belt_mass_kg: masses (VF2: palm 0.8, finger 0.5; belt
             assumption: 0.01 each, taken out of the phalanx masses).
         pinch_tip_inset_m: pinch contacts sit this far from the fingertip along the distal phalanx
@@ -106,6 +112,7 @@ class VelvetFingersModel:
     alpha_max_rad: float = math.pi / 2
     distal_max_rad: float = math.pi / 2
     belt_travel_m: float = 0.02
+    belt_overhang_m: float = 0.001
     palm_mass_kg: float = 0.8
     finger_mass_kg: float = 0.5
     belt_mass_kg: float = 0.01
@@ -244,14 +251,15 @@ def collision_boxes(model: VelvetFingersModel, *, include_belts: bool = True) ->
 
 
 def belt_boxes(model: VelvetFingersModel) -> list[Box]:
-    """The belt layers as boxes in their belt-link frames (URDF belt links)."""
+    """The belt layers as boxes in their belt-link frames (URDF belt links), each ``belt_overhang_m``
+    longer than its phalanx at both ends."""
     boxes = []
     for sign in FINGER_SIGNS:
         name = FINGER_NAMES[sign]
         for part, length, root_x in (("proximal", model.proximal_length_m, 0.0),
                                      ("distal", model.distal_length_m, model.proximal_length_m)):
             boxes.append(Box(f"{name}_{part}_belt", (0.0, 0.0, 0.0),
-                             (0.5 * length, 0.5 * model.belt_thickness_m,
+                             (0.5 * length + model.belt_overhang_m, 0.5 * model.belt_thickness_m,
                               0.5 * float(model.finger_width_at(root_x)))))
     return boxes
 
