@@ -417,6 +417,8 @@ class PickSession:
         self.world, self.arm, self.gripper, self.controller = cell.world, cell.arm, cell.gripper, cell.controller
         self.timings = {stage: 0.0 for stage in STAGES}
         self.robot_logger = RobotLogger(recorder, self.arm)
+        # rerun: the detected pose last logged at world/objects/<name> (grasps are logged in its frame)
+        self._logged_T_world_object: dict[str, np.ndarray] = {}
         self.placed: list[str] = []
         #: {object name: grasp ids whose execution failed}: not tried again on that object
         self.failed_grasps: dict[str, set[int]] = {}
@@ -564,10 +566,8 @@ class PickSession:
                        depth_m=frame.depth_m)
             for d in detections:
                 model = next(o for o in self.library.objects if o.name == d.name)
-                mesh = model.mesh.transformed(frame.T_world_camera @ d.T_camera_object)
-                rec.mesh(f"world/objects/{d.name}/detected", mesh.vertices, mesh.faces,
-                         vertex_colors=mesh.vertex_colors)
-                rec.text(f"world/objects/{d.name}/score", f"{d.score:.3f}")
+                path = rec.log_object(d.name, T_world_object=frame.T_world_camera @ d.T_camera_object, mesh=model.mesh)
+                rec.text(f"{path}/score", f"{d.score:.3f}")
         log.info("look: %s", ", ".join(f"{d.name} ({d.score:.2f})" for d in detections) or "nothing")
         return LookResult(tuple(detections), frame.T_world_camera, frame, wall)
 
@@ -612,10 +612,11 @@ class PickSession:
         if self.recorder.enabled and candidates:
             rec = self.recorder
             rec.set_sim_time(self.world.sim_time_s)
-            origins = np.array([cand.T_world_gripper[:3, 3] for cand in candidates])
-            approach = np.array([cand.T_world_gripper[:3, 1] * 0.05 for cand in candidates])
-            rec.arrows(f"world/objects/{name}/candidate_grasps", origins - approach, approach,
-                       colors=np.tile([200, 200, 0], (len(candidates), 1)))
+            # the candidates hang under the pose they were ranked in, in its frame
+            rec.log_object(name, T_world_object=T_world_object)
+            self._logged_T_world_object[name] = T_world_object
+            rec.log_grasps(name, invert(T_world_object)[None] @ np.array([cand.T_world_gripper for cand in candidates]),
+                           group="candidates", length_m=0.05, color=(200, 200, 0))
         return candidates
 
     # -- feasibility -----------------------------------------------------------------------------
@@ -692,9 +693,9 @@ class PickSession:
         self._follow(approach.path)
         if self.recorder.enabled:
             self.recorder.set_sim_time(self.world.sim_time_s)
-            T = candidate.T_world_gripper
-            self.recorder.arrows(f"world/objects/{name}/chosen_grasp", T[:3, 3][None] - 0.08 * T[:3, 1][None],
-                                 0.08 * T[:3, 1][None], colors=np.array([[0, 220, 0]]))
+            T_world_object = self._logged_T_world_object.get(name, np.eye(4))
+            self.recorder.log_grasps(name, invert(T_world_object) @ candidate.T_world_gripper, group="chosen",
+                                     length_m=0.08, color=(0, 220, 0))
         t0 = time.perf_counter()
         g = self.gripper
         closed = g.close(max_time_s=c.max_close_s)
