@@ -131,6 +131,11 @@ def test_show_logs_mesh_and_grasps_to_rerun(db_path, tmp_path):
     from rerun.chunk import RrdReader
 
     paths = {chunk.entity_path for chunk in RrdReader(rrd).stream().to_chunks()}
-    assert "/world/objects/box" in paths
-    assert {p for p in paths if p.startswith("/world/grasps/box/") and p.count("/") == 4} == {
-        f"/world/grasps/box/{i}" for i in range(8)}
+    assert "/world/objects/box/mesh" in paths
+    # grasps under the object, in its frame: arrows per flavour and one gripper frame per grasp
+    with ModelDatabase.open(db_path, readonly=True) as db:
+        flavours = [g.flavour for g in db.grasps("box")]
+    assert {f"/world/objects/box/grasps/{f}/approach" for f in flavours} <= paths
+    assert {p for p in paths if p.startswith("/world/objects/box/grasps/") and p.split("/")[-1].isdigit()} == {
+        f"/world/objects/box/grasps/{f}/{i}" for i, f in enumerate(flavours)}
+    assert not [p for p in paths if p.startswith("/world/grasps")]

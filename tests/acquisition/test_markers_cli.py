@@ -169,7 +169,7 @@ def test_rerun_recording_is_written(recordings, tmp_path):
     views = [v["view"] for v in json.loads((tmp_path / "m.report.json").read_text())["views"]]
     assert {f"/world/cameras/{v}/image" for v in views} <= paths  # camera frusta (pinholes)
     assert any(p.endswith("/image/detections") for p in paths)  # images with detections
-    assert "/residuals/reprojection_rms_px" in paths
+    assert "/plots/markers/reprojection_rms_px" in paths  # every time series under plots/
 
 
 def test_duplicate_id_in_one_image_is_reported_and_dropped(recordings, tmp_path):

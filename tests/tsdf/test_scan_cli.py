@@ -52,8 +52,33 @@ def _surface_points(mesh: Mesh, count: int, rng) -> np.ndarray:
 def scanned(recording):
     db = recording / "velvet.db"
     ply = recording / "box.ply"
-    assert main(["scan", str(recording / "box"), "--name", "box", "--db", str(db), "--mesh-out", str(ply), "-q"]) == 0
+    assert main(["scan", str(recording / "box"), "--name", "box", "--db", str(db), "--mesh-out", str(ply), "-q",
+                 "--rerun", str(recording / "scan.rrd")]) == 0
     return db, ply, json.loads((recording / "box.scan.json").read_text())
+
+
+def test_scan_logs_one_entity_tree(recording, scanned):
+    # the box under the support's pose, the object's pose with its mesh under it, plots under plots/
+    from rerun.chunk import RrdReader
+
+    _, _, report = scanned
+    batches = {}
+    for chunk in RrdReader(recording / "scan.rrd").stream():
+        batches.setdefault(chunk.entity_path, []).append(chunk.to_record_batch())
+
+    def first(path, column):
+        return np.asarray(next(b.column(column).to_pylist()[0] for b in batches[path] if column in b.schema.names))
+
+    assert {"/world/markers/0", "/world/cameras/0", "/world/support", "/world/support/box", "/world/objects/box",
+            "/world/objects/box/mesh", "/plots/markers/reprojection_rms_px"} <= set(batches)
+    assert not [p for p in batches if p.startswith("/world/tsdf/box") or p.startswith("/residuals")]
+    T_world_support, T_world_object = np.array(report["T_world_support"]), np.array(report["T_world_object"])
+    assert np.allclose(first("/world/support", "Transform3D:translation"), T_world_support[:3, 3], atol=1e-9)
+    box_min, box_max = np.array(report["box_min_support_m"]), np.array(report["box_max_support_m"])
+    assert np.allclose(first("/world/support/box", "Boxes3D:centers"), [(box_min + box_max) / 2], atol=1e-6)
+    assert np.allclose(first("/world/objects/box", "Transform3D:translation"), T_world_object[:3, 3], atol=1e-9)
+    stored = Mesh.load(recording / "box.ply")
+    assert np.allclose(first("/world/objects/box/mesh", "Mesh3D:vertex_positions"), stored.vertices, atol=1e-6)
 
 
 def test_scan_stores_a_mesh_on_the_true_surface(recording, scanned):

@@ -452,7 +452,7 @@ def log_registration(recorder: Recorder, registration: Registration, camera: Pin
     for view in registration.views:
         recorder.set_frame(view.index)
         recorder.camera(f"world/cameras/{view.index}", camera, view.T_world_camera)
-        recorder.scalar("residuals/reprojection_rms_px", view.reprojection_rms_px)
+        recorder.scalar("plots/markers/reprojection_rms_px", view.reprojection_rms_px)
     for frame, reason in registration.unregistered.items():
         recorder.set_frame(frame)
         recorder.text("log/unregistered", f"frame {frame}: {reason}")

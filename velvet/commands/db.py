@@ -137,14 +137,15 @@ def run_show(args: argparse.Namespace, recorder: Recorder) -> int:
     with _open_for_reading(args.db) as db:
         details, record, grasps = describe(db, args.name)
     if recorder is not None and recorder.enabled:
-        mesh = record.mesh
-        recorder.mesh(f"world/objects/{record.name}", mesh.vertices, mesh.faces,
-                      vertex_colors=mesh.vertex_colors, static=True)
-        for i, grasp in enumerate(grasps[:MAX_LOGGED_GRASPS]):
-            path = f"world/grasps/{record.name}/{i}"
-            recorder.transform(path, grasp.T_object_gripper, static=True)
-            recorder.arrows(f"{path}/approach", np.zeros((1, 3)), np.array([[0.0, GRASP_AXIS_LENGTH_M, 0.0]]),
-                            static=True)
+        # the object frame is the world here; grasps in the object frame under the object (viz.py's tree)
+        recorder.log_object(record.name, mesh=record.mesh)
+        shown = grasps[:MAX_LOGGED_GRASPS]
+        for flavour in sorted({g.flavour for g in shown}):
+            recorder.log_grasps(record.name, np.stack([g.T_object_gripper for g in shown if g.flavour == flavour]),
+                                group=flavour, length_m=GRASP_AXIS_LENGTH_M, static=True)
+        for i, grasp in enumerate(shown):  # each grasp's gripper frame, numbered as in `db export --grasps`
+            recorder.transform(f"world/objects/{record.name}/grasps/{grasp.flavour}/{i}", grasp.T_object_gripper,
+                               static=True)
     if args.json:
         print(json.dumps(details, indent=2))
         return 0

@@ -173,7 +173,7 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
     # fuse the depth the poses were computed with (the recording's depth self-calibration)
     result = scan_object(registration.corrected_dataset(dataset), views,
                          T_world_marker=registration.marker_map.T_world_marker, config=config,
-                         box_world=box, recorder=recorder)
+                         box_world=box, recorder=recorder, name=name)
     metrics = result.metrics()
     decimated = result.mesh_full is not None and result.mesh_full is not result.mesh
     if decimated:

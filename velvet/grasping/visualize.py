@@ -15,31 +15,27 @@ __all__ = ["log_planning_result", "ARROW_LENGTH_M", "BEST_GRASPS_SHOWN"]
 ARROW_LENGTH_M = 0.03
 #: Grasps drawn with the full gripper (the lowest-energy ones per flavour).
 BEST_GRASPS_SHOWN = 5
-RED = np.array([220, 40, 40], dtype=np.uint8)
-BLUE = np.array([40, 80, 230], dtype=np.uint8)
 GRIPPER_COLOURS = {"pinch": np.array([240, 170, 40], dtype=np.uint8),
                    "envelope": np.array([60, 190, 120], dtype=np.uint8)}
 
 
 def log_planning_result(recorder: Recorder, mesh: Mesh, result, *, model: VelvetFingersModel,
                         best: int = BEST_GRASPS_SHOWN) -> None:
-    """Log the object (object frame = world here), its grasps and the energy traces."""
+    """Log the object (its frame is the world here) with its mesh and grasps under
+    ``world/objects/<name>`` (grasps in the object frame: they follow the object when a later stage
+    gives it a pose) and the energy traces under ``plots/grasping``."""
     name = result.object_name
-    recorder.mesh(f"world/objects/{name}", mesh.vertices, mesh.faces, static=True)
+    path = recorder.log_object(name, mesh=mesh)
     for flavour in result.requested:
         grasps = [g for g in result.grasps if g.flavour == flavour]
         if grasps:
-            T = np.stack([g.T_object_gripper for g in grasps])
-            # Arrows start at the palm-side end of the approach, as in Fig. 3 (at the grasp).
-            origins = T[:, :3, 3]
-            recorder.arrows(f"world/grasps/{name}/{flavour}/approach", origins, ARROW_LENGTH_M * T[:, :3, 1],
-                            colors=RED, static=True)
-            recorder.arrows(f"world/grasps/{name}/{flavour}/lateral", origins, ARROW_LENGTH_M * T[:, :3, 0],
-                            colors=BLUE, static=True)
+            # Arrows start at the grasp origin, as in Fig. 3.
+            recorder.log_grasps(name, np.stack([g.T_object_gripper for g in grasps]), group=flavour,
+                                length_m=ARROW_LENGTH_M, static=True)
             order = np.argsort([g.energy for g in grasps], kind="stable")[:best]
             for rank, i in enumerate(order):
                 g = grasps[i]
-                base = f"world/grasps/{name}/{flavour}/best/{rank}"
+                base = f"{path}/grasps/{flavour}/best/{rank}"
                 recorder.transform(base, g.T_object_gripper, static=True)
                 frames = link_frames(model, g.alpha_rad)
                 for box in collision_boxes(model):

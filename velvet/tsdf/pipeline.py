@@ -168,7 +168,7 @@ def fuse_views(dataset, views: Sequence[tuple[int, np.ndarray]], volume: TSDFVol
                 recorder.set_frame(int(index))
                 recorder.transform(f"world/cameras/{index}", T)
                 if int(index) in tracking:
-                    recorder.scalar("tsdf/tracker/correction_mm", 1000 * tracking[int(index)].translation_m)
+                    recorder.scalar("plots/tsdf/tracker_correction_mm", 1000 * tracking[int(index)].translation_m)
                 if fused % _RERUN_SURFACE_EVERY == 0:  # the raw surface (no clean-up: cheap)
                     partial = marching_tetrahedra(volume.sdf, weight=volume.weight, voxel_size=volume.voxel_size_m,
                                                   origin=volume.origin_volume)
@@ -221,7 +221,7 @@ def _fuse_two_pass(dataset, views, volume: TSDFVolume, *, config: TSDFConfig, re
             refined.append((index, result.T_world_camera))
             if recorder.enabled:
                 recorder.set_frame(int(index))
-                recorder.scalar("tsdf/tracker/correction_mm", 1000 * result.translation_m)
+                recorder.scalar("plots/tsdf/tracker_correction_mm", 1000 * result.translation_m)
         t_track += time.perf_counter() - t0
         if not accepted:
             break  # nothing changed: the current model is the answer

@@ -90,11 +90,13 @@ class ScanResult:
 
 def scan_object(dataset, views: list[tuple[int, np.ndarray]], *, T_world_marker: dict[int, np.ndarray] | None,
                 config: TSDFConfig = TSDFConfig(), box_world: tuple[np.ndarray, np.ndarray] | None = None,
-                recorder: Recorder = NullRecorder()) -> ScanResult:
+                recorder: Recorder = NullRecorder(), name: str = "scan") -> ScanResult:
     """Fuse the registered ``views`` [(frame index, T_world_camera)] of ``dataset`` into an object model.
 
     The volume is bounded by ``box_world`` (min, max corners in the world frame, whose z = 0 plane is then
-    the support) or found automatically above the plane of the markers ``T_world_marker``.
+    the support) or found automatically above the plane of the markers ``T_world_marker``. ``recorder``
+    gets the support frame with the box in it (``world/support/box``) and the object ``name`` with its pose
+    and mesh (``world/objects/<name>``).
     Raises ReconstructionError when there is nothing to fuse or no surface, ConfigError when the volume
     would not fit in memory.
     """
@@ -116,7 +118,9 @@ def scan_object(dataset, views: list[tuple[int, np.ndarray]], *, T_world_marker:
     volume = allocate_volume(box.box_min, box.box_max, config=config, T_world_volume=T_world_support)
     log.info("object box %s .. %s m (support frame): %s voxels", np.round(box.box_min, 3).tolist(),
              np.round(box.box_max, 3).tolist(), volume.dims)
-    recorder.boxes("world/tsdf/box", centers=[geometry.transform_points(T_world_support, ((box.box_min + box.box_max) / 2)[None])[0]],
+    # the box is axis-aligned in the support frame: logged there, under the support's pose
+    recorder.transform("world/support", T_world_support, static=True)
+    recorder.boxes("world/support/box", centers=[(box.box_min + box.box_max) / 2],
                    half_sizes=[(box.box_max - box.box_min) / 2], static=True)
     # the tracker ignores what lies within two truncations of the support (the table, lifted by pose errors)
     fusion = fuse_views(dataset, views, volume, config=config, recorder=recorder,
@@ -139,8 +143,7 @@ def scan_object(dataset, views: list[tuple[int, np.ndarray]], *, T_world_marker:
                    else meshing.full_mesh.transformed(geometry.invert(T_support_object)))
     t3 = time.perf_counter()
     T_world_object = T_world_support @ T_support_object
-    recorder.mesh("world/tsdf/mesh", *(lambda m: (m.vertices, m.faces))(mesh_object.transformed(T_world_object)),
-                  vertex_colors=mesh_object.vertex_colors, static=True)
+    recorder.log_object(name, T_world_object=T_world_object, mesh=mesh_object, static=True)
     timings = {"box": t1 - t0, "fusion": t2 - t1, "meshing": t3 - t2, "meshing_carving": t_carve - t2,
                **{f"fusion_{k}": v for k, v in fusion.timings_s.items()},
                **{f"meshing_{k}": v for k, v in meshing.timings_s.items()}}
