@@ -234,7 +234,6 @@ def _log(recorder: Recorder, frame: RGBDFrame, library: ModelLibrary, segmentati
         overlay[mask] = (0.5 * overlay[mask] + [0, 127, 0]).astype(np.uint8)
         model = next(o for o in library.objects if o.name == detection.name)
         T_world_object = T_world_camera @ detection.T_camera_object
-        recorder.mesh(f"world/objects/{detection.name}", *(lambda m: (m.vertices, m.faces))(
-            model.mesh.transformed(T_world_object)), vertex_colors=model.mesh.vertex_colors)
+        recorder.log_object(detection.name, T_world_object=T_world_object, mesh=model.mesh)
         recorder.text(f"scene/detections/{detection.name}", f"score {detection.score:.3f}")
     recorder.image("scene/detections", overlay)
