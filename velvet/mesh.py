@@ -132,3 +132,60 @@ class Mesh:
         import trimesh
 
         return cls.from_trimesh(trimesh.load(str(path), force="mesh", process=False))
+
+
+#: Edge of the cells :func:`self_intersecting_pairs` splits a mesh into, in mean edge lengths: cells of
+#: a few hundred triangles keep Open3D's all-pairs test cheap.
+SELF_INTERSECTION_CELL_EDGES = 12.0
+
+
+def self_intersecting_pairs(mesh: Mesh, *, cell_m: float | None = None) -> np.ndarray:
+    """(K, 2) sorted index pairs of faces that intersect without sharing a vertex, as Open3D's
+    ``TriangleMesh.get_self_intersecting_triangles`` finds them, on meshes of millions of faces.
+
+    Open3D tests all pairs (quadratic: hours on a 1 M-face scene). Two intersecting triangles share the
+    points of their intersection, so both overlap (by bounding box) every grid cell holding such a point:
+    running Open3D's test on the faces of each cell of a grid (edge ``cell_m``, default
+    :data:`SELF_INTERSECTION_CELL_EDGES` mean edge lengths) and pooling the pairs finds every pair once
+    the duplicates are dropped.
+    """
+    import open3d as o3d
+
+    if mesh.is_empty:
+        return np.zeros((0, 2), dtype=np.int64)
+    tri = mesh.vertices[mesh.faces]  # (F, 3, 3)
+    if cell_m is None:
+        edges = np.linalg.norm(tri[:, 1] - tri[:, 0], axis=1)
+        cell_m = SELF_INTERSECTION_CELL_EDGES * float(np.mean(edges) or 1.0)
+    origin = tri.reshape(-1, 3).min(axis=0)
+    lo = np.floor((tri.min(axis=1) - origin) / cell_m).astype(np.int64)
+    hi = np.floor((tri.max(axis=1) - origin) / cell_m).astype(np.int64)
+    dims = hi.max(axis=0) + 1
+    # every (cell, face) with the face's box overlapping the cell; boxes span a few cells at most
+    cells, owners = [], []
+    span = hi - lo
+    for dx in range(int(span[:, 0].max()) + 1):
+        for dy in range(int(span[:, 1].max()) + 1):
+            for dz in range(int(span[:, 2].max()) + 1):
+                ok = (span[:, 0] >= dx) & (span[:, 1] >= dy) & (span[:, 2] >= dz)
+                c = lo[ok] + [dx, dy, dz]
+                cells.append((c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2])
+                owners.append(np.flatnonzero(ok))
+    cells, owners = np.concatenate(cells), np.concatenate(owners)
+    order = np.argsort(cells, kind="stable")
+    cells, owners = cells[order], owners[order]
+    bounds = np.flatnonzero(np.diff(cells)) + 1
+    found = []
+    for group in np.split(owners, bounds):
+        if len(group) < 2:
+            continue
+        faces = mesh.faces[group]
+        used, local = np.unique(faces, return_inverse=True)
+        part = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices[used]),
+                                         o3d.utility.Vector3iVector(local.reshape(-1, 3).astype(np.int32)))
+        pairs = np.asarray(part.get_self_intersecting_triangles())
+        if len(pairs):
+            found.append(np.sort(group[pairs], axis=1))
+    if not found:
+        return np.zeros((0, 2), dtype=np.int64)
+    return np.unique(np.concatenate(found), axis=0)

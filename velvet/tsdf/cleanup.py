@@ -52,60 +52,73 @@ def _vertex_labels(faces, n_vertices):
 
 @njit(cache=True)
 def _neighbours(faces, n_vertices):
-    """CSR (start (V + 1,), neighbour ids) of the unique vertex neighbours over the faces' edges, and
-    (V,) bool: on the border (an edge used by one face only)."""
+    """CSR (start (V + 1,), int32 neighbour ids) of the unique vertex neighbours over the faces' edges, and
+    (V,) bool: on the border (an edge used by one face only).
+
+    Each face gives each corner its two others (~12 entries per vertex, in face order); each vertex's
+    list is then made unique in place. int32 ids and one buffer: the lists are ~7 M entries on a 1 M-face
+    scene mesh, and memory traffic, not arithmetic, is what this costs.
+    """
     degree = np.zeros(n_vertices + 1, dtype=np.int64)
     for f in range(faces.shape[0]):
         for c in range(3):
             degree[faces[f, c] + 1] += 2
     start = np.cumsum(degree)
     fill = start[:-1].copy()
-    raw = np.empty(start[-1], dtype=np.int64)
+    raw = np.empty(start[-1], dtype=np.int32)
     for f in range(faces.shape[0]):
-        for c in range(3):
-            a, b = faces[f, c], faces[f, (c + 1) % 3]
-            raw[fill[a]] = b
-            fill[a] += 1
-            raw[fill[b]] = a
-            fill[b] += 1
-    # unique per vertex (sort each short list in place, keep first of runs)
+        a0, a1, a2 = faces[f, 0], faces[f, 1], faces[f, 2]
+        raw[fill[a0]] = a1
+        raw[fill[a0] + 1] = a2
+        fill[a0] += 2
+        raw[fill[a1]] = a0
+        raw[fill[a1] + 1] = a2
+        fill[a1] += 2
+        raw[fill[a2]] = a1
+        raw[fill[a2] + 1] = a0
+        fill[a2] += 2
+    # unique per vertex, in place: the unique list of v ends at or before the raw entry being read
     out_start = np.zeros(n_vertices + 1, dtype=np.int64)
-    out = np.empty(start[-1], dtype=np.int64)
-    times = np.zeros(start[-1], dtype=np.int64)
+    times = np.zeros(64, dtype=np.int64)
     border = np.zeros(n_vertices, dtype=np.bool_)
     k = 0
     for v in range(n_vertices):
         first = k
+        if start[v + 1] - start[v] > times.shape[0]:
+            times = np.zeros(2 * (start[v + 1] - start[v]), dtype=np.int64)
         for i in range(start[v], start[v + 1]):  # ~12 entries: a linear scan beats a sort
             w = raw[i]
             seen = False
             for j in range(first, k):
-                if out[j] == w:
-                    times[j] += 1
+                if raw[j] == w:
+                    times[j - first] += 1
                     seen = True
                     break
             if not seen:
-                out[k] = w
-                times[k] = 1
+                raw[k] = w
+                times[k - first] = 1
                 k += 1
-        for j in range(first, k):
+        for j in range(k - first):
             if times[j] == 1:  # an edge of one face only
                 border[v] = True
         out_start[v + 1] = k
-    return out_start, out[:k], border
+    return out_start, raw[:k].copy(), border
 
 
 @njit(cache=True)
 def _taubin(vertices, start, neighbours, movable, iterations, lam, mu):
     v = vertices.copy()
-    nxt = np.empty_like(v)
+    nxt = v.copy()  # fixed vertices are never written: both buffers hold them
     n = v.shape[0]
+    degree = np.zeros(n)
+    for i in range(n):
+        if movable[i]:
+            degree[i] = start[i + 1] - start[i]
     for _ in range(iterations):
         for step in (lam, mu):
             for i in range(n):
-                d = start[i + 1] - start[i]
-                if not movable[i] or d == 0:
-                    nxt[i] = v[i]
+                d = degree[i]
+                if d == 0.0:
                     continue
                 sx = sy = sz = 0.0
                 for k in range(start[i], start[i + 1]):
@@ -120,13 +133,55 @@ def _taubin(vertices, start, neighbours, movable, iterations, lam, mu):
     return v
 
 
+@njit(cache=True)
+def _component_stats(faces, labels, vertices, n_components):
+    """Faces per component and the (n, 3) bounding box corners of each component's vertices."""
+    sizes = np.zeros(n_components, dtype=np.int64)
+    lo = np.full((n_components, 3), np.inf)
+    hi = np.full((n_components, 3), -np.inf)
+    for f in range(faces.shape[0]):
+        sizes[labels[faces[f, 0]]] += 1
+    for v in range(vertices.shape[0]):
+        c = labels[v]
+        for a in range(3):
+            x = vertices[v, a]
+            if x < lo[c, a]:
+                lo[c, a] = x
+            if x > hi[c, a]:
+                hi[c, a] = x
+    return sizes, lo, hi
+
+
+@njit(cache=True)
+def _subset_faces(faces, keep_face, n_vertices):
+    """(V,) bool: vertex used by a kept face, and the kept faces renumbered onto the used vertices."""
+    used = np.zeros(n_vertices, dtype=np.bool_)
+    n_keep = 0
+    for f in range(faces.shape[0]):
+        if keep_face[f]:
+            n_keep += 1
+            for c in range(3):
+                used[faces[f, c]] = True
+    remap = np.full(n_vertices, -1, dtype=np.int64)
+    k = 0
+    for v in range(n_vertices):
+        if used[v]:
+            remap[v] = k
+            k += 1
+    out = np.empty((n_keep, 3), dtype=np.int64)
+    j = 0
+    for f in range(faces.shape[0]):
+        if keep_face[f]:
+            for c in range(3):
+                out[j, c] = remap[faces[f, c]]
+            j += 1
+    return used, out
+
+
 def _subset(mesh: Mesh, face_keep: np.ndarray) -> Mesh:
-    faces = mesh.faces[face_keep]
-    used = np.zeros(len(mesh.vertices), dtype=bool)
-    used[faces.ravel()] = True
-    remap = np.cumsum(used) - 1
+    used, faces = _subset_faces(mesh.faces, np.ascontiguousarray(face_keep, dtype=np.bool_), len(mesh.vertices))
     colors = None if mesh.vertex_colors is None else mesh.vertex_colors[used]
-    return Mesh(mesh.vertices[used], remap[faces], colors)
+    return Mesh(mesh.vertices[used], faces, colors)
 
 
 @dataclass(frozen=True)
@@ -154,15 +209,12 @@ def remove_components(mesh: Mesh, *, min_fraction: float = 0.0, max_speck_extent
     n_comp, labels = _vertex_labels(mesh.faces, len(mesh.vertices))
     if n_comp <= 1:
         return mesh, ComponentRemoval(0, 0, n_comp)
+    sizes, lo, hi = _component_stats(mesh.faces, labels, np.ascontiguousarray(mesh.vertices, dtype=np.float64),
+                                     n_comp)
     face_label = labels[mesh.faces[:, 0]]
-    sizes = np.bincount(face_label, minlength=n_comp)
     keep_label = sizes >= min_fraction * sizes.max()
     specks = np.zeros(n_comp, dtype=bool)
     if max_speck_extent > 0:
-        lo = np.full((n_comp, 3), np.inf)
-        hi = np.full((n_comp, 3), -np.inf)
-        np.minimum.at(lo, labels, mesh.vertices)
-        np.maximum.at(hi, labels, mesh.vertices)
         specks = np.all(hi - lo <= max_speck_extent, axis=1) & (sizes > 0)
         keep_label &= ~specks
     keep_face = keep_label[face_label]
