@@ -1,4 +1,5 @@
-"""The geometric (FPFH clique) hypothesis source: an untextured object is found from its shape alone."""
+"""The geometric hypothesis sources (PPF voting by default, FPFH cliques): an untextured object is found from its
+shape alone."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import numpy as np
 import pytest
 
 from velvet import geometry
-from velvet.datasets.synth.objects import make_object
+from velvet.datasets.synth.objects import make_object, object_dimensions
 from velvet.mesh import Mesh
 from velvet.recognition import ModelLibrary, ObjectModel, RecognitionConfig, TrainingConfig, recognize
 from velvet.recognition import render_mesh_views, train_feature_model
@@ -49,16 +50,15 @@ def _render_alone(mesh, texture, T_world_object, T_world_camera, *, rng) -> RGBD
     return RGBDFrame(color, noisy, CAMERA, index=0, T_world_camera=T_world_camera)
 
 
-@pytest.mark.xfail(strict=True, reason="measured shortfall: FPFH correspondences on the plain synthetic keg are "
-                   "almost never right (the greedy clique of the one patch group gives a pose 11 cm / 57 deg off), "
-                   "so the geometric path does not find it yet; strict: passing would flag the fix")
 def test_untextured_object_is_found_by_shape_within_1cm_5deg():
+    """The plain keg alone: too few feature nodes, so "auto" mode gives it shape hypotheses (the default source,
+    point-pair-feature voting; the FPFH cliques did not find it: 11 cm / 57 deg off, this test was a strict xfail)."""
     mesh, texture = make_object(SHAPE)
     texture = _plain(texture)
     config = TrainingConfig(mesh_views=TRAINING_VIEWS)
     features = train_feature_model(SHAPE, mesh, render_mesh_views(mesh, texture, config=config), config=config)
     model = ObjectModel.build(SHAPE, features, Mesh(mesh.vertices, mesh.faces, None))
-    recognition = RecognitionConfig()
+    recognition = RecognitionConfig(geometric=GeometricConfig(mode="auto"))
     assert uses_geometry(model, recognition.geometric), f"{features.n_nodes} nodes: auto mode should pick it"
     library = ModelLibrary.build([model])
 
@@ -68,14 +68,19 @@ def test_untextured_object_is_found_by_shape_within_1cm_5deg():
     T_true = geometry.invert(T_world_camera) @ T_world_object
 
     off = recognize(frame, library, config=replace(recognition, geometric=GeometricConfig(mode="off")))
-    result = recognize(frame, library, config=recognition, geometric=GeometricLibrary.build(library))
-    assert result.counts["geometric_keypoints"] > 0
+    result = recognize(frame, library, config=recognition,
+                       geometric=GeometricLibrary.build(library, config=recognition.geometric))
+    assert result.counts["geometric_scene_points"] > 0
     assert len(result.detections) >= 1, f"nothing found (feature-only found {len(off.detections)}): {result.counts}"
     best = result.detections[0]
-    # the keg is a surface of revolution about its z axis: compare the axis and the frame origin on it
-    translation = np.linalg.norm(best.T_camera_object[:3, 3] - T_true[:3, 3])
-    axis_angle = np.degrees(np.arccos(np.clip(best.T_camera_object[:3, 2] @ T_true[:3, 2], -1.0, 1.0)))
+    # the keg is a surface of revolution about its z axis and mirror-symmetric top to bottom
+    # (object_symmetries): compare its mid-height centre and its axis up to sign
+    mid = np.array([[0.0, 0.0, object_dimensions(SHAPE)["height_m"] / 2]])
+    translation = np.linalg.norm(geometry.transform_points(best.T_camera_object, mid) -
+                                 geometry.transform_points(T_true, mid))
+    axis_angle = np.degrees(np.arccos(np.clip(abs(best.T_camera_object[:3, 2] @ T_true[:3, 2]), 0.0, 1.0)))
     assert translation < TRANSLATION_TOLERANCE_M and axis_angle < ROTATION_TOLERANCE_DEG, (translation, axis_angle)
+
 
 def test_patch_coverage_is_low_for_part_of_a_large_patch():
     labels = np.zeros((20, 20), np.int32)

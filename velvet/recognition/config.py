@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from ..errors import ConfigError
 
 __all__ = ["DETECTORS", "FeatureConfig", "DepthNoiseConfig", "TrainingConfig", "SegmentationConfig",
-           "MatchingConfig", "HypothesisConfig", "RefinementConfig", "VerificationConfig", "GeometricConfig", "GEOMETRIC_MODES",
+           "MatchingConfig", "HypothesisConfig", "RefinementConfig", "VerificationConfig", "GeometricConfig", "GEOMETRIC_MODES", "GEOMETRIC_SOURCES", "PPFConfig",
            "RecognitionConfig"]
 
 #: Local feature detectors: SIFT (default, most distinctive) and ORB (the fast option; AKAZE is gone from OpenCV 5).
@@ -245,11 +245,121 @@ class VerificationConfig:
 GEOMETRIC_MODES = ("off", "auto", "always")
 
 
+#: Shape hypothesis sources: point-pair-feature voting (default) or the older FPFH cliques.
+GEOMETRIC_SOURCES = ("ppf", "fpfh")
+
+
 @dataclass(frozen=True)
-class GeometricConfig:
-    """Shape-only hypotheses (velvet/recognition/geometric.py) for models without usable appearance.
+class PPFConfig:
+    """Point-pair-feature voting (velvet/recognition/ppf.py, after Drost et al. 2010).
 
     Attributes:
+        distance_step_m: voxel of the model and scene point sets and the distance bin of the feature, metres
+            (1 cm: about 5 % of a YCB box's diameter, Drost's tau_d; the scene grid of the default segmentation has
+            ~4 mm cells at 1 m, so every voxel holds a few cells).
+        angle_bins: bins of each feature angle over [0, pi] (15: 12 degrees, Drost's n_angle = 30 over 2 pi); the
+            rotation angle alpha has twice as many over [-pi, pi).
+        bin_spread: a feature coordinate within this fraction of a bin of its border also looks up the
+            neighbouring bin (noise on real normals moves features across borders; 0 = off).
+        model_samples: surface samples of the mesh before thinning to the voxel.
+        max_key_entries_per_point: model pairs of a feature key shared by more than this many pairs per model
+            point are dropped from the table: two points of one plane or one cylinder share a few keys by the
+            hundred thousand, vote for nearly every pose alike and took most of the voting time (measured on
+            a rendered keg: 82 s per frame with them; see scripts/eval_recognition_ycbvideo.py for the speed now).
+        reference_stride: every n-th scene point is a reference point (Drost: a fifth; 2 since the scene is cut to
+            clusters off the planes and the voting kernel is compiled).
+        peaks_per_reference: accumulator peaks kept per reference point (the best is not always right in clutter).
+        min_votes: peaks with fewer votes are dropped.
+        cluster_distance_fraction, cluster_angle_deg: poses whose object centres lie within this fraction of the
+            diameter and whose rotations differ by less than this join one cluster (Drost: 1/10 and 12-30 deg).
+        max_hypotheses_per_model, max_hypotheses: clusters kept per model / hypotheses per frame (each costs an ICP
+            and two renders in the pipeline).
+        inlier_distance_m: model points within this of a scene point at the pose are the hypothesis' correspondences.
+        normal_radius_m, normal_max_nn: scene normals: a plane fit to the grid points within this radius (at most
+            this many).
+        max_depth_m: scene points farther than this are ignored (the Xtion's depth is too coarse beyond).
+        plane_distance_m, plane_iterations: RANSAC of the large planes (1.2 cm: Xtion noise at 1-1.5 m).
+        plane_min_area_m2: a plane with at least this area (points x voxel face)... (the cracker box's front is
+            0.035 m^2)
+        plane_min_width_m: ...and whose inliers spread at least this across the plane's narrower axis (5-95 %
+            percentiles; the widest YCB box face is 0.16 m).
+        max_planes: planes removed at most (table, floor, a wall).
+        seed: seed of the plane RANSAC (same frame, same planes, same detections).
+        cluster_eps_m, min_cluster_points: Euclidean clusters of the remaining points (DBSCAN radius); smaller
+            clusters are dropped. A reference point pairs only with points of its own cluster.
+        support_distance_m: a cluster is kept only when its lowest point lies within this of a removed plane
+            (objects stand on a support; on the YCB-Video frames this drops monitors, chair backs and walls);
+            0 = keep every cluster.
+        min_boundary_support: a PPF detection's silhouette border must be a depth border (or missing depth) in
+            the measurement on at least this fraction of its outer ring (:func:`.ppf.boundary_support`: a
+            pose on part of a larger surface has that surface continuing past its border); the score of a PPF
+            detection is multiplied by the fraction, so of two labels at one place the one whose outline
+            matches wins the non-maximum suppression.
+        boundary_tolerance_m: the scene "continues" the model's surface past the border within this depth.
+        min_score: PPF detections scoring below this (the verification score x boundary support x normal
+            agreement) are dropped; on the YCB-Video demo frames the right detections scored 0.59-0.87 and boxes
+            read into a pitcher or a chair back 0.33-0.46.
+        nms_overlap_of_smaller: in non-maximum suppression with PPF detections, a detection whose silhouette
+            overlaps a better one's by more than this fraction of the smaller silhouette goes too (boxes read into
+            parts of one bottle overlap little by IoU).
+        min_normal_agreement, normal_tolerance_deg: at least this fraction of a PPF detection's agreeing cells
+            must have a measured normal (segmentation grid, central differences) within this angle of the model's
+            (:func:`.ppf.normal_agreement`); the score is multiplied by the fraction too.
+    """
+
+    distance_step_m: float = 0.01
+    angle_bins: int = 15
+    bin_spread: float = 0.0
+    model_samples: int = 40000
+    max_key_entries_per_point: float = 0.25
+    reference_stride: int = 2
+    peaks_per_reference: int = 3
+    min_votes: float = 3.0
+    cluster_distance_fraction: float = 0.1
+    cluster_angle_deg: float = 30.0
+    max_hypotheses_per_model: int = 6
+    max_hypotheses: int = 30
+    inlier_distance_m: float = 0.01
+    normal_radius_m: float = 0.02
+    normal_max_nn: int = 40
+    max_depth_m: float = 2.0
+    plane_distance_m: float = 0.012
+    plane_iterations: int = 500
+    plane_min_area_m2: float = 0.03
+    plane_min_width_m: float = 0.2
+    max_planes: int = 4
+    seed: int = 0
+    cluster_eps_m: float = 0.02
+    min_cluster_points: int = 20
+    support_distance_m: float = 0.03
+    min_boundary_support: float = 0.6
+    boundary_tolerance_m: float = 0.015
+    min_score: float = 0.5
+    nms_overlap_of_smaller: float = 0.5
+    min_normal_agreement: float = 0.5
+    normal_tolerance_deg: float = 30.0
+
+    def __post_init__(self) -> None:
+        for name in ("distance_step_m", "model_samples", "reference_stride", "peaks_per_reference",
+                     "cluster_distance_fraction", "cluster_angle_deg", "inlier_distance_m", "normal_radius_m",
+                     "max_depth_m", "plane_distance_m", "plane_min_area_m2", "cluster_eps_m"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"PPFConfig.{name} must be positive, got {getattr(self, name)}")
+        if self.angle_bins < 2:
+            raise ConfigError(f"PPFConfig.angle_bins must be >= 2, got {self.angle_bins}")
+        if not 0.0 <= self.bin_spread < 0.5:
+            raise ConfigError(f"PPFConfig.bin_spread must be in [0, 0.5), got {self.bin_spread}")
+
+
+@dataclass(frozen=True)
+class GeometricConfig:
+    """Shape-only hypotheses (velvet/recognition/ppf.py, geometric.py) for models without usable appearance.
+
+    Attributes:
+        source: ``"ppf"`` (point-pair-feature voting, :class:`PPFConfig`; default: on the YCB-Video demo frames it
+            finds what the FPFH cliques miss) or ``"fpfh"`` (FPFH correspondences and distance-consistent cliques;
+            the fields below down to ``explained_fraction`` configure it).
+        ppf: options of the PPF source.
         mode: ``"off"``, ``"auto"`` (models with fewer than :attr:`min_feature_nodes` nodes, e.g. trained on
             renders of an untextured mesh) or ``"always"`` (every model, besides its feature hypotheses).
         min_feature_nodes: in ``"auto"`` mode, models with fewer feature nodes get geometric hypotheses.
@@ -276,9 +386,12 @@ class GeometricConfig:
             (:func:`.geometric.patch_coverage`; a right pose covers its object's patches almost entirely).
     """
 
-    #: off by default: on the YCB-Video demo frames it found 1 of ~11 objects, and a plain box rendered alone
-    #: not at all (tests/recognition/test_geometric.py), so it is opt-in until it works
+    #: off by default, so the feature pipeline's measured behaviour and speed stay as they are; the PPF source
+    #: is opt-in (--geometric auto|always). (The FPFH source found 1 of ~10 objects on the YCB-Video demo frames;
+    #: PPF figures: docs/results/recognition_ycbvideo.md.)
     mode: str = "off"
+    source: str = "ppf"
+    ppf: PPFConfig = field(default_factory=PPFConfig)
     min_feature_nodes: int = 30
     fpfh_radius_m: float = 0.05
     model_samples: int = 12000
@@ -302,6 +415,8 @@ class GeometricConfig:
     def __post_init__(self) -> None:
         if self.mode not in GEOMETRIC_MODES:
             raise ConfigError(f"geometric mode {self.mode!r} is not one of {', '.join(GEOMETRIC_MODES)}")
+        if self.source not in GEOMETRIC_SOURCES:
+            raise ConfigError(f"geometric source {self.source!r} is not one of {', '.join(GEOMETRIC_SOURCES)}")
         if self.min_clique < 3 or self.neighbours < 1 or self.max_keypoints < 1:
             raise ConfigError("GeometricConfig: min_clique >= 3, neighbours >= 1 and max_keypoints >= 1")
 

@@ -6,6 +6,9 @@ typical (flat) one (an edge, a corner, a cylinder: a flat cell's FPFH matches ev
 with the nearest FPFH; for each patch and its neighbouring patches, a greedy maximum clique of pairwise
 distance-consistent matches gives a pose by Kabsch, which then collects the agreeing matches of the whole image.
 The pipeline refines and verifies these hypotheses exactly like feature hypotheses (ICP, rasteriser check, NMS).
+
+This is ``GeometricConfig.source = "fpfh"``; the default source is point-pair-feature voting (:mod:`.ppf`).
+:class:`GeometricLibrary` builds the models of either.
 """
 
 from __future__ import annotations
@@ -92,20 +95,33 @@ def geometric_model(model: ObjectModel, *, config: GeometricConfig = GeometricCo
 
 @dataclass(frozen=True, eq=False)
 class GeometricLibrary:
-    """The FPFH models of the library objects the geometric path serves (build once, pass to every
+    """The shape models of the library objects the geometric path serves (build once, pass to every
     :func:`velvet.recognition.recognize` call).
 
     Attributes:
-        models: library object index -> (ObjectModel, GeometricModel).
+        models: library object index -> (ObjectModel, PPFModel or GeometricModel, by ``source``).
     """
 
     models: dict
+    #: which hypothesis source the models are for (``GeometricConfig.source``: "ppf" tables or "fpfh" models)
+    source: str = "ppf"
 
     @classmethod
     def build(cls, library, *, config: GeometricConfig = GeometricConfig()) -> "GeometricLibrary":
-        chosen = {k: (m, geometric_model(m, config=config)) for k, m in enumerate(library.objects)
-                  if uses_geometry(m, config)}
-        return cls(chosen)
+        if config.source == "ppf":
+            from .ppf import ppf_model
+
+            def build_one(m):
+                return ppf_model(m, config=config.ppf)
+        else:
+            def build_one(m):
+                return geometric_model(m, config=config)
+        chosen = {k: (m, build_one(m)) for k, m in enumerate(library.objects) if uses_geometry(m, config)}
+        if chosen and config.source == "ppf":
+            from .ppf import warm_up_kernels
+
+            warm_up_kernels()
+        return cls(chosen, config.source)
 
 
 def uses_geometry(model: ObjectModel, config: GeometricConfig) -> bool:

@@ -77,9 +77,11 @@ def recognize(frame: RGBDFrame, models: ModelLibrary | Sequence[ObjectModel], *,
     index is built once). A frame where nothing is found gives an empty result.
 
     Models without usable appearance (``config.geometric``: fewer feature nodes than its threshold, or every
-    model in mode "always") also get shape-only hypotheses (FPFH, :mod:`.geometric`), refined and verified
-    the same way; pass a prebuilt :class:`.geometric.GeometricLibrary` as ``geometric`` when calling per
-    frame (else their FPFH models are built in this call).
+    model in mode "always") also get shape-only hypotheses (point-pair-feature voting, :mod:`.ppf`, or the
+    older FPFH cliques of :mod:`.geometric`), refined and verified the same way; PPF detections must also have
+    a silhouette border that is a border in the depth and measured normals that agree with the model's (their
+    score is multiplied by both). Pass a prebuilt :class:`.geometric.GeometricLibrary` as ``geometric`` when
+    calling per frame (else the shape models are built in this call).
 
     Raises RecognitionError when the frame has no depth or no models are given.
     """
@@ -121,15 +123,25 @@ def recognize(frame: RGBDFrame, models: ModelLibrary | Sequence[ObjectModel], *,
                   library.objects[h.obj].features.points_object[matches.node[h.inliers]],
                   matches.points_camera[h.inliers], False) for h in hypotheses]
     geometric_counts = {}
+    support_planes = []  # the large planes the PPF source removed (table, floor): object bases stand on them
     if config.geometric.mode != "off":
         from .geometric import GeometricLibrary, geometric_hypotheses
 
         t = time.perf_counter()
-        if geometric is None:
+        if geometric is None or geometric.source != config.geometric.source:
             geometric = GeometricLibrary.build(library, config=config.geometric)
         if geometric.models:
-            shape_hypotheses, geometric_counts = geometric_hypotheses(segmentation, geometric.models,
-                                                                      config=config.geometric)
+            if config.geometric.source == "ppf":
+                from .ppf import ppf_hypotheses
+
+                shape_hypotheses, geometric_counts = ppf_hypotheses(segmentation, geometric.models,
+                                                                    config=config.geometric.ppf)
+                # the voting's own stages (scene restriction, neighbours, voting, clustering) beside the pipeline's
+                timings.update({f"geometric_{k}": v for k, v in geometric_counts.pop("timings").items()})
+                support_planes = geometric_counts.pop("planes_removed")
+            else:
+                shape_hypotheses, geometric_counts = geometric_hypotheses(segmentation, geometric.models,
+                                                                          config=config.geometric)
             proposals += [(h.obj, h.T_camera_object, h.clique_size, h.model_points, h.scene_points, True)
                           for h in shape_hypotheses]
         timings["geometric"] = time.perf_counter() - t
@@ -178,14 +190,40 @@ def recognize(frame: RGBDFrame, models: ModelLibrary | Sequence[ObjectModel], *,
             if refined[2] >= best[2]:  # ICP may slide along a symmetry or onto a neighbour: keep what verifies
                 best = refined
         verification, feature_inliers, score, T, fitness, rmse = best
+        boundary = normals_agree = None
+        if from_shape and config.geometric.source == "ppf":
+            from ..render import mesh_depth
+            from .ppf import boundary_support, normal_agreement
+
+            t = time.perf_counter()  # shape checks of the verification: timed with it
+            model_depth, model_face = mesh_depth(model.render_mesh, camera_grid, T)
+            boundary = boundary_support(model_depth, grid_points, tolerance_m=config.geometric.ppf.boundary_tolerance_m,
+                                        planes=support_planes, plane_distance_m=config.geometric.ppf.plane_distance_m)
+            normals_agree = normal_agreement(model.render_mesh, T, model_face, verification.mask,
+                                             segmentation.normals_camera if segmentation.downsample == step
+                                             else None, max_angle_deg=config.geometric.ppf.normal_tolerance_deg)
+            t_verify += time.perf_counter() - t
+            if boundary < config.geometric.ppf.min_boundary_support or \
+                    (normals_agree is not None and normals_agree < config.geometric.ppf.min_normal_agreement):
+                log.debug("PPF hypothesis %s at t=%s m: boundary support %.2f, normal agreement %s, rejected",
+                          model.name, np.round(T[:3, 3], 3), boundary, normals_agree)
+                continue
+            # of two labels at one place, the one whose outline and surface orientation match wins the NMS
+            score *= boundary * (1.0 if normals_agree is None else normals_agree)
+            if score < config.geometric.ppf.min_score:
+                continue
         evidence = Evidence(feature_inliers=feature_inliers, clique_size=clique_size,
                             depth_inlier_fraction=verification.inlier_fraction,
                             free_space_fraction=verification.free_fraction,
                             visible_fraction=verification.visible_fraction,
                             occluded_fraction=verification.occluded_fraction, visible_cells=verification.agree,
-                            color_agreement=verification.color_agreement, icp_fitness=fitness, icp_rmse_m=rmse)
-        log.debug("hypothesis %s: score %.3f %s", model.name, score, evidence)
-        if from_shape and segmentation.downsample == step:
+                            color_agreement=verification.color_agreement, icp_fitness=fitness, icp_rmse_m=rmse,
+                            boundary_support=boundary, normal_agreement=normals_agree)
+        log.debug("hypothesis %s at t=%s m: score %.3f %s", model.name, np.round(T[:3, 3], 3), score, evidence)
+        # the FPFH source's gate; PPF detections are gated by their boundary support instead (an object's patches
+        # run on into the table it stands on, where no depth jump separates them: measured, it rejected the
+        # mustard bottle of YCB-Video frame 000004 at coverage 0.41)
+        if from_shape and config.geometric.source == "fpfh" and segmentation.downsample == step:
             from .geometric import patch_coverage
 
             coverage = patch_coverage(verification.mask, segmentation.labels)
@@ -193,14 +231,16 @@ def recognize(frame: RGBDFrame, models: ModelLibrary | Sequence[ObjectModel], *,
             if coverage < config.geometric.min_patch_coverage:
                 continue
         if accepted(verification, feature_inliers, score, config.verification):
-            candidates.append((score, obj, T, verification.mask, evidence))
+            candidates.append((score, obj, T, verification.mask, evidence, from_shape))
     t = time.perf_counter()
-    kept = suppress_duplicates(candidates, library.objects, iou=config.verification.nms_iou)
+    shape_nms = config.geometric.mode != "off" and config.geometric.source == "ppf"  # between shape candidates only
+    kept = suppress_duplicates(candidates, library.objects, iou=config.verification.nms_iou,
+                               of_smaller=config.geometric.ppf.nms_overlap_of_smaller if shape_nms else None)
     t_verify += time.perf_counter() - t
     timings["refinement"] = t_refine
     timings["verification"] = t_verify
     detections = tuple(Detection(library.objects[obj].name, score, T, evidence, mask)
-                       for score, obj, T, mask, evidence in kept)
+                       for score, obj, T, mask, evidence, _ in kept)
     timings["total"] = time.perf_counter() - t_start
     # CPU seconds of this process (all threads): on a machine with idle cores the wall time is about this or less,
     # so it measures the pipeline's cost independently of how busy the machine is

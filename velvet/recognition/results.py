@@ -26,6 +26,10 @@ class Evidence:
             mesh has no colours).
         icp_fitness: fraction of cropped scene points with an ICP correspondence (None: no ICP).
         icp_rmse_m: ICP inlier RMSE, metres (None: no ICP).
+        boundary_support: shape (PPF) detections: the fraction of the silhouette's outer ring where the measured
+            surface does not continue the model's (:func:`velvet.recognition.ppf.boundary_support`); None otherwise.
+        normal_agreement: shape (PPF) detections: agreeing cells whose measured normal is within the tolerance of
+            the model's (:func:`velvet.recognition.ppf.normal_agreement`); None otherwise.
     """
 
     feature_inliers: int
@@ -38,6 +42,8 @@ class Evidence:
     color_agreement: float | None
     icp_fitness: float | None
     icp_rmse_m: float | None
+    boundary_support: float | None = None
+    normal_agreement: float | None = None
 
 
 @dataclass(frozen=True, eq=False)

@@ -158,17 +158,22 @@ def _symmetric_same(model: ObjectModel, A: np.ndarray, B: np.ndarray) -> bool:
     return False
 
 
-def suppress_duplicates(candidates: list, models: tuple, *, iou: float) -> list:
+def suppress_duplicates(candidates: list, models: tuple, *, iou: float, of_smaller: float | None = None) -> list:
     """Non-maximum suppression: candidates (score, obj index, T_camera_object, mask, ...) sorted by score;
     a candidate goes when its silhouette overlaps a kept one by more than ``iou`` (any object) or it is the
-    same instance of the same object up to a symmetry."""
+    same instance of the same object up to a symmetry; with ``of_smaller``, two shape-only candidates (a true
+    sixth element) also compete when their overlap covers more than this fraction of the smaller silhouette (a
+    small box inside a larger one's silhouette is another reading of the same surface)."""
     kept = []
     for candidate in sorted(candidates, key=lambda c: c[0], reverse=True):
         score, obj, T, mask = candidate[:4]
         clash = False
         for other in kept:
-            overlap = np.logical_and(mask, other[3]).sum() / max(np.logical_or(mask, other[3]).sum(), 1)
-            if overlap > iou or (obj == other[1] and _symmetric_same(models[obj], T, other[2])):
+            both = np.logical_and(mask, other[3]).sum()
+            overlap = both / max(np.logical_or(mask, other[3]).sum(), 1)
+            inside = (of_smaller is not None and len(candidate) > 5 and len(other) > 5 and candidate[5] and other[5]
+                      and both > of_smaller * max(min(mask.sum(), other[3].sum()), 1))
+            if overlap > iou or inside or (obj == other[1] and _symmetric_same(models[obj], T, other[2])):
                 clash = True
                 break
         if not clash:
