@@ -64,8 +64,8 @@ def register(subparsers, parents) -> None:
     parser.add_argument("--detector", choices=DETECTORS, default=None,
                         help="must match the models' detector (default: theirs)")
     parser.add_argument("--geometric", choices=("off", "auto", "always"), default="off",
-                        help="shape-only (FPFH) hypotheses, experimental (default off): for models with too few feature nodes (auto, e.g. "
-                             "trained --from-mesh on an untextured mesh), for every model, or never")
+                        help="shape-only (point-pair-feature voting) hypotheses (default off): for models with too few "
+                             "feature nodes (auto, e.g. trained --from-mesh on an untextured mesh), for every model, or never")
     parser.set_defaults(func=run)
 
 
