@@ -29,6 +29,10 @@ object's simulated body, and the verification after the hold reads the simulated
 ("the body nearest to the detected pose") is decided once per detection for these sensors and for the
 report; a detection with no body near it is a false detection and is reported as such.
 
+Reproducibility: a seeded run gives the same report in any process. Everything random draws from the
+session's seeded generator (OMPL is seeded per plan), and detected poses are snapped to a 1e-9 grid
+(:func:`snap_pose`) because recognition's ICP differs in the last bits from call to call.
+
 All timings are wall-clock seconds per stage (perception, ranking, ik, planning, execution) plus the
 simulated time; the rerun recorder gets everything on the ``sim_time`` timeline.
 """
@@ -56,7 +60,7 @@ from .scene import Cell
 
 __all__ = ["PickError", "PickConfig", "ClearConfig", "Candidate", "Rejection", "Attempt", "LookResult",
            "PickResult", "ClearResult", "ObjectData", "PickSession", "STAGES", "REASONS", "perturb_pose",
-           "load_table_objects", "open_session"]
+           "snap_pose", "POSE_GRID", "load_table_objects", "open_session"]
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +81,15 @@ PARK_Z_M = -5.0
 OPENING_TOLERANCE_RAD = 0.01
 #: Opening the fingers gives up after this (they open at 1 rad/s over at most pi/2), s.
 MAX_OPEN_S = 3.0
+#: Detected poses are snapped to this grid (metres for the translation, the rotation matrix's elements)
+#: before the pipeline uses them. Open3D's point-to-plane ICP in recognition is not bit-reproducible: the
+#: same call on the same arrays gave 4 and 8 distinct results in two runs of 300 repetitions in one
+#: process, at most 1.1e-16 apart; recognising one saved wrist frame gave another pose in 2 of 15 fresh
+#: processes (4 of 14 with OMP_NUM_THREADS=1: not only thread order), and 1 of 6 seed-3 `velvet clear`
+#: runs then dropped the box it placed in the others (a grasp on a last-bit different pose grips
+#: differently: physics amplifies it). 1e-9 is 1e7 times that noise (two runs straddle a grid line with
+#: probability ~1e-7 per element) and 1e6 times finer than the sensor's millimetres.
+POSE_GRID = 1e-9
 
 
 class PickError(VelvetError):
@@ -396,6 +409,20 @@ def perturb_pose(T_world_gripper: np.ndarray, *, distance_m: float, angle_rad: f
     offset = distance_m * _random_unit(rng)
     turn = angle_rad * _random_unit(rng)
     return np.asarray(T_world_gripper, dtype=np.float64) @ from_rotvec(turn, offset)
+
+
+def snap_pose(T: np.ndarray, *, grid: float = POSE_GRID) -> np.ndarray:
+    """(4, 4) the rigid transform ``T`` with every rotation-matrix element and translation component
+    rounded to ``grid`` (see :data:`POSE_GRID`), the rotation made orthonormal again (Gram-Schmidt on its
+    x and y columns, z their cross product): poses that differ only in their last bits come out
+    identical. The matrix elements are snapped, not a rotation vector or angle, because the angle's
+    arccos turns 1e-16 into 1e-8 near 0 and pi."""
+    T = np.asarray(T, dtype=np.float64)
+    R = np.round(T[:3, :3] / grid) * grid
+    x = R[:, 0] / np.linalg.norm(R[:, 0])
+    y = R[:, 1] - (x @ R[:, 1]) * x
+    y /= np.linalg.norm(y)
+    return make_transform(np.column_stack([x, y, np.cross(x, y)]), np.round(T[:3, 3] / grid) * grid)
 
 
 class PickSession:
@@ -820,7 +847,7 @@ class PickSession:
             looks += 1
             choices = []
             for d in seen.detections:
-                T_world_object = seen.T_world_camera @ d.T_camera_object
+                T_world_object = snap_pose(seen.T_world_camera @ d.T_camera_object)
                 body_name, _ = self.match_body(d.name, T_world_object)
                 if body_name is None:
                     false_detections.append((d.name, looks - 1))
