@@ -86,8 +86,11 @@ class WorldConfig:
 class ContactConfig:
     """Contact parameters applied with ``changeDynamics`` to the gripper's links and to objects.
 
-    Bullet combines the two bodies' coefficients of a contact by multiplication (friction, rolling,
-    spinning), so the effective belt-object friction is ``belt_friction * object_friction``.
+    Bullet combines the two bodies' lateral friction by multiplication, so the effective
+    belt-object friction is ``belt_friction * object_friction``; rolling and spinning friction
+    combine as ``r_a mu_b + mu_a r_b`` (lengths weighted by the other body's friction: belt-object
+    torsion 3 mm x 0.8 + 1.0 x 3 mm = 5.4 mm). Bullet applies spinning friction only to contacts
+    whose rolling friction is positive.
 
     Soft contacts: ``contactStiffness`` / ``contactDamping`` replace Bullet's rigid contact (ERP/CFM)
     by a spring-damper along the normal, so a squeezed object sinks in by force / stiffness (the belts
@@ -177,6 +180,12 @@ class GripperSimConfig:
         belt_hold_force_n: force limit holding a belt (sticky mode), N.
         pull_in_timeout_s: pull-in gives up after this (NOTES.md: 15 s).
         pull_in_wrap_rad: pull-in stops when both distal phalanges are wrapped beyond this (0.2 rad).
+        pull_in_progress_rad / pull_in_progress_window_s: pull-in also stops when in the last window
+            the fingers opened no further and no distal phalanx wrapped further than before by this
+            much (beyond the 2015 driver, whose operator stopped it by hand). Measured on a box pinched
+            at the fingertips: drawn in, it opened the fingers by 0.11 rad in 0.4 s at 60 mm/s, then
+            slipped back on the belts and repeated that cycle until the 15 s timeout (0.9 m of belt).
+            1 s is two such cycles; 0.01 rad is the stall test's resolution.
         belt_stall_step_m / belt_stall_period_s / belt_stall_samples: belts stalled = they moved less
             than 1e-4 m per 10 ms for 20 consecutive samples (NOTES.md; measured on the belt's
             commanded travel relative to the phalanx, which stops when the motor saturates).
@@ -203,6 +212,8 @@ class GripperSimConfig:
     belt_hold_force_n: float = 50.0
     pull_in_timeout_s: float = 15.0
     pull_in_wrap_rad: float = 0.2
+    pull_in_progress_rad: float = 0.01
+    pull_in_progress_window_s: float = 1.0
     belt_stall_step_m: float = 1e-4
     belt_stall_period_s: float = 0.01
     belt_stall_samples: int = 20
@@ -217,6 +228,8 @@ class GripperSimConfig:
                   distal_stiffness_nm_per_rad=self.distal_stiffness_nm_per_rad, belt_speed_mps=self.belt_speed_mps,
                   belt_force_n=self.belt_force_n, belt_reset_m=self.belt_reset_m,
                   pull_in_timeout_s=self.pull_in_timeout_s, belt_stall_period_s=self.belt_stall_period_s,
+                  pull_in_progress_rad=self.pull_in_progress_rad,
+                  pull_in_progress_window_s=self.pull_in_progress_window_s,
                   gear_max_force=self.gear_max_force)
         if self.stall_samples < 1 or self.belt_stall_samples < 1:
             raise ConfigError("GripperSimConfig: stall_samples and belt_stall_samples must be >= 1")

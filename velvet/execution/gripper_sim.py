@@ -22,7 +22,8 @@ Mechanism model (pybullet ignores URDF <mimic>):
   the same way). :data:`~velvet.execution.config.PULL_IN_SIGN` is the velocity sign of "towards the palm".
 - The 2015 driver's routine (:meth:`SimulatedGripper.grasp`): close under the contact threshold until
   the opening angle stalls; if not fully closed, pull in (belts inward at 60 mm/s until the object is
-  at the palm, both distal phalanges wrap past 0.2 rad, the belts stall, or a timeout); then raise the
+  at the palm, both distal phalanges wrap past 0.2 rad, the belts stall, the fingers stop opening or
+  wrapping further (no progress: the object slips on the belts), or a timeout); then raise the
   closing torque to the final threshold. Everything is decided from simulated sensor signals: joint
   angles, the proximal motor torque (closing current) and the belt motor force and travel (belt current
   and encoder), and for "at the palm" the distance of the held object to the palm.
@@ -127,7 +128,9 @@ class PullInResult:
 
     Attributes:
         stop_reason: ``"palm"`` (object at the palm), ``"wrapped"`` (both distal phalanges past the
-            wrap angle), ``"stalled"`` (the belts stopped) or ``"timeout"``.
+            wrap angle), ``"stalled"`` (the belts stopped), ``"no progress"`` (the belts run but the
+            fingers neither opened nor wrapped further for a while: the object slips on the belts)
+            or ``"timeout"``.
         duration_s: simulated time spent.
         belt_travel_m: mean belt travel (surface displacement, inward positive), m.
         distal_rad: (plus, minus) distal angles at the end.
@@ -469,10 +472,21 @@ class SimulatedGripper:
         previous = self._belt_travel.copy()
         still = 0
         reason = "timeout"
+        # Progress from the joint encoders: an object drawn in between the fingers opens them (a
+        # wedge) or wraps the distal phalanges; one that slips on the running belts does neither.
+        most_open, most_wrapped = self.alpha_rad, min(self.distal_rad)
+        last_progress = start
         while world.sim_time_s - start < timeout:
             world.step(period)
             if self._wrapped():
                 reason = "wrapped"
+                break
+            alpha, wrap = self.alpha_rad, min(self.distal_rad)
+            if alpha < most_open - c.pull_in_progress_rad or wrap > most_wrapped + c.pull_in_progress_rad:
+                most_open, most_wrapped = min(alpha, most_open), max(wrap, most_wrapped)
+                last_progress = world.sim_time_s
+            elif world.sim_time_s - last_progress >= c.pull_in_progress_window_s:
+                reason = "no progress"
                 break
             if object_body is not None and self.palm_distance_m(object_body) <= c.palm_reach_m:
                 reason = "palm"
