@@ -70,7 +70,7 @@ def test_component_removal_matches_a_reference():
 
 def test_taubin_moves_interior_vertices_by_their_neighbour_average_and_keeps_the_border():
     mesh = _awkward_mesh()
-    out = taubin_smooth(mesh, iterations=1, lam=0.5, mu=0.0)  # one lambda step, a zero mu step
+    out = taubin_smooth(mesh, iterations=1, lam=0.5, mu=0.0, undo_folds=False)  # one lambda step, a zero mu step
     expected, border = _reference_neighbours(mesh.faces, len(mesh.vertices))
     for v in range(len(mesh.vertices)):
         if border[v] or not expected[v]:
@@ -78,3 +78,29 @@ def test_taubin_moves_interior_vertices_by_their_neighbour_average_and_keeps_the
         else:
             average = mesh.vertices[sorted(expected[v])].mean(axis=0)
             assert np.allclose(out.vertices[v], mesh.vertices[v] + 0.5 * (average - mesh.vertices[v]), atol=1e-15)
+
+
+def test_smoothing_puts_back_what_it_folds():
+    # marching tetrahedra of noisy spheres: plain Taubin folds some of the irregular triangles into
+    # self-intersections (54 pairs over these 4 fields, measured); undoing the folds leaves a fraction of
+    # that (2: folds whose faces still face their one-ring), and the surface is smoothed all the same
+    from velvet.mesh import self_intersecting_pairs
+    from velvet.tsdf.marching import marching_tetrahedra
+
+    n = 40
+    grid = np.indices((n, n, n)).transpose(1, 2, 3, 0) - n / 2 + 0.5
+    plain_pairs = guarded_pairs = 0
+    for seed in range(4):
+        sdf = np.linalg.norm(grid, axis=-1) - 12 + 0.6 * np.random.default_rng(seed).standard_normal((n, n, n))
+        mesh = marching_tetrahedra(sdf.astype(np.float32), voxel_size=1.0, origin=np.zeros(3))
+        plain = taubin_smooth(mesh, iterations=10, lam=0.5, mu=-0.53, undo_folds=False)
+        guarded = taubin_smooth(mesh, iterations=10, lam=0.5, mu=-0.53)
+        plain_pairs += len(self_intersecting_pairs(plain))
+        guarded_pairs += len(self_intersecting_pairs(guarded))
+        moved = np.any(guarded.vertices != mesh.vertices, axis=1)
+        assert moved.mean() > 0.95  # only the corners of folded faces were put back
+        centre = n / 2 - 0.5
+        spread = lambda m: np.std(np.linalg.norm(m.vertices - centre, axis=1))  # noqa: E731
+        assert spread(guarded) < spread(mesh) and spread(guarded) < 1.05 * spread(plain)  # smoothed all the same
+    assert plain_pairs >= 20
+    assert guarded_pairs <= plain_pairs / 5

@@ -110,15 +110,15 @@ def _taubin(vertices, start, neighbours, movable, iterations, lam, mu):
     v = vertices.copy()
     nxt = v.copy()  # fixed vertices are never written: both buffers hold them
     n = v.shape[0]
-    degree = np.zeros(n)
+    inverse_degree = np.zeros(n)  # a multiply, not three divisions, per vertex and pass (20 passes)
     for i in range(n):
-        if movable[i]:
-            degree[i] = start[i + 1] - start[i]
+        if movable[i] and start[i + 1] > start[i]:
+            inverse_degree[i] = 1.0 / (start[i + 1] - start[i])
     for _ in range(iterations):
         for step in (lam, mu):
             for i in range(n):
-                d = degree[i]
-                if d == 0.0:
+                w = inverse_degree[i]
+                if w == 0.0:
                     continue
                 sx = sy = sz = 0.0
                 for k in range(start[i], start[i + 1]):
@@ -126,11 +126,63 @@ def _taubin(vertices, start, neighbours, movable, iterations, lam, mu):
                     sx += v[j, 0]
                     sy += v[j, 1]
                     sz += v[j, 2]
-                nxt[i, 0] = v[i, 0] + step * (sx / d - v[i, 0])
-                nxt[i, 1] = v[i, 1] + step * (sy / d - v[i, 1])
-                nxt[i, 2] = v[i, 2] + step * (sz / d - v[i, 2])
+                nxt[i, 0] = v[i, 0] + step * (sx * w - v[i, 0])
+                nxt[i, 1] = v[i, 1] + step * (sy * w - v[i, 1])
+                nxt[i, 2] = v[i, 2] + step * (sz * w - v[i, 2])
             v, nxt = nxt, v
     return v
+
+
+@njit(cache=True)
+def _one_ring_normals(vertices, faces):
+    """(F, 3) reference normal per face: the sum of the area-weighted normals of every face at its three
+    corners. Unlike a face's own normal it is meaningful for the slivers marching tetrahedra makes near
+    grid points (a sliver's own normal points anywhere)."""
+    vertex_normals = np.zeros((vertices.shape[0], 3))
+    for f in range(faces.shape[0]):
+        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+        ux, uy, uz = vertices[b, 0] - vertices[a, 0], vertices[b, 1] - vertices[a, 1], vertices[b, 2] - vertices[a, 2]
+        wx, wy, wz = vertices[c, 0] - vertices[a, 0], vertices[c, 1] - vertices[a, 1], vertices[c, 2] - vertices[a, 2]
+        nx, ny, nz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
+        for k in (a, b, c):
+            vertex_normals[k, 0] += nx
+            vertex_normals[k, 1] += ny
+            vertex_normals[k, 2] += nz
+    out = np.empty((faces.shape[0], 3))
+    for f in range(faces.shape[0]):
+        for d in range(3):
+            out[f, d] = vertex_normals[faces[f, 0], d] + vertex_normals[faces[f, 1], d] + vertex_normals[faces[f, 2], d]
+    return out
+
+
+@njit(cache=True)
+def _undo_flips(v, original, faces, reference, max_rounds):
+    """Put back the corners of every face that smoothing turned against its reference normal (a fold: the
+    uniform umbrella folds marching tetrahedra's irregular triangles, and folds are self-intersections),
+    in place, until no moved face is folded or ``max_rounds`` passes; returns the faces undone."""
+    moved = np.zeros(v.shape[0], dtype=np.bool_)
+    for k in range(v.shape[0]):
+        moved[k] = v[k, 0] != original[k, 0] or v[k, 1] != original[k, 1] or v[k, 2] != original[k, 2]
+    undone = 0
+    for _ in range(max_rounds):
+        changed = 0
+        for f in range(faces.shape[0]):
+            a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+            if not (moved[a] or moved[b] or moved[c]):  # as before smoothing: nothing to put back
+                continue
+            ux, uy, uz = v[b, 0] - v[a, 0], v[b, 1] - v[a, 1], v[b, 2] - v[a, 2]
+            wx, wy, wz = v[c, 0] - v[a, 0], v[c, 1] - v[a, 1], v[c, 2] - v[a, 2]
+            nx, ny, nz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
+            if nx * reference[f, 0] + ny * reference[f, 1] + nz * reference[f, 2] < 0.0:
+                for k in (a, b, c):
+                    for d in range(3):
+                        v[k, d] = original[k, d]
+                    moved[k] = False
+                changed += 1
+        undone += changed
+        if changed == 0:
+            break
+    return undone
 
 
 @njit(cache=True)
@@ -251,12 +303,20 @@ def _boundary_edges(faces: np.ndarray) -> np.ndarray:
     return directed[keys[pos] != reverse]
 
 
+#: Passes of :func:`_undo_flips` after smoothing (each puts back the corners of the faces still folded;
+#: on slambook2 ch5 at 1 cm 4 passes put back 1412 faces, all but 0-1 of what any number of passes does).
+UNDO_FLIP_ROUNDS = 4
+
+
 def taubin_smooth(mesh: Mesh, *, iterations: int, lam: float, mu: float, fix_boundary: bool = True,
-                  fixed: np.ndarray | None = None) -> Mesh:
+                  fixed: np.ndarray | None = None, undo_folds: bool = True) -> Mesh:
     """Taubin's lambda/mu smoothing with the uniform umbrella operator (volume-preserving low-pass).
 
     Boundary vertices stay fixed when ``fix_boundary`` (the open bottom stays on its plane), and so do
-    the vertices flagged in ``fixed`` ((V,) bool, e.g. a bottom lying on the support plane).
+    the vertices flagged in ``fixed`` ((V,) bool, e.g. a bottom lying on the support plane). With
+    ``undo_folds``, faces the smoothing turned against their one-ring normal get their corners back
+    (see :func:`_undo_flips`): on slambook2 ch5 at 1 cm that took the self-intersecting pairs from 287
+    to ~60, Open3D's marching cubes of the same frames having 95.
     """
     if iterations <= 0 or mesh.is_empty:
         return mesh
@@ -264,7 +324,12 @@ def taubin_smooth(mesh: Mesh, *, iterations: int, lam: float, mu: float, fix_bou
     movable = ~border if fix_boundary else np.ones(len(mesh.vertices), dtype=bool)
     if fixed is not None:
         movable &= ~np.asarray(fixed, dtype=bool)
-    v = _taubin(mesh.vertices, start, neighbours, movable, int(iterations), float(lam), float(mu))
+    original = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
+    v = _taubin(original, start, neighbours, movable, int(iterations), float(lam), float(mu))
+    if undo_folds:
+        undone = _undo_flips(v, original, mesh.faces, _one_ring_normals(original, mesh.faces), UNDO_FLIP_ROUNDS)
+        if undone:
+            log.debug("smoothing: put back the corners of %d folded face(s)", undone)
     return Mesh(v, mesh.faces, mesh.vertex_colors)
 
 
