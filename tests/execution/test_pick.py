@@ -33,8 +33,9 @@ from velvet.recognition import FORMAT_VERSION, MODEL_KIND, RecognitionError, Tra
 GRASPS = 4
 #: Rendered training views per object (the recognition tests' 10 see every side once).
 TRAINING_VIEWS = 10
-#: Out of the look camera's view (x < -0.2 m is not in the image) and away from the bin side.
-HIDDEN_XY = (-0.33, -0.25)
+#: Out of the look camera's view (x < -0.45 m is not in the image from the look pose for these objects'
+#: heights) and away from the bin side.
+HIDDEN_XY = (-0.48, -0.30)
 
 
 @pytest.fixture(scope="module")
@@ -163,6 +164,68 @@ def test_poses_that_differ_in_their_last_bits_snap_to_one():
     nudged = half.copy()
     nudged[0, 1] += 2e-19
     np.testing.assert_array_equal(snap_pose(half), snap_pose(nudged))
+
+
+def _measured_fraction(session, label: int) -> tuple[float, float]:
+    """(fraction of the object's pixels with a depth measurement, nearest measured depth) from the arm's pose."""
+    frame = session.cell.camera().capture(rng=np.random.default_rng(0))
+    pixels = frame.label == label
+    measured = frame.depth_m[pixels] > 0
+    return float(measured.mean()), float(frame.depth_m[pixels][measured].min()) if measured.any() else math.inf
+
+
+def test_the_look_pose_steps_back_until_a_tall_object_is_beyond_the_minimum_range(database):
+    from velvet.execution.kinematics import solve_ik
+    from velvet.geometry import look_at
+
+    config = PickConfig()
+    with ModelDatabase.open(database, readonly=True) as db:
+        objects = load_table_objects(db, ["box_tall"])
+        mesh = objects[0].mesh
+        # the tall box (22 cm) at the placement region's edge nearest to the camera
+        near = CellConfig().region_x_m[0]
+        session = open_session(db, ["box_tall"], [_pose(mesh, near, 0.0, 0.0)], config=config,
+                               rng=np.random.default_rng(0), table_objects=objects)
+    with session.cell:
+        look = session.look_pose
+        assert look.step_back_m > 0 and look.nearest_depth_m >= look.min_depth_m == 0.5 + config.look_depth_margin_m
+        np.testing.assert_allclose(session.arm.T_world_base @ _fk(session), session.T_look, atol=1e-3)
+        stepped, nearest_stepped = _measured_fraction(session, 1)
+        # from the configured nearest pose the box's top is nearer than the Xtion's 0.5 m: no depth there
+        top = session.world.table_top_z_m
+        T_near = look_at(np.array(config.look_eye_m) + [0, 0, top], np.array(config.look_target_m) + [0, 0, top])
+        ik = solve_ik(session.arm, T_near @ invert(session.cell.config.camera.camera_pose()),
+                      rng=np.random.default_rng(0))
+        assert ik.success, ik.message
+        session.arm.set_joints(ik.q)
+        unstepped, _ = _measured_fraction(session, 1)
+    assert stepped > 0.9 and nearest_stepped >= 0.5, (stepped, nearest_stepped)
+    assert unstepped < stepped - 0.2, (unstepped, stepped)
+
+
+def _fk(session):
+    from velvet.execution.kinematics import fk_gripper
+
+    return fk_gripper(session.arm.config, session.arm.joint_positions())
+
+
+def test_a_look_pose_that_cannot_step_back_far_enough_is_refused():
+    from velvet.datasets.synth.generate import xtion_camera
+    from velvet.execution.pick import choose_look_pose
+
+    eye, target = np.array([-0.35, 0.0, 1.3]), np.array([0.0, 0.0, 0.7])
+    volume = dict(volume_min_m=np.array([-0.2, -0.3, 0.7]), volume_max_m=np.array([0.2, 0.3, 0.95]))
+    chosen = choose_look_pose(eye, target, camera=xtion_camera(), min_depth_m=0.55, step_m=0.01, max_step_back_m=0.5,
+                              **volume)
+    assert 0 < chosen.step_back_m <= 0.5 and chosen.nearest_depth_m >= 0.55
+    # one step less leaves part of the volume nearer than the range
+    back = (eye - target) / np.linalg.norm(eye - target)
+    fewer = choose_look_pose(eye + (chosen.step_back_m - 0.01) * back, target, camera=xtion_camera(), min_depth_m=0.0,
+                             step_m=0.01, max_step_back_m=0.0, **volume)
+    assert fewer.nearest_depth_m < 0.55 <= chosen.nearest_depth_m
+    with pytest.raises(PickError, match="no look pose within 0.05 m.*look_eye_m"):
+        choose_look_pose(eye, target, camera=xtion_camera(), min_depth_m=0.55, step_m=0.01, max_step_back_m=0.05,
+                         **volume)
 
 
 def test_an_unreachable_object_is_reported_infeasible_for_every_candidate(database):

@@ -3,8 +3,10 @@
 :class:`PickSession` runs on a :class:`~velvet.execution.scene.Cell` (table, arm + Velvet Fingers, wrist
 camera, objects) and a model database's objects (meshes, grasps, feature models):
 
-1. **Look**: the arm moves to the look pose (the wrist camera 0.72 m from the table centre, looking down
-   at 56 deg: the Xtion measures from 0.5 m), the camera renders an RGB-D frame with the sensor model, and
+1. **Look**: the arm moves to the look pose (the wrist camera looking down at 60 deg at the table centre,
+   0.69 m from it or farther: stepped back until the tallest database object anywhere in the placement
+   region is beyond the Xtion's 0.5 m minimum range, :func:`choose_look_pose`), the camera renders an
+   RGB-D frame with the sensor model, and
    :func:`velvet.recognition.recognize` finds the objects in it. The pipeline only ever uses these
    detections for object poses, never the simulator's true poses.
 2. **Rank**: the detected object's stored grasps in the detected pose (T_world_gripper = T_world_camera @
@@ -60,7 +62,7 @@ from .scene import Cell
 
 __all__ = ["PickError", "PickConfig", "ClearConfig", "Candidate", "Rejection", "Attempt", "LookResult",
            "PickResult", "ClearResult", "ObjectData", "PickSession", "STAGES", "REASONS", "perturb_pose",
-           "snap_pose", "POSE_GRID", "load_table_objects", "open_session"]
+           "snap_pose", "POSE_GRID", "LookPose", "choose_look_pose", "load_table_objects", "open_session"]
 
 log = logging.getLogger(__name__)
 
@@ -122,8 +124,15 @@ class PickConfig:
             top-down pinches of boxes standing on the table never reach the palm, stall or wrap, so every
             pull-in ran the full 15 s: 3 s of belt travel at 60 mm/s is 18 cm, more than a phalanx).
         release_s: time to let a released object fall before checking where it is.
-        look_eye_m / look_target_m: the wrist camera's look pose: eye and target relative to the table
-            centre on the table top (0.72 m from the target, 56 deg down: within the Xtion's 0.5-3.5 m).
+        look_eye_m / look_target_m: the wrist camera's nearest look pose: eye and target relative to the
+            table centre on the table top (0.69 m from the target, 60 deg down). The session steps the eye
+            back from there along the viewing ray (see :func:`choose_look_pose`) until everything the
+            database objects can put in view is at least ``look_depth_margin_m`` beyond the sensor's
+            minimum range (the Xtion measures from 0.5 m: from the nearest pose a 25 cm keg's top was at
+            0.37 m and never measured).
+        look_depth_margin_m: that margin (the sensor's depth noise and the objects settling).
+        look_step_m: the step back along the viewing ray, m.
+        look_max_step_back_m: the largest step back tried (beyond it the look pose is refused, naming it).
         settle_s: simulated time the arm rests at the look pose before the capture (it stops swinging).
         ik: IK tolerances and restarts.
         motion: RRT-Connect settings.
@@ -148,6 +157,9 @@ class PickConfig:
     release_s: float = 1.0
     look_eye_m: tuple[float, float, float] = (-0.35, 0.0, 0.60)
     look_target_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    look_depth_margin_m: float = 0.05
+    look_step_m: float = 0.01
+    look_max_step_back_m: float = 0.6
     settle_s: float = 0.3
     ik: IKConfig = field(default_factory=IKConfig)
     motion: MotionConfig = field(default_factory=MotionConfig)
@@ -160,12 +172,13 @@ class PickConfig:
             raise ConfigError(f"PickConfig.flavour: {self.flavour!r} is not pinch, envelope or None")
         if self.max_candidates < 1:
             raise ConfigError(f"PickConfig.max_candidates must be >= 1, got {self.max_candidates}")
-        for name in ("pose_noise_m", "pose_noise_rad", "approach_opening_margin_rad", "lift_m", "hold_s", "release_s", "settle_s"):
+        for name in ("pose_noise_m", "pose_noise_rad", "approach_opening_margin_rad", "lift_m", "hold_s", "release_s",
+                     "settle_s", "look_depth_margin_m", "look_max_step_back_m"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"PickConfig.{name} must be a finite number >= 0, got {value}")
-        if not self.pregrasp_distance_m > 0 or not self.linear_step_m > 0:
-            raise ConfigError("PickConfig: pregrasp_distance_m and linear_step_m must be > 0")
+        if not self.pregrasp_distance_m > 0 or not self.linear_step_m > 0 or not self.look_step_m > 0:
+            raise ConfigError("PickConfig: pregrasp_distance_m, linear_step_m and look_step_m must be > 0")
 
 
 @dataclass(frozen=True)
@@ -425,6 +438,76 @@ def snap_pose(T: np.ndarray, *, grid: float = POSE_GRID) -> np.ndarray:
     return make_transform(np.column_stack([x, y, np.cross(x, y)]), np.round(T[:3, 3] / grid) * grid)
 
 
+@dataclass(frozen=True, eq=False)
+class LookPose:
+    """The wrist camera's look pose chosen by :func:`choose_look_pose`.
+
+    Attributes:
+        T_world_camera: (4, 4) the camera pose.
+        eye_m / target_m: (3,) its eye and the point it looks at, world frame.
+        step_back_m: how far the eye was moved back from the configured nearest look pose.
+        nearest_depth_m: the smallest depth (camera z) of the volume the objects can occupy, where it is in
+            view (inf: none of it is in view).
+        min_depth_m: what it had to reach (the sensor's minimum range plus the margin).
+    """
+
+    T_world_camera: np.ndarray
+    eye_m: np.ndarray
+    target_m: np.ndarray
+    step_back_m: float
+    nearest_depth_m: float
+    min_depth_m: float
+
+
+#: Sampling step of the volume the objects can occupy (for the look pose's nearest depth), m.
+LOOK_VOLUME_STEP_M = 0.01
+
+
+def choose_look_pose(eye_m: np.ndarray, target_m: np.ndarray, *, camera, volume_min_m: np.ndarray,
+                     volume_max_m: np.ndarray, min_depth_m: float, step_m: float, max_step_back_m: float) -> LookPose:
+    """The first eye on the ray from ``target_m`` through ``eye_m`` (world frame), ``step_m`` apart from
+    ``eye_m`` backwards, from which the part of the box ``volume_min_m``..``volume_max_m`` (where objects can
+    be: the placement region widened by the largest footprint, up to the tallest object) that projects into
+    ``camera``'s image is at least ``min_depth_m`` deep everywhere.
+
+    Raises PickError when ``max_step_back_m`` is not enough (naming the depth reached).
+    """
+    eye0, target = np.asarray(eye_m, dtype=np.float64), np.asarray(target_m, dtype=np.float64)
+    lo, hi = np.asarray(volume_min_m, dtype=np.float64), np.asarray(volume_max_m, dtype=np.float64)
+    axes = [np.linspace(lo[k], hi[k], max(2, int(math.ceil((hi[k] - lo[k]) / LOOK_VOLUME_STEP_M)) + 1))
+            for k in range(3)]
+    points = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    back = (eye0 - target) / np.linalg.norm(eye0 - target)
+    nearest = math.inf
+    for k in range(int(math.floor(max_step_back_m / step_m + 1e-9)) + 1):
+        eye = eye0 + k * step_m * back
+        T_world_camera = look_at(eye, target)
+        p = (points - T_world_camera[:3, 3]) @ T_world_camera[:3, :3]  # camera frame
+        z = p[:, 2]
+        ahead = z > 1e-6
+        u = camera.fx * p[ahead, 0] / z[ahead] + camera.cx
+        v = camera.fy * p[ahead, 1] / z[ahead] + camera.cy
+        seen = (u >= -0.5) & (u <= camera.width - 0.5) & (v >= -0.5) & (v <= camera.height - 0.5)
+        # a point behind the camera is nearer than any range: the eye is inside the volume
+        nearest = float(z[ahead][seen].min()) if seen.any() else math.inf
+        if ahead.all() and nearest >= min_depth_m:
+            return LookPose(T_world_camera, eye, target, k * step_m, nearest, min_depth_m)
+    raise PickError(f"no look pose within {max_step_back_m:g} m behind the camera at {eye0.round(3).tolist()} m keeps "
+                    f"the objects' volume {lo.round(3).tolist()}..{hi.round(3).tolist()} m at least {min_depth_m:.2f} m "
+                    f"deep (reached {nearest:.2f} m); raise PickConfig.look_eye_m or look_max_step_back_m")
+
+
+def _objects_extent(meshes) -> tuple[float, float]:
+    """(tallest height as stored, largest footprint radius about the xy bounding-box centre) of ``meshes``, m."""
+    height, radius = 0.0, 0.0
+    for mesh in meshes:
+        lo, hi = mesh.bounds()
+        height = max(height, float(hi[2] - lo[2]))
+        centre = 0.5 * (lo[:2] + hi[:2])
+        radius = max(radius, float(np.linalg.norm(mesh.vertices[:, :2] - centre, axis=1).max()))
+    return height, radius
+
+
 class PickSession:
     """The pipeline on one cell (see the module docstring).
 
@@ -452,14 +535,18 @@ class PickSession:
         self._log_every = self.world.steps_for(0.1)
         self._plan_seed = int(rng.integers(0, 2**31 - 1))
         top = self.world.table_top_z_m
-        eye = np.array(config.look_eye_m) + [0.0, 0.0, top]
-        target = np.array(config.look_target_m) + [0.0, 0.0, top]
-        T_world_camera = look_at(eye, target)
-        self.T_look = T_world_camera @ invert(cell.config.camera.camera_pose())
+        self.look_pose = self._choose_look_pose()
+        eye, target = self.look_pose.eye_m, self.look_pose.target_m
+        if self.look_pose.step_back_m > 0:
+            log.info("look pose: camera stepped back %.2f m to %s m (nearest object depth %.2f m >= %.2f m)",
+                     self.look_pose.step_back_m, eye.round(3).tolist(), self.look_pose.nearest_depth_m,
+                     self.look_pose.min_depth_m)
+        self.T_look = self.look_pose.T_world_camera @ invert(cell.config.camera.camera_pose())
         ik = solve_ik(self.arm, self.T_look, rng=rng, config=config.ik)
         if not ik.success:
             raise PickError(f"the look pose (camera at {eye.round(3).tolist()} m looking at "
-                            f"{target.round(3).tolist()} m) is not reachable: {ik.message}; move the arm base "
+                            f"{target.round(3).tolist()} m, {self.look_pose.step_back_m:.2f} m behind the configured "
+                            f"one for the objects' heights) is not reachable: {ik.message}; move the arm base "
                             "(CellConfig.base_xy_m) or the look pose (PickConfig.look_eye_m)")
         self.q_look = ik.q
         self.arm.set_joints(self.q_look)
@@ -472,6 +559,25 @@ class PickSession:
             raise PickError(f"the bin drop pose above {cell.config.bin_xy_m} m is not reachable: {ik.message}; "
                             "move CellConfig.bin_xy_m")
         self.q_bin = ik.q
+
+    def _choose_look_pose(self) -> LookPose:
+        """The configured look pose stepped back for the database objects the session knows (the models'
+        meshes: tallest height as stored, widest footprint) anywhere in the placement region."""
+        from ..datasets.synth.sensor import SensorConfig
+        from .camera import WristCamera
+
+        c, cell = self.config, self.cell
+        top = self.world.table_top_z_m
+        meshes = [] if self.library is None else [model.mesh for model in self.library.objects]
+        height, radius = _objects_extent(meshes)
+        sensor = cell.config.camera.sensor or SensorConfig()
+        min_depth = (sensor.min_range_m if sensor.enabled else 0.0) + c.look_depth_margin_m
+        (x0, x1), (y0, y1) = cell.config.region_x_m, cell.config.region_y_m
+        camera = WristCamera(self.world, self.gripper, config=replace(cell.config.camera, show_gripper=False)).camera
+        return choose_look_pose(np.array(c.look_eye_m) + [0.0, 0.0, top], np.array(c.look_target_m) + [0.0, 0.0, top],
+                                camera=camera, volume_min_m=np.array([x0 - radius, y0 - radius, top]),
+                                volume_max_m=np.array([x1 + radius, y1 + radius, top + height]),
+                                min_depth_m=min_depth, step_m=c.look_step_m, max_step_back_m=c.look_max_step_back_m)
 
     # -- simulation helpers ------------------------------------------------------------------------
     def _step(self, n: int) -> None:
