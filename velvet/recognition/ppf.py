@@ -21,6 +21,7 @@ its non-maximum suppression, like feature hypotheses.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import time
 from dataclasses import dataclass
@@ -34,7 +35,8 @@ from .segmentation import Segmentation
 
 log = logging.getLogger(__name__)
 
-__all__ = ["PPFModel", "PPFHypothesis", "PPFScene", "ppf_model", "ppf_scene", "ppf_hypotheses", "vote_poses",
+__all__ = ["PPFModel", "PPFHypothesis", "PPFScene", "ScenePairs", "ppf_model", "ppf_scene", "scene_pairs",
+           "ppf_hypotheses", "vote_poses",
            "cluster_poses", "boundary_support", "normal_agreement"]
 
 
@@ -172,15 +174,42 @@ def _model_pairs(points, normals, R_ref, distance_step, angle_step, n_angle, n_d
 
 
 @numba.njit(cache=True)
-def _vote(points, normals, cluster, references, neighbour_start, neighbour_index, offsets, pair_ref, pair_alpha,
-          n_model, max_distance, distance_step, angle_step, n_angle, n_dist, n_alpha, spread, peaks):
-    """For each reference point: votes of its pairs into (model point, alpha bin); its ``peaks`` best cells.
+def _scene_pairs(points, normals, cluster, references, neighbour_start, neighbour_index, distance_step, angle_step):
+    """Features of every (reference point, neighbour) pair of the scene, computed once per frame for all models:
+    (P, 4) float32 bin coordinates (distance, three angles; distance +inf: no pair, another cluster or itself) and
+    (P,) float32 alpha_s."""
+    n_pairs = len(neighbour_index)
+    features = np.empty((n_pairs, 4), np.float32)
+    alphas = np.zeros(n_pairs, np.float32)
+    for j in range(len(references)):
+        r = references[j]
+        R_s = _frame_rotation(normals[r])
+        for t in range(neighbour_start[j], neighbour_start[j + 1]):
+            i = neighbour_index[t]
+            if i == r or cluster[i] != cluster[r]:
+                features[t, 0] = np.inf
+                continue
+            f0, f1, f2, f3 = _features(points[r], normals[r], points[i], normals[i], distance_step, angle_step)
+            features[t, 0] = f0
+            features[t, 1] = f1
+            features[t, 2] = f2
+            features[t, 3] = f3
+            alphas[t] = _alpha(R_s, points[r], points[i])
+    return features, alphas
+
+
+@numba.njit(cache=True)
+def _vote(neighbour_start, features, scene_alpha, offsets, pair_ref, pair_alpha, n_model, max_bins, n_angle, n_dist,
+          n_alpha, spread, peaks):
+    """For each reference point: votes of its pairs (``features``, ``scene_alpha`` of :func:`_scene_pairs`, the
+    pairs of reference j at ``neighbour_start[j]:neighbour_start[j + 1]``) into (model point, alpha bin); its
+    ``peaks`` best cells. Pairs longer than ``max_bins`` distance bins (the model's diameter) do not vote.
 
     ``spread``: a feature coordinate within this fraction of a bin of its bin's border also looks up the
     neighbouring bin (sensor noise moves features across borders; Vidal et al. 2018).
     Returns (R, peaks) arrays of model point, alpha bin and votes (votes 0: no peak).
     """
-    n_ref = len(references)
+    n_ref = len(neighbour_start) - 1
     out_model = np.zeros((n_ref, peaks), np.int32)
     out_alpha = np.zeros((n_ref, peaks), np.int32)
     out_votes = np.zeros((n_ref, peaks), np.float32)
@@ -190,23 +219,17 @@ def _vote(points, normals, cluster, references, neighbour_start, neighbour_index
     lo = np.empty(4, np.int64)
     hi = np.empty(4, np.int64)
     for j in range(n_ref):
-        r = references[j]
-        R_s = _frame_rotation(normals[r])
         n_touched = 0
         for t in range(neighbour_start[j], neighbour_start[j + 1]):
-            i = neighbour_index[t]
-            if i == r or cluster[i] != cluster[r]:
-                continue
-            f = _features(points[r], normals[r], points[i], normals[i], distance_step, angle_step)
-            if f[0] * distance_step > max_distance:
+            if not features[t, 0] <= max_bins:  # another cluster, itself, or longer than the model
                 continue
             for a in range(4):
                 limit = n_dist if a == 0 else n_angle
-                b = min(int(f[a]), limit - 1)
-                frac = f[a] - b
+                b = min(int(features[t, a]), limit - 1)
+                frac = features[t, a] - b
                 lo[a] = b - 1 if (frac < spread and b > 0) else b
                 hi[a] = b + 1 if (frac > 1.0 - spread and b < limit - 1) else b
-            alpha_s = _alpha(R_s, points[r], points[i])
+            alpha_s = scene_alpha[t]
             for b0 in range(lo[0], hi[0] + 1):
                 for b1 in range(lo[1], hi[1] + 1):
                     for b2 in range(lo[2], hi[2] + 1):
@@ -234,7 +257,8 @@ def _vote(points, normals, cluster, references, neighbour_start, neighbour_index
                     continue
                 m = cell // n_alpha
                 b = cell % n_alpha
-                v += 0.5 * (accumulator[m * n_alpha + (b + 1) % n_alpha] + accumulator[m * n_alpha + (b - 1) % n_alpha])
+                v += 0.5 * (max(accumulator[m * n_alpha + (b + 1) % n_alpha], 0.0) +
+                            max(accumulator[m * n_alpha + (b - 1) % n_alpha], 0.0))
                 if v > best_votes:
                     best_votes = v
                     best = cell
@@ -320,7 +344,7 @@ def ppf_model(model: ObjectModel, *, config: PPFConfig = PPFConfig(), seed: int 
     diameter = float(model.diameter_m)
     angle_step = np.pi / config.angle_bins
     n_dist = _n_dist(diameter, config.distance_step_m)
-    R_ref = np.stack([_frame_rotation(n) for n in normals])
+    R_ref = _frame_rotations(normals)
     keys, refs, alphas = _model_pairs(points, normals, R_ref, config.distance_step_m, angle_step, config.angle_bins,
                                       n_dist)
     n_keys = n_dist * config.angle_bins ** 3
@@ -486,6 +510,25 @@ def boundary_support(model_depth: np.ndarray, measured_points: np.ndarray, *, to
 
 
 # ----------------------------------------------------------------------------------------------------------- voting
+def _frame_rotations(normals: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) :func:`_frame_rotation` of each unit normal, vectorised (calling the compiled one per row from
+    Python costs ~20 us a call)."""
+    n = np.asarray(normals, np.float64).reshape(-1, 3)
+    c = n[:, 0]
+    axis = np.stack([np.zeros(len(n)), n[:, 2], -n[:, 1]], axis=1)
+    s = np.linalg.norm(axis, axis=1)
+    k = axis / np.maximum(s, 1e-12)[:, None]
+    K = np.zeros((len(n), 3, 3))
+    K[:, 0, 1], K[:, 0, 2] = -k[:, 2], k[:, 1]
+    K[:, 1, 0], K[:, 1, 2] = k[:, 2], -k[:, 0]
+    K[:, 2, 0], K[:, 2, 1] = -k[:, 1], k[:, 0]
+    R = np.eye(3) + s[:, None, None] * K + (1.0 - c)[:, None, None] * (K @ K)
+    degenerate = s < 1e-9
+    R[degenerate] = np.eye(3)
+    R[degenerate & (c < 0)] = np.diag([-1.0, -1.0, 1.0])
+    return R
+
+
 def _rotation_x(angle: np.ndarray) -> np.ndarray:
     c, s = np.cos(angle), np.sin(angle)
     R = np.zeros(angle.shape + (3, 3))
@@ -495,31 +538,57 @@ def _rotation_x(angle: np.ndarray) -> np.ndarray:
     return R
 
 
-def vote_poses(scene: PPFScene, model: PPFModel, *, config: PPFConfig = PPFConfig(),
-               neighbours=None) -> tuple[np.ndarray, np.ndarray]:
-    """Pose candidates of ``model`` from every reference point's accumulator peaks: (C, 4, 4) T_camera_object
-    and (C,) votes."""
+@dataclass(frozen=True, eq=False)
+class ScenePairs:
+    """The reference points of a scene and the features of their pairs (computed once per frame, used by every model).
+
+    Attributes:
+        references: (R,) scene point index of each reference point.
+        start: (R + 1,) the pairs of reference j are ``start[j]:start[j + 1]``.
+        features: (P, 4) float32 bin coordinates of each pair's feature (distance +inf: not a pair).
+        alpha: (P,) float32 each pair's alpha_s.
+    """
+
+    references: np.ndarray
+    start: np.ndarray
+    features: np.ndarray
+    alpha: np.ndarray
+
+
+def scene_pairs(scene: PPFScene, radius_m: float, *, config: PPFConfig = PPFConfig()) -> ScenePairs:
+    """Every ``reference_stride``-th scene point paired with the points of its cluster within ``radius_m`` (the
+    largest model diameter)."""
     from scipy.spatial import cKDTree
 
     references = np.arange(0, len(scene.points), config.reference_stride, dtype=np.int64)
     if len(references) == 0:
+        return ScenePairs(references, np.zeros(1, np.int64), np.zeros((0, 4), np.float32), np.zeros(0, np.float32))
+    start, index = _neighbours(cKDTree(scene.points), scene.points[references], radius_m)
+    features, alpha = _scene_pairs(scene.points, scene.normals, scene.cluster, references, start, index,
+                                   config.distance_step_m, np.pi / config.angle_bins)
+    return ScenePairs(references, start, features, alpha)
+
+
+def vote_poses(scene: PPFScene, model: PPFModel, *, config: PPFConfig = PPFConfig(),
+               pairs: ScenePairs | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Pose candidates of ``model`` from every reference point's accumulator peaks: (C, 4, 4) T_camera_object
+    and (C,) votes. ``pairs``: the frame's :func:`scene_pairs` (built here when not given)."""
+    if pairs is None:
+        pairs = scene_pairs(scene, model.diameter_m, config=config)
+    references = pairs.references
+    if len(references) == 0:
         return np.zeros((0, 4, 4)), np.zeros(0)
-    if neighbours is None:
-        neighbours = _neighbours(cKDTree(scene.points), scene.points[references], model.diameter_m)
-    start, index = neighbours
     n_alpha = 2 * config.angle_bins
-    angle_step = np.pi / config.angle_bins
-    m_idx, a_bin, votes = _vote(scene.points, scene.normals, scene.cluster, references, start, index, model.offsets,
-                                model.pair_ref, model.pair_alpha, len(model.points), model.diameter_m,
-                                config.distance_step_m, angle_step, config.angle_bins,
-                                _n_dist(model.diameter_m, config.distance_step_m), n_alpha, config.bin_spread,
-                                config.peaks_per_reference)
+    m_idx, a_bin, votes = _vote(pairs.start, pairs.features, pairs.alpha, model.offsets, model.pair_ref,
+                                model.pair_alpha, len(model.points), model.diameter_m / config.distance_step_m,
+                                config.angle_bins, _n_dist(model.diameter_m, config.distance_step_m), n_alpha,
+                                config.bin_spread, config.peaks_per_reference)
     ref = np.repeat(references, m_idx.shape[1])
     m_idx, a_bin, votes = m_idx.reshape(-1), a_bin.reshape(-1), votes.reshape(-1)
     keep = votes >= config.min_votes
     ref, m_idx, a_bin, votes = ref[keep], m_idx[keep], a_bin[keep], votes[keep]
     alpha = (a_bin + 0.5) * (2 * np.pi / n_alpha) - np.pi
-    R_s = np.stack([_frame_rotation(n) for n in scene.normals[ref]]) if len(ref) else np.zeros((0, 3, 3))
+    R_s = _frame_rotations(scene.normals[ref])
     # s = s_r + R_s^T R_x(alpha) R_m (m - m_r)
     R = np.transpose(R_s, (0, 2, 1)) @ _rotation_x(alpha) @ model.R_ref[m_idx]
     T = np.tile(np.eye(4), (len(ref), 1, 1))
@@ -533,7 +602,7 @@ def _neighbours(tree, queries: np.ndarray, radius: float) -> tuple[np.ndarray, n
     lengths = np.fromiter((len(x) for x in lists), np.int64, len(lists))
     start = np.zeros(len(lists) + 1, np.int64)
     np.cumsum(lengths, out=start[1:])
-    index = np.fromiter((i for x in lists for i in x), np.int64, int(start[-1]))
+    index = np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(start[-1]))
     return start, index
 
 
@@ -583,15 +652,13 @@ def ppf_hypotheses(segmentation: Segmentation, models: dict, *, config: PPFConfi
         return [], counts
     t = time.perf_counter()
     tree = cKDTree(scene.points)
-    references = np.arange(0, len(scene.points), config.reference_stride)
-    radius = max(geo.diameter_m for _, geo in models.values())
-    neighbours = _neighbours(tree, scene.points[references], radius)
-    timings["neighbours"] = time.perf_counter() - t
+    pairs = scene_pairs(scene, max(geo.diameter_m for _, geo in models.values()), config=config)
+    timings["pairs"] = time.perf_counter() - t
     hypotheses = []
     t_vote = t_cluster = 0.0
     for k, (model, geo) in models.items():
         t = time.perf_counter()
-        T, votes = vote_poses(scene, geo, config=config, neighbours=neighbours)
+        T, votes = vote_poses(scene, geo, config=config, pairs=pairs)
         t_vote += time.perf_counter() - t
         t = time.perf_counter()
         counts["poses"] += len(T)
@@ -635,14 +702,16 @@ def normal_agreement(mesh, T_camera_object: np.ndarray, face: np.ndarray, mask: 
 
 
 def warm_up_kernels() -> None:
-    """Load the compiled voting and clustering kernels (numba's on-disk cache still costs ~1-3 s at the first call
-    in a process), so the first frame's time measures recognition."""
+    """Load the compiled kernels (numba's on-disk cache still costs ~1-3 s at the first call in a process), so the
+    first frame's time measures recognition."""
     points = np.array([[0.0, 0.0, 0.5], [0.01, 0.0, 0.5], [0.0, 0.01, 0.5]])
     normals = np.tile([0.0, 0.0, -1.0], (3, 1))
     start, index = np.array([0, 3], np.int64), np.arange(3, dtype=np.int64)
     n_angle = 15
+    features, alpha = _scene_pairs(points, normals, np.zeros(3, np.int32), np.zeros(1, np.int64), start, index, 0.01,
+                                   np.pi / n_angle)
     # an empty table of one distance bin (offsets must cover every key the kernel can form)
     offsets = np.zeros(n_angle ** 3 + 1, np.int64)
-    _vote(points, normals, np.zeros(3, np.int32), np.zeros(1, np.int64), start, index, offsets,
-          np.zeros(0, np.int32), np.zeros(0, np.float32), 1, 0.1, 0.01, np.pi / n_angle, n_angle, 1, 2 * n_angle, 0.0, 1)
+    _vote(start, features, alpha, offsets, np.zeros(0, np.int32), np.zeros(0, np.float32), 1, 0.5, n_angle, 1,
+          2 * n_angle, 0.0, 1)
     _cluster(points, np.tile(np.eye(3), (3, 1, 1)), np.ones(3), 0.01, 0.5)
