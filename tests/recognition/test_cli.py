@@ -146,3 +146,21 @@ def test_train_from_mesh_adds_the_object_and_its_model(tmp_path, box_tall, capsy
         np.testing.assert_allclose(opened.get_object("box").mesh.bounds(), mesh.bounds(), atol=1e-9)
     report = json.loads((tmp_path / "m.db.train.json").read_text())
     assert report["objects"]["box"]["views"] >= 1
+
+
+def test_recognize_with_shape_hypotheses_finds_the_box_once_and_not_on_the_ball(tmp_path, scenes, box_tall):
+    """--geometric always adds point-pair-feature hypotheses for every model: the box is still one row (feature
+    and shape detections of one instance are suppressed into one), the ball scene stays empty, and the voting's
+    stages are in the timings."""
+    paths, _ = scenes
+    db = _db(tmp_path / "m.db", box_tall)
+    out = tmp_path / "results.csv"
+    assert main(["recognize", str(paths["box"]), "--db", str(db), "--out", str(out), "--geometric", "always"]) == 0
+    assert [r.obj_id for r in read_bop_results(out)] == [1]
+    report = json.loads(out.with_suffix(".json").read_text())
+    assert report["config"]["geometric"]["source"] == "ppf"
+    assert {"geometric_voting", "geometric_scene"} <= set(report["mean_timings_s"])
+    assert report["images"][0]["counts"]["geometric_hypotheses"] > 0
+    ball_out = tmp_path / "ball.csv"
+    assert main(["recognize", str(paths["ball"]), "--db", str(db), "--out", str(ball_out), "--geometric", "always"]) == 0
+    assert read_bop_results(ball_out) == []
