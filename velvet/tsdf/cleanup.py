@@ -102,7 +102,7 @@ def _neighbours(faces, n_vertices):
             if times[j] == 1:  # an edge of one face only
                 border[v] = True
         out_start[v + 1] = k
-    return out_start, raw[:k].copy(), border
+    return out_start, raw[:k], border  # a view: the copy would cost more than the slack
 
 
 @njit(cache=True)
@@ -134,32 +134,32 @@ def _taubin(vertices, start, neighbours, movable, iterations, lam, mu):
 
 
 @njit(cache=True)
-def _one_ring_normals(vertices, faces):
-    """(F, 3) reference normal per face: the sum of the area-weighted normals of every face at its three
-    corners. Unlike a face's own normal it is meaningful for the slivers marching tetrahedra makes near
-    grid points (a sliver's own normal points anywhere)."""
-    vertex_normals = np.zeros((vertices.shape[0], 3))
+def _vertex_normals(vertices, faces):
+    """(V, 3) sum of the (area-weighted) normals of the faces at each vertex."""
+    out = np.zeros((vertices.shape[0], 3))
     for f in range(faces.shape[0]):
         a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
         ux, uy, uz = vertices[b, 0] - vertices[a, 0], vertices[b, 1] - vertices[a, 1], vertices[b, 2] - vertices[a, 2]
         wx, wy, wz = vertices[c, 0] - vertices[a, 0], vertices[c, 1] - vertices[a, 1], vertices[c, 2] - vertices[a, 2]
         nx, ny, nz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
         for k in (a, b, c):
-            vertex_normals[k, 0] += nx
-            vertex_normals[k, 1] += ny
-            vertex_normals[k, 2] += nz
-    out = np.empty((faces.shape[0], 3))
-    for f in range(faces.shape[0]):
-        for d in range(3):
-            out[f, d] = vertex_normals[faces[f, 0], d] + vertex_normals[faces[f, 1], d] + vertex_normals[faces[f, 2], d]
+            out[k, 0] += nx
+            out[k, 1] += ny
+            out[k, 2] += nz
     return out
 
 
 @njit(cache=True)
-def _undo_flips(v, original, faces, reference, max_rounds):
-    """Put back the corners of every face that smoothing turned against its reference normal (a fold: the
+def _undo_flips(v, original, faces, max_rounds):
+    """Put back the corners of every face that smoothing turned against its one-ring normal (a fold: the
     uniform umbrella folds marching tetrahedra's irregular triangles, and folds are self-intersections),
-    in place, until no moved face is folded or ``max_rounds`` passes; returns the faces undone."""
+    in place, until no moved face is folded or ``max_rounds`` passes; returns the faces undone.
+
+    A face's one-ring normal is the sum of the vertex normals (:func:`_vertex_normals`, before smoothing)
+    at its corners: unlike the face's own normal it is meaningful for the slivers marching tetrahedra
+    makes near grid points (a sliver's own normal points anywhere).
+    """
+    normals = _vertex_normals(original, faces)
     moved = np.zeros(v.shape[0], dtype=np.bool_)
     for k in range(v.shape[0]):
         moved[k] = v[k, 0] != original[k, 0] or v[k, 1] != original[k, 1] or v[k, 2] != original[k, 2]
@@ -173,7 +173,10 @@ def _undo_flips(v, original, faces, reference, max_rounds):
             ux, uy, uz = v[b, 0] - v[a, 0], v[b, 1] - v[a, 1], v[b, 2] - v[a, 2]
             wx, wy, wz = v[c, 0] - v[a, 0], v[c, 1] - v[a, 1], v[c, 2] - v[a, 2]
             nx, ny, nz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
-            if nx * reference[f, 0] + ny * reference[f, 1] + nz * reference[f, 2] < 0.0:
+            rx = normals[a, 0] + normals[b, 0] + normals[c, 0]
+            ry = normals[a, 1] + normals[b, 1] + normals[c, 1]
+            rz = normals[a, 2] + normals[b, 2] + normals[c, 2]
+            if nx * rx + ny * ry + nz * rz < 0.0:
                 for k in (a, b, c):
                     for d in range(3):
                         v[k, d] = original[k, d]
@@ -304,8 +307,8 @@ def _boundary_edges(faces: np.ndarray) -> np.ndarray:
 
 
 #: Passes of :func:`_undo_flips` after smoothing (each puts back the corners of the faces still folded;
-#: on slambook2 ch5 at 1 cm 4 passes put back 1412 faces, all but 0-1 of what any number of passes does).
-UNDO_FLIP_ROUNDS = 4
+#: on slambook2 ch5 at 1 cm passes 1-4 put back 1246, 1393, 1411 and 1412 faces in all: 3 is as good).
+UNDO_FLIP_ROUNDS = 3
 
 
 def taubin_smooth(mesh: Mesh, *, iterations: int, lam: float, mu: float, fix_boundary: bool = True,
@@ -316,7 +319,7 @@ def taubin_smooth(mesh: Mesh, *, iterations: int, lam: float, mu: float, fix_bou
     the vertices flagged in ``fixed`` ((V,) bool, e.g. a bottom lying on the support plane). With
     ``undo_folds``, faces the smoothing turned against their one-ring normal get their corners back
     (see :func:`_undo_flips`): on slambook2 ch5 at 1 cm that took the self-intersecting pairs from 287
-    to ~60, Open3D's marching cubes of the same frames having 95.
+    to ~50 (Open3D's marching cubes of the same frames: 95; scripts/bench_tsdf.py part 5).
     """
     if iterations <= 0 or mesh.is_empty:
         return mesh
@@ -327,7 +330,7 @@ def taubin_smooth(mesh: Mesh, *, iterations: int, lam: float, mu: float, fix_bou
     original = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
     v = _taubin(original, start, neighbours, movable, int(iterations), float(lam), float(mu))
     if undo_folds:
-        undone = _undo_flips(v, original, mesh.faces, _one_ring_normals(original, mesh.faces), UNDO_FLIP_ROUNDS)
+        undone = _undo_flips(v, original, mesh.faces, UNDO_FLIP_ROUNDS)
         if undone:
             log.debug("smoothing: put back the corners of %d folded face(s)", undone)
     return Mesh(v, mesh.faces, mesh.vertex_colors)
