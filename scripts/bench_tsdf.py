@@ -14,11 +14,18 @@
    simplify_quadric_decimation (CPU seconds: the machine is shared).
 4. A whole 60-view `velvet scan` (marker detection -> database, planner-ready mesh), wall time in this
    process, with its per-stage timings.
+5. Scene fusion on real Kinect frames (slambook2 ch5, 5 views of a room, from ../shared/realdata), at 1 and 3 cm:
+   `velvet fuse`'s mesh extraction (marching tetrahedra, then its clean-up: speck removal and Taubin
+   smoothing) vs Open3D's VoxelBlockGrid.extract_triangle_mesh on Open3D's own volume of the same frames
+   (same voxel, truncation 5 voxels, weight > 0 i.e. observed once, 16-bit weight/colour), alternated,
+   wall and CPU seconds; and the self-intersecting triangle pairs of each mesh, counted the way Open3D's
+   get_self_intersecting_triangles counts them (velvet.mesh.self_intersecting_pairs: the same test per
+   grid cell, exact). `--scene-only` runs just this part.
 
 Timings are the median of repeated runs (the machine is shared: medians and minima are both reported).
 Writes JSON (default out/bench_tsdf.json).
 
-    .venv/bin/python scripts/bench_tsdf.py [--dataset DIR] [--out out/bench_tsdf.json]
+    .venv/bin/python scripts/bench_tsdf.py [--dataset DIR] [--out out/bench_tsdf.json] [--scene-only]
 """
 
 from __future__ import annotations
@@ -49,6 +56,12 @@ REPO = Path(__file__).resolve().parents[1]
 
 #: Repetitions of the mesh extraction (min / median over these).
 MESH_REPEATS = 5
+#: The real room of part 5 and its intrinsics / depth scale (README of slambook2-kinect).
+SCENE = Path(os.environ.get("VELVET_REALDATA", REPO.parent / "shared" / "realdata")) / "slambook2-kinect" / "ch5" / "rgbd"
+SCENE_INTRINSICS = ("518", "519", "325.5", "253.5")
+SCENE_VOXELS_M = (0.01, 0.03)
+#: Alternated repetitions of velvet's extraction and Open3D's per voxel size in part 5.
+SCENE_REPEATS = 7
 #: Seconds the spinning background process runs before the loaded measurement starts (it gets its core).
 BUSY_SETTLE_S = 0.5
 
@@ -151,14 +164,131 @@ def _decimation(full, target: int) -> dict:
             "ratio_cpu": (t1 - t0) / max(t2 - t1, 1e-9), "load_average_1_5_15": list(os.getloadavg())}
 
 
+def _scene_fusion(work: Path) -> dict:
+    """Part 5: velvet fuse's extraction and clean-up vs Open3D's extraction on a real room (see the docstring)."""
+    import open3d as o3d
+    import open3d.core as o3c
+
+    from velvet.commands.fuse import TRUNCATION_VOXELS, _auto_box, _poses
+    from velvet.mesh import self_intersecting_pairs
+    from velvet.tsdf.config import MeshConfig
+    from velvet.tsdf.meshing import extract_mesh
+    from velvet.tsdf.pipeline import fuse_views
+
+    dataset_path = work / "ch5"
+    code = velvet_main(["convert", "pairs", str(SCENE), "--out", str(dataset_path), "--intrinsics", *SCENE_INTRINSICS,
+                        "--depth-scale", "1000", "--poses", str(SCENE / "pose.txt"), "-q"])
+    if code != 0:
+        return {"error": f"velvet convert pairs {SCENE} exited {code}"}
+    dataset = open_dataset(dataset_path)
+    views = _poses(dataset, dataset_path / "poses.txt")
+    K = o3c.Tensor(dataset.camera.K, o3c.float64)
+    commit = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
+                            text=True).stdout.strip()
+    out = {"dataset": str(SCENE), "views": len(views), "repeats": SCENE_REPEATS, "commit": commit, "by_voxel": {}}
+    for voxel in SCENE_VOXELS_M:
+        # exactly what `velvet fuse --voxel-size VOXEL` does by default (no tracking)
+        config = TSDFConfig(voxel_size_m=voxel, truncation_m=TRUNCATION_VOXELS[0] * voxel,
+                            truncation_neg_m=TRUNCATION_VOXELS[1] * voxel,
+                            tracker=replace(TSDFConfig().tracker, enabled=False),
+                            mesh=MeshConfig(close_bottom=False, target_faces=0, min_component_fraction=0.0,
+                                            max_hole_vertices=0))
+        box_min, box_max = _auto_box(dataset, views, config)
+        volume = allocate_volume(box_min, box_max, config=config, surface="scene")
+        fuse_views(dataset, views, volume, config=config)
+        vbg = o3d.t.geometry.VoxelBlockGrid(attr_names=("tsdf", "weight", "color"),
+                                            attr_dtypes=(o3c.float32, o3c.uint16, o3c.uint16),
+                                            attr_channels=((1), (1), (3)), voxel_size=voxel, block_resolution=8,
+                                            block_count=200000, device=o3c.Device("CPU:0"))
+        for index, T in views:
+            depth = o3d.t.geometry.Image(o3c.Tensor(np.round(dataset.read_depth(index) * 1000).astype(np.uint16)))
+            color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(dataset.read_color(index))))
+            extrinsic = o3c.Tensor(geometry.invert(T), o3c.float64)
+            blocks = vbg.compute_unique_block_coordinates(depth, K, extrinsic, 1000.0, config.depth_max_m,
+                                                          float(TRUNCATION_VOXELS[0]))
+            vbg.integrate(blocks, depth, color, K, K, extrinsic, 1000.0, config.depth_max_m,
+                          float(TRUNCATION_VOXELS[0]))
+        extract_mesh(volume, config=config.mesh)  # warm-up (numba cache load / JIT)
+        vbg.extract_triangle_mesh(weight_threshold=0.5)
+        ours = {"marching_s": [], "cleanup_s": [], "extraction_cpu_s": []}
+        theirs = {"extraction_s": [], "extraction_cpu_s": []}
+        for _ in range(SCENE_REPEATS):
+            c0 = time.process_time()
+            result = extract_mesh(volume, config=config.mesh)
+            c1 = time.process_time()
+            ours["marching_s"].append(result.timings_s["marching"])
+            ours["cleanup_s"].append(result.timings_s["cleanup"])
+            ours["extraction_cpu_s"].append(c1 - c0)
+            t0, c0 = time.perf_counter(), time.process_time()
+            o3d_mesh = vbg.extract_triangle_mesh(weight_threshold=0.5)
+            theirs["extraction_s"].append(time.perf_counter() - t0)
+            theirs["extraction_cpu_s"].append(time.process_time() - c0)
+        # velvet's clean-up alone, CPU seconds (the step the issue compares with Open3D's whole extraction)
+        from velvet.tsdf.cleanup import remove_components, taubin_smooth
+        from velvet.tsdf.marching import marching_tetrahedra
+
+        raw = marching_tetrahedra(volume.sdf, weight=volume.weight, min_weight=config.mesh.min_weight,
+                                  voxel_size=volume.voxel_size_m, origin=volume.origin_volume, color=volume.color)
+        cleanup_cpu = []
+        for _ in range(SCENE_REPEATS):
+            c0 = time.process_time()
+            cleaned, _ = remove_components(raw, min_fraction=0.0,
+                                           max_speck_extent=config.mesh.max_speck_voxels * voxel)
+            cleaned = taubin_smooth(cleaned, iterations=config.mesh.taubin_iterations, lam=config.mesh.taubin_lambda,
+                                    mu=config.mesh.taubin_mu)
+            cleanup_cpu.append(time.process_time() - c0)
+        theirs_mesh = Mesh(o3d_mesh.vertex.positions.numpy().astype(np.float64),
+                           o3d_mesh.triangle.indices.numpy().astype(np.int64))
+        t0 = time.perf_counter()
+        intersections = {"velvet_raw_marching_tetrahedra": len(self_intersecting_pairs(raw)),
+                         "velvet_fuse_mesh": len(self_intersecting_pairs(result.mesh)),
+                         "open3d_extract_triangle_mesh": len(self_intersecting_pairs(theirs_mesh))}
+        counting_s = time.perf_counter() - t0
+        entry = {
+            "volume_voxels": list(volume.dims),
+            "faces": {"velvet_raw": len(raw.faces), "velvet_fuse_mesh": len(result.mesh.faces),
+                      "open3d": len(theirs_mesh.faces)},
+            "velvet": {k: _stats_s(v) for k, v in ours.items()} | {"cleanup_cpu_s": _stats_s(cleanup_cpu)},
+            "open3d_voxelblockgrid": {k: _stats_s(v) for k, v in theirs.items()},
+            "ratio_cleanup_vs_open3d_extraction_wall_median": float(np.median(ours["cleanup_s"])
+                                                                    / np.median(theirs["extraction_s"])),
+            "ratio_cleanup_cpu_vs_open3d_extraction_cpu_median": float(np.median(cleanup_cpu)
+                                                                       / np.median(theirs["extraction_cpu_s"])),
+            "self_intersecting_pairs": intersections, "self_intersection_counting_s": counting_s,
+            "load_average_1_5_15": list(os.getloadavg()),
+        }
+        out["by_voxel"][f"{voxel:g}"] = entry
+        print("scene", voxel, json.dumps(entry), flush=True)
+    return out
+
+
+def _stats_s(values) -> dict:
+    v = np.asarray(values, dtype=np.float64)
+    return {"median": float(np.median(v)), "min": float(v.min()), "n": int(len(v))}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dataset", type=Path, default=None, help="a `velvet synth scan` recording (default: make one)")
     parser.add_argument("--object", default="keg")
     parser.add_argument("--integration-only", action="store_true", help="skip the meshing and scan parts")
+    parser.add_argument("--scene-only", action="store_true",
+                        help="only part 5 (scene fusion on real frames), merged into an existing --out file")
     parser.add_argument("--out", type=Path, default=REPO / "out" / "bench_tsdf.json")
     args = parser.parse_args()
+    start_load = list(os.getloadavg())
     work = Path(tempfile.mkdtemp(prefix="bench_tsdf_"))
+    if args.scene_only:
+        try:
+            results = json.loads(args.out.read_text()) if args.out.exists() else {}
+            results["scene_fusion"] = _scene_fusion(work) | {"load_average_1_5_15_at_start": start_load,
+                                                             "load_average_1_5_15_at_end": list(os.getloadavg())}
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(json.dumps(results, indent=2) + "\n")
+            print(f"wrote {args.out}")
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+        return 0
     try:
         dataset_path = args.dataset
         if dataset_path is None:
@@ -249,6 +379,8 @@ def main() -> int:
             results["decimation"] = _decimation(Mesh.load(scan_report["mesh_full"]),
                                                 scan_report["metrics"]["mesh"]["faces"])
             print("decimation", json.dumps(results["decimation"]), flush=True)
+        if SCENE.exists():
+            results["scene_fusion"] = _scene_fusion(work)
         results["load_average_1_5_15_at_end"] = list(os.getloadavg())
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=2) + "\n")
