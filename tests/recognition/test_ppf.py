@@ -12,7 +12,7 @@ from velvet.recognition import render_mesh_views, train_feature_model
 from velvet.recognition.config import GeometricConfig, PPFConfig
 from velvet.recognition.geometric import GeometricLibrary
 from velvet.recognition.ppf import (PPFScene, boundary_support, cluster_poses, normal_agreement, ppf_model,
-                                    vote_poses)
+                                    support_gap, vote_poses)
 from velvet.recognition.training import load_textured_mesh
 from velvet.render.scene import Texture
 
@@ -108,6 +108,15 @@ def test_normal_agreement_rejects_a_tilted_surface():
     assert normal_agreement(mesh, np.eye(4), face, mask, tilted, max_angle_deg=30.0) == 0.0
 
 
+def test_support_gap_is_small_for_an_object_on_the_table_only():
+    table = (np.array([0.0, -1.0, 0.0]), 0.5)  # the plane y = 0.5 below the camera, the camera on its positive side
+    cube = np.array([[x, y, z] for x in (0.0, 0.1) for y in (0.4, 0.5) for z in (1.0, 1.1)])
+    assert support_gap(cube, [table]) == pytest.approx(0.0)
+    assert support_gap(cube - [0.0, 0.2, 0.0], [table]) == pytest.approx(0.2)  # floating 20 cm above the table
+    assert support_gap(cube + [0.0, 0.05, 0.0], [table]) == pytest.approx(0.05)  # sunk 5 cm into it
+    assert support_gap(cube, []) is None
+
+
 def test_untextured_ycb_mesh_rendered_on_a_table_is_found_by_ppf(realdata):
     """The simulate-then-recover check of the YCB-Video path: the untextured mustard bottle mesh rendered on the
     synthetic table at a known pose (sensor noise on), trained from plain renders, recovered by the PPF source
@@ -131,6 +140,7 @@ def test_untextured_ycb_mesh_rendered_on_a_table_is_found_by_ppf(realdata):
     assert result.detections, f"nothing found: {result.counts}"
     best = result.detections[0]
     assert best.name == MUSTARD and best.evidence.boundary_support is not None
+    assert best.evidence.support_gap_m < PPFConfig().max_support_gap_m  # it stands on the table
     centre = model.centre_object[None]
     offset = np.linalg.norm(geometry.transform_points(best.T_camera_object, centre) -
                             geometry.transform_points(T_true, centre))

@@ -299,6 +299,10 @@ class PPFConfig:
         min_score: PPF detections scoring below this (the verification score x boundary support x normal
             agreement) are dropped; on the YCB-Video demo frames the right detections scored 0.59-0.87 and boxes
             read into a pitcher or a chair back 0.33-0.46.
+        max_support_gap_m: a PPF detection must stand on one of the removed planes: its lowest point within this of
+            it (:func:`.ppf.support_gap`; the table-top assumption of the issue's scenes: a box read into the middle
+            of a bottle floats). 0 = off (stacked objects: one on another is not on a plane). Applies only when
+            planes were removed.
         nms_overlap_of_smaller: in non-maximum suppression with PPF detections, a detection whose silhouette
             overlaps a better one's by more than this fraction of the smaller silhouette goes too (boxes read into
             parts of one bottle overlap little by IoU).
@@ -335,6 +339,7 @@ class PPFConfig:
     min_boundary_support: float = 0.6
     boundary_tolerance_m: float = 0.015
     min_score: float = 0.5
+    max_support_gap_m: float = 0.025
     nms_overlap_of_smaller: float = 0.5
     min_normal_agreement: float = 0.5
     normal_tolerance_deg: float = 30.0

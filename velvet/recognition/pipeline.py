@@ -190,10 +190,10 @@ def recognize(frame: RGBDFrame, models: ModelLibrary | Sequence[ObjectModel], *,
             if refined[2] >= best[2]:  # ICP may slide along a symmetry or onto a neighbour: keep what verifies
                 best = refined
         verification, feature_inliers, score, T, fitness, rmse = best
-        boundary = normals_agree = None
+        boundary = normals_agree = gap = None
         if from_shape and config.geometric.source == "ppf":
             from ..render import mesh_depth
-            from .ppf import boundary_support, normal_agreement
+            from .ppf import boundary_support, normal_agreement, support_gap
 
             t = time.perf_counter()  # shape checks of the verification: timed with it
             model_depth, model_face = mesh_depth(model.render_mesh, camera_grid, T)
@@ -202,11 +202,14 @@ def recognize(frame: RGBDFrame, models: ModelLibrary | Sequence[ObjectModel], *,
             normals_agree = normal_agreement(model.render_mesh, T, model_face, verification.mask,
                                              segmentation.normals_camera if segmentation.downsample == step
                                              else None, max_angle_deg=config.geometric.ppf.normal_tolerance_deg)
+            gap = support_gap(geometry.transform_points(T, model.surface_points), support_planes)
             t_verify += time.perf_counter() - t
-            if boundary < config.geometric.ppf.min_boundary_support or \
+            floating = config.geometric.ppf.max_support_gap_m > 0 and gap is not None and \
+                gap > config.geometric.ppf.max_support_gap_m
+            if boundary < config.geometric.ppf.min_boundary_support or floating or \
                     (normals_agree is not None and normals_agree < config.geometric.ppf.min_normal_agreement):
-                log.debug("PPF hypothesis %s at t=%s m: boundary support %.2f, normal agreement %s, rejected",
-                          model.name, np.round(T[:3, 3], 3), boundary, normals_agree)
+                log.debug("PPF hypothesis %s at t=%s m: boundary support %.2f, normal agreement %s, support gap %s m, "
+                          "rejected", model.name, np.round(T[:3, 3], 3), boundary, normals_agree, gap)
                 continue
             # of two labels at one place, the one whose outline and surface orientation match wins the NMS
             score *= boundary * (1.0 if normals_agree is None else normals_agree)
@@ -218,7 +221,7 @@ def recognize(frame: RGBDFrame, models: ModelLibrary | Sequence[ObjectModel], *,
                             visible_fraction=verification.visible_fraction,
                             occluded_fraction=verification.occluded_fraction, visible_cells=verification.agree,
                             color_agreement=verification.color_agreement, icp_fitness=fitness, icp_rmse_m=rmse,
-                            boundary_support=boundary, normal_agreement=normals_agree)
+                            boundary_support=boundary, normal_agreement=normals_agree, support_gap_m=gap)
         log.debug("hypothesis %s at t=%s m: score %.3f %s", model.name, np.round(T[:3, 3], 3), score, evidence)
         # the FPFH source's gate; PPF detections are gated by their boundary support instead (an object's patches
         # run on into the table it stands on, where no depth jump separates them: measured, it rejected the

@@ -37,7 +37,7 @@ log = logging.getLogger(__name__)
 
 __all__ = ["PPFModel", "PPFHypothesis", "PPFScene", "ScenePairs", "ppf_model", "ppf_scene", "scene_pairs",
            "ppf_hypotheses", "vote_poses",
-           "cluster_poses", "boundary_support", "normal_agreement"]
+           "cluster_poses", "boundary_support", "normal_agreement", "support_gap"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -715,3 +715,14 @@ def warm_up_kernels() -> None:
     _vote(start, features, alpha, offsets, np.zeros(0, np.int32), np.zeros(0, np.float32), 1, 0.5, n_angle, 1,
           2 * n_angle, 0.0, 1)
     _cluster(points, np.tile(np.eye(3), (3, 1, 1)), np.ones(3), 0.01, 0.5)
+
+
+def support_gap(points_camera: np.ndarray, planes) -> float | None:
+    """How far an object at a pose is from standing on one of the removed planes, metres: the smallest, over the
+    ``planes`` ((normal, offset), camera on the positive side), of |the lowest point's signed height above it|
+    (``points_camera``: the model's surface points at the pose). None without planes. An object on a table has its
+    lowest point on it (gap ~0); a box read into the middle of a bottle floats above it, one read into a wall or
+    the table sinks below."""
+    if not planes:
+        return None
+    return float(min(abs(np.min(points_camera @ normal + offset)) for normal, offset in planes))

@@ -30,6 +30,8 @@ class Evidence:
             surface does not continue the model's (:func:`velvet.recognition.ppf.boundary_support`); None otherwise.
         normal_agreement: shape (PPF) detections: agreeing cells whose measured normal is within the tolerance of
             the model's (:func:`velvet.recognition.ppf.normal_agreement`); None otherwise.
+        support_gap_m: shape (PPF) detections: distance of the object's lowest point from the nearest removed support
+            plane (:func:`velvet.recognition.ppf.support_gap`), metres; None otherwise or without planes.
     """
 
     feature_inliers: int
@@ -44,6 +46,7 @@ class Evidence:
     icp_rmse_m: float | None
     boundary_support: float | None = None
     normal_agreement: float | None = None
+    support_gap_m: float | None = None
 
 
 @dataclass(frozen=True, eq=False)
