@@ -11,6 +11,7 @@ from velvet.execution.gripper_sim import add_floating_gripper
 from velvet.execution.objects import add_object
 from velvet.execution.world import SimWorld
 from velvet.geometry import invert, look_at
+from velvet.mesh import Mesh
 from velvet.render import mesh_depth
 
 #: Ideal depth is rounded to nothing here; both renderers are the same exact ray caster.
@@ -66,3 +67,36 @@ def test_the_sensor_model_adds_noise_and_dropouts_and_is_seeded():
     assert np.median(error) < NOISY_DEPTH_TOLERANCE_M and error.max() > 0  # noisy, not wrong
     assert ((a.label == label) & (a.depth_m == 0)).any()  # dropouts at grazing angles / edges
     assert a.color.dtype == np.uint8 and a.color.shape == (480, 640, 3)
+
+
+def test_vertex_colours_are_rendered_on_their_own_faces_and_a_camera_mesh_replaces_the_simulated_one():
+    # the simulated box collides with its own mesh; the camera renders an unshared copy whose faces each
+    # have one random colour (vertex colours, as a scan stores them)
+    mesh, _ = make_object("box_flat")
+    rng = np.random.default_rng(3)
+    corners = mesh.vertices[mesh.faces].reshape(-1, 3)
+    face_colors = rng.integers(30, 255, (len(mesh.faces), 3))
+    # vertices in random order, as in a scan's mesh: a face's three vertex indices lie far apart
+    order = rng.permutation(len(corners))
+    faces = np.argsort(order).reshape(-1, 3)
+    camera_mesh = Mesh(corners[order], faces, np.repeat(face_colors, 3, axis=0)[order])
+    with SimWorld() as world:
+        obj = add_object(world, mesh, name="box")
+        T = look_at(np.array([0.1, -0.25, 1.3]), np.array([0.0, 0.0, 0.72]))
+        T_world_gripper = T @ np.array([[1, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1.0]])
+        gripper, _ = add_floating_gripper(world, T_world_gripper, 0.3)
+        camera = WristCamera(world, gripper, config=WristCameraConfig(sensor=SensorConfig(enabled=False)))
+        camera.add_object(obj, mesh=camera_mesh)
+        frame = camera.capture(rng=np.random.default_rng(0))
+        _, face = mesh_depth(camera_mesh, camera.camera, invert(frame.T_world_camera) @ obj.pose())
+    # pixels well inside one face (all 8 neighbours on it): their chromaticity is that face's colour
+    inner = (face >= 0) & (frame.label == 1)
+    for dv, du in [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]:
+        inner[1:-1, 1:-1] &= face[1 + dv:face.shape[0] - 1 + dv, 1 + du:face.shape[1] - 1 + du] == face[1:-1, 1:-1]
+    inner[[0, -1], :] = inner[:, [0, -1]] = False
+    seen = np.unique(face[inner])
+    assert len(seen) >= 4  # the top and two sides, two triangles each
+    rendered = frame.color[inner].astype(float)
+    expected = face_colors[face[inner]].astype(float)
+    chroma = rendered / rendered.sum(axis=1, keepdims=True)
+    np.testing.assert_allclose(chroma, expected / expected.sum(axis=1, keepdims=True), atol=0.02)

@@ -296,3 +296,33 @@ def test_pose_noise_moves_and_turns_by_exactly_the_amount():
         delta = invert(T) @ moved
         assert abs(np.linalg.norm(delta[:3, 3]) - 0.01) < 1e-12
         assert abs(rotation_angle(delta[:3, :3]) - math.radians(5.0)) < 1e-9
+
+
+def test_the_wrist_camera_renders_the_full_resolution_scan_mesh_when_the_database_points_to_it(tmp_path, caplog):
+    import hashlib
+
+    from velvet.execution.scene import camera_appearance
+
+    full, _ = make_object("ball")
+    colors = np.random.default_rng(0).integers(0, 255, (len(full.vertices), 3))
+    full = Mesh(full.vertices, full.faces, colors)
+    box, _ = make_object("box_flat")  # stands in for the decimated mesh the simulation collides with
+    stored = Mesh(box.vertices, box.faces, np.full((len(box.vertices), 3), 200))
+    full_path = tmp_path / "scanned.full.ply"
+    full_path.write_bytes(full.to_ply_bytes())
+    metrics = {"mesh": {"full_resolution": {"faces": len(full.faces), "path": str(full_path),
+                                            "sha256": hashlib.sha256(full_path.read_bytes()).hexdigest()}}}
+    with ModelDatabase.open(tmp_path / "scan.db", create=True) as db:
+        db.store_scan("scanned", stored, dataset="nowhere", config={}, metrics=metrics, provenance={})
+        db.add_object("plain", stored, provenance={})
+        mesh, texture, what = camera_appearance(db, "scanned")
+        assert mesh is not None and len(mesh.faces) == len(full.faces) and "full-resolution" in what
+        assert len(texture.face_uv) == len(mesh.faces)
+        # an object that was not scanned: its stored mesh's vertex colours
+        mesh, texture, what = camera_appearance(db, "plain")
+        assert mesh is None and len(texture.face_uv) == len(stored.faces) and what.startswith("stored mesh")
+        # a full-resolution file that changed since the scan is not used (and the user is told)
+        full_path.write_bytes(Mesh(full.vertices * 2.0, full.faces, colors).to_ply_bytes())
+        mesh, _, what = camera_appearance(db, "scanned")
+        assert mesh is None and what.startswith("stored mesh")
+        assert "SHA-256 differs" in caplog.text

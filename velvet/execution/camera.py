@@ -32,7 +32,7 @@ if TYPE_CHECKING:  # the renderer and the sensor model load numba: imported when
     from ..datasets.synth.sensor import SensorConfig
     from ..render import RenderConfig
 
-__all__ = ["WristCameraConfig", "WristFrame", "WristCamera", "default_T_gripper_camera"]
+__all__ = ["WristCameraConfig", "WristFrame", "WristCamera", "default_T_gripper_camera", "vertex_color_texture"]
 
 #: Surface labels: 0 the table, 1..K the objects in the order added, this for the gripper's boxes.
 GRIPPER_LABEL = 1000
@@ -94,17 +94,44 @@ class WristFrame:
     sim_time_s: float
 
 
+#: Faces per row of the vertex-colour texture (one texel per face).
+_FACES_PER_ROW = 1024
+
+
+def vertex_color_texture(vertices: np.ndarray, faces: np.ndarray, vertex_colors: np.ndarray):
+    """A velvet.render Texture that shows each face in the mean of its corners' vertex colours.
+
+    The rasteriser samples a texture bilinearly at the corners' interpolated texture coordinates, so
+    each face gets a texel of its own and all three corners sit on its centre (an exact sample). One
+    texel per vertex with each corner at its vertex's texel instead (what this module did before) blends
+    the texels *between* the three vertex indices across the face: colours of unrelated vertices,
+    smeared over it. A 2 x 2 block per face cannot interpolate three colours exactly either (its fourth
+    texel c10 + c01 - c00 leaves 0..255 at strong edges). Faces are flat-coloured: on a planner-ready
+    20k-face scan they span 2-3 pixels at the look distance, on the full-resolution mesh under one.
+    """
+    from ..render import Texture
+
+    vertices, faces = np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
+    colors = np.asarray(vertex_colors, dtype=np.float64)[faces].mean(axis=1)  # (F, 3)
+    n = len(faces)
+    columns = max(1, min(n, _FACES_PER_ROW))
+    rows = max(1, -(-n // columns))
+    image = np.zeros((rows * columns, 3), np.uint8)
+    image[:n] = np.clip(np.rint(colors), 0, 255).astype(np.uint8)
+    k = np.arange(n)
+    uv = np.repeat(np.stack([k % columns, k // columns], axis=-1).astype(np.float64)[:, None, :], 3, axis=1)
+    normals = Mesh(vertices, faces).face_normals()
+    return Texture(image.reshape(rows, columns, 3), uv, np.repeat(normals[:, None, :], 3, axis=1))
+
+
 def _plain_texture(mesh: Mesh, rgb: tuple[int, int, int]):
     from ..render import Texture
 
-    normals = mesh.face_normals()
     if mesh.vertex_colors is not None:
-        # one texel per vertex colour: each face corner samples its vertex's texel
-        image = mesh.vertex_colors.reshape(1, -1, 3).astype(np.uint8)
-        uv = np.stack([mesh.faces.astype(np.float64), np.zeros(mesh.faces.shape)], axis=-1)
-    else:
-        image = np.array(rgb, dtype=np.uint8).reshape(1, 1, 3)
-        uv = np.zeros(mesh.faces.shape + (2,))
+        return vertex_color_texture(mesh.vertices, mesh.faces, mesh.vertex_colors)
+    normals = mesh.face_normals()
+    image = np.array(rgb, dtype=np.uint8).reshape(1, 1, 3)
+    uv = np.zeros(mesh.faces.shape + (2,))
     return Texture(image, uv, np.repeat(normals[:, None, :], 3, axis=1))
 
 
@@ -152,12 +179,18 @@ class WristCamera:
                 surface = Surface(mesh.vertices, mesh.faces, _plain_texture(mesh, (60, 60, 70)), GRIPPER_LABEL)
                 self._gripper_parts.append((links[prefixed], surface))
 
-    def add_object(self, obj: SimObject, *, texture=None) -> int:
-        """Render ``obj`` from now on, with ``texture`` (a velvet.render.Texture of its mesh, e.g. from
-        velvet.datasets.synth.objects.make_object) or its vertex colours / grey; returns its label (1, 2, ...)."""
+    def add_object(self, obj: SimObject, *, texture=None, mesh: Mesh | None = None) -> int:
+        """Render ``obj`` from now on as ``mesh`` (its object frame; default: its simulated mesh, e.g. pass
+        the full-resolution scan while the simulation collides with the planner-ready one) with ``texture``
+        (a velvet.render.Texture of that mesh, e.g. from velvet.datasets.synth.objects.make_object) or its
+        vertex colours / grey; returns its label (1, 2, ...)."""
         label = len(self._objects) + 1
-        tex = _plain_texture(obj.mesh, (170, 170, 170)) if texture is None else texture
-        self._objects.append((obj, self._Surface(obj.mesh.vertices, obj.mesh.faces, tex, label)))
+        mesh = obj.mesh if mesh is None else mesh
+        tex = _plain_texture(mesh, (170, 170, 170)) if texture is None else texture
+        if len(tex.face_uv) != len(mesh.faces):
+            raise ValueError(f"WristCamera.add_object: the texture has {len(tex.face_uv)} faces, the mesh "
+                             f"{len(mesh.faces)}; pass the mesh the texture was made for")
+        self._objects.append((obj, self._Surface(mesh.vertices, mesh.faces, tex, label)))
         return label
 
     def T_world_camera(self) -> np.ndarray:

@@ -1002,13 +1002,16 @@ class PickSession:
 
 
 def load_table_objects(db, names: Sequence[str]):
-    """[TableObject] of database objects (mesh and wrist-camera texture)."""
-    from .scene import TableObject, object_appearance
+    """[TableObject] of database objects (the stored mesh, and the wrist camera's mesh and texture:
+    :func:`velvet.execution.scene.camera_appearance`)."""
+    from .scene import TableObject, camera_appearance
 
     out = []
     for name in names:
         record = db.get_object(name)  # unknown name -> DatabaseError listing the names
-        out.append(TableObject(name, record.mesh, object_appearance(name, record.mesh, record.provenance)))
+        camera_mesh, texture, appearance = camera_appearance(db, name, record)
+        log.info("object %s: the wrist camera renders the %s", name, appearance)
+        out.append(TableObject(name, record.mesh, texture, camera_mesh, appearance))
     return out
 
 

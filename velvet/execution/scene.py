@@ -7,9 +7,10 @@ table are 0.4-0.7 m from the base, where top-down grasps are reachable (docs/res
 released above it falls off the table's side and counts as placed.
 
 :func:`seeded_table` draws non-overlapping resting poses (bounding circles in the table plane) for a
-seeded cluttered table. :func:`object_appearance` finds the texture a database object is rendered with
-in the wrist camera: the synthetic generator's texture when the stored mesh is the generator's mesh
-(the objects of the tests and of scripts/eval_execution.py), else the mesh's vertex colours.
+seeded cluttered table. :func:`camera_appearance` finds how the wrist camera renders a database object:
+the synthetic generator's texture when the stored mesh is the generator's mesh (the objects of the tests
+and of scripts/eval_execution.py), else the full-resolution scan mesh's vertex colours where the database
+points to it, else the stored mesh's vertex colours.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from .objects import SimObject, add_object
 from .world import SimWorld
 
 __all__ = ["CellConfig", "Cell", "TableObject", "build_cell", "seeded_table", "object_appearance",
-           "SceneError"]
+           "camera_appearance", "full_resolution_mesh", "SceneError"]
 
 log = logging.getLogger(__name__)
 
@@ -95,13 +96,19 @@ class TableObject:
 
     Attributes:
         name: its database name.
-        mesh: its stored mesh (object frame, z up, resting on its lowest point).
-        texture: a velvet.render Texture of the mesh's faces for the wrist camera (None: vertex colours).
+        mesh: its stored mesh (object frame, z up, resting on its lowest point): simulated and collided with.
+        texture: a velvet.render Texture of the faces of ``camera_mesh`` (or ``mesh``) for the wrist camera
+            (None: vertex colours).
+        camera_mesh: what the wrist camera renders, in the same object frame (None: ``mesh``): the
+            full-resolution scan where the database has it (see :func:`camera_appearance`).
+        appearance: where the camera's look comes from, for reports (see :func:`camera_appearance`).
     """
 
     name: str
     mesh: Mesh
     texture: object | None = None
+    camera_mesh: Mesh | None = None
+    appearance: str = "mesh vertex colours"
 
 
 class Cell:
@@ -120,7 +127,7 @@ class Cell:
                  config: CellConfig):
         self.world, self.arm, self.gripper, self.controller, self.config = world, arm, gripper, controller, config
         self.objects: dict[str, SimObject] = {}
-        self._textures: dict[str, object] = {}
+        self._looks: dict[str, tuple[object, Mesh | None]] = {}
 
     def __enter__(self) -> "Cell":
         return self
@@ -138,14 +145,15 @@ class Cell:
         obj = add_object(self.world, table_object.mesh, name=table_object.name, T_world_object=T_world_object,
                          config=self.config.objects, visual=False)
         self.objects[table_object.name] = obj
-        self._textures[table_object.name] = table_object.texture
+        self._looks[table_object.name] = (table_object.texture, table_object.camera_mesh)
         return obj
 
     def camera(self, names: Sequence[str] | None = None) -> WristCamera:
         """A wrist camera rendering the objects ``names`` (default: all on the table)."""
         camera = WristCamera(self.world, self.gripper, config=self.config.camera)
         for name in (self.objects if names is None else names):
-            camera.add_object(self.objects[name], texture=self._textures[name])
+            texture, mesh = self._looks[name]
+            camera.add_object(self.objects[name], texture=texture, mesh=mesh)
         return camera
 
     @property
@@ -233,3 +241,58 @@ def object_appearance(name: str, mesh: Mesh, provenance: dict | None = None):
             np.array_equal(generated.faces, mesh.faces) and np.allclose(generated.vertices, mesh.vertices, atol=1e-9):
         return texture
     return None
+
+
+def full_resolution_mesh(db, name: str) -> Mesh | None:
+    """The full-resolution mesh of ``name``'s latest scan (``velvet scan`` writes it beside its report and
+    stores its path and SHA-256 in the scan's metrics), or None when the object was not scanned, the scan
+    kept no separate full-resolution mesh, or the file is gone or changed (logged: the camera then renders
+    the stored mesh)."""
+    import hashlib
+    from pathlib import Path
+
+    scans = db.scans(name)
+    info = ((scans[-1].metrics.get("mesh") or {}).get("full_resolution") or {}) if scans else {}
+    if not info.get("path"):
+        return None
+    path = Path(info["path"])
+    if not path.is_absolute() and not path.exists():
+        path = Path(db.path).resolve().parent / path
+    try:
+        data = path.read_bytes()
+    except OSError as error:
+        log.warning("object %s: its full-resolution scan mesh %s cannot be read (%s); the wrist camera renders "
+                    "the stored mesh", name, path, error)
+        return None
+    if info.get("sha256") and hashlib.sha256(data).hexdigest() != info["sha256"]:
+        log.warning("object %s: %s is not the full-resolution mesh its scan wrote (SHA-256 differs); the wrist "
+                    "camera renders the stored mesh", name, path)
+        return None
+    return Mesh.from_ply_bytes(data)
+
+
+def camera_appearance(db, name: str, record=None) -> tuple[Mesh | None, object | None, str]:
+    """(mesh for the wrist camera or None for the stored one, its texture or None for grey, what it is) of
+    database object ``name``, as faithful to the object's own look as the database allows:
+
+    1. the synthetic generator's texture when the stored mesh is the generator's mesh (:func:`object_appearance`);
+    2. the full-resolution scan mesh with its vertex colours (:func:`full_resolution_mesh`: voxel-sized faces
+       where the planner-ready stored mesh has ~20k larger ones);
+    3. the stored mesh's vertex colours;
+    4. grey.
+    The simulation collides with the stored mesh in every case.
+    """
+    from .camera import vertex_color_texture
+
+    record = db.get_object(name) if record is None else record
+    texture = object_appearance(name, record.mesh, record.provenance)
+    if texture is not None:
+        return None, texture, "synthetic generator texture"
+    full = full_resolution_mesh(db, name)
+    if full is not None and full.vertex_colors is not None and len(full.faces):
+        return full, vertex_color_texture(full.vertices, full.faces, full.vertex_colors), \
+            f"full-resolution scan mesh ({len(full.faces)} faces, vertex colours)"
+    if record.mesh.vertex_colors is not None:
+        return None, vertex_color_texture(record.mesh.vertices, record.mesh.faces, record.mesh.vertex_colors), \
+            f"stored mesh ({len(record.mesh.faces)} faces, vertex colours)"
+    return None, None, "grey (the stored mesh has no colours)"
