@@ -259,7 +259,30 @@ def _scene_fusion(work: Path) -> dict:
         }
         out["by_voxel"][f"{voxel:g}"] = entry
         print("scene", voxel, json.dumps(entry), flush=True)
+    out["cold_start"] = _cold_start_fuse(dataset_path, work, SCENE_VOXELS_M[0])
+    print("scene cold start", json.dumps(out["cold_start"]), flush=True)
     return out
+
+
+def _cold_start_fuse(dataset_path: Path, work: Path, voxel: float) -> dict:
+    """`velvet fuse` as a new user meets it: a process with an empty numba cache (every kernel compiles on
+    first use) and then the same command again (kernels loaded from the cache), per-stage seconds from
+    the fuse report."""
+    cache = work / "numba_cache"
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(cache))
+    runs = {}
+    for name in ("first_run_empty_numba_cache", "second_run"):
+        mesh = work / f"fuse_{name}.ply"
+        t0 = time.perf_counter()
+        code = subprocess.run([sys.executable, "-m", "velvet.cli", "fuse", str(dataset_path), "--voxel-size",
+                               f"{voxel:g}", "--out", str(mesh), "-q"], env=env, capture_output=True).returncode
+        wall = time.perf_counter() - t0
+        report = json.loads(mesh.with_name(mesh.name + ".report.json").read_text()) if code == 0 else {}
+        timings = report.get("timings_s", {})
+        runs[name] = {"exit_code": code, "process_wall_s": wall,
+                      **{k: timings.get(k) for k in ("integrate", "meshing_marching", "meshing_cleanup", "total")},
+                      "load_average_1_5_15": list(os.getloadavg())}
+    return {"voxel_size_m": voxel} | runs
 
 
 def _stats_s(values) -> dict:
