@@ -161,6 +161,8 @@ class Recorder:
             return path
         if T_world_object is not None:
             self.transform(path, T_world_object, static=static)
+        # names whose mesh this recording has; kept on the instance without an __init__ of the interface,
+        # so that sinks subclassing Recorder need not call one
         logged = self.__dict__.setdefault("_object_meshes", set())
         if mesh is not None and name not in logged:
             logged.add(name)
