@@ -193,7 +193,8 @@ def main() -> int:
     from velvet.datasets import open_dataset
 
     started = time.perf_counter()
-    sources = sorted(p.name for p in (args.realdata / "ycbvideo-xtion-demo" / "data" / "demo_images").glob("*-color.png"))
+    demo_images = args.realdata / "ycbvideo-xtion-demo" / "data" / "demo_images"
+    sources = sorted(p.name for p in demo_images.glob("*-color.png"))
     with tempfile.TemporaryDirectory(prefix="velvet-ycbv-") as tmp:
         convert(args.realdata, Path(tmp) / "demo")
         dataset = open_dataset(Path(tmp) / "demo")
@@ -278,9 +279,9 @@ def main() -> int:
                 "meshes trained --from-mesh; textures not staged, so recognition by the shape source: point-pair-"
                 "feature voting (velvet/recognition/ppf.py), ICP, back-projection verification with boundary support "
                 "and normal agreement, NMS",
-        "judgement": "right = silhouette centroid in the by-eye box of an instance of the same object; false = in the box "
-                     "of an unmodelled object (checked before the next) or in no box; wrong label = in the box of "
-                     "another modelled object",
+        "judgement": "right = silhouette centroid in the by-eye box of an instance of the same object; false = in "
+                     "the box of an unmodelled object (checked before the next) or in no box; wrong label = in the "
+                     "box of another modelled object",
         "expected_present": list(EXPECTED_PRESENT), "objects": list(OBJECTS), "models": model_info,
         "train_seconds": train_seconds, "geometric_build_seconds": geometric_build_seconds,
         "fpfh_build_seconds": fpfh_build_seconds, "summary": summary,

@@ -135,7 +135,8 @@ def test_untextured_ycb_mesh_rendered_on_a_table_is_found_by_ppf(realdata):
     frame = render_frame([(mesh, texture, T_world_object)], T_world_camera, rng=np.random.default_rng(3))
     T_true = geometry.invert(T_world_camera) @ T_world_object
 
-    result = recognize(frame, library, config=config, geometric=GeometricLibrary.build(library, config=config.geometric))
+    geometric = GeometricLibrary.build(library, config=config.geometric)
+    result = recognize(frame, library, config=config, geometric=geometric)
     assert result.counts["geometric_planes"] >= 1, "the table plane was not removed"
     assert result.detections, f"nothing found: {result.counts}"
     best = result.detections[0]

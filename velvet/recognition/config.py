@@ -7,7 +7,8 @@ from dataclasses import dataclass, field
 from ..errors import ConfigError
 
 __all__ = ["DETECTORS", "FeatureConfig", "DepthNoiseConfig", "TrainingConfig", "SegmentationConfig",
-           "MatchingConfig", "HypothesisConfig", "RefinementConfig", "VerificationConfig", "GeometricConfig", "GEOMETRIC_MODES", "GEOMETRIC_SOURCES", "PPFConfig",
+           "MatchingConfig", "HypothesisConfig", "RefinementConfig", "VerificationConfig", "GeometricConfig",
+           "GEOMETRIC_MODES", "GEOMETRIC_SOURCES", "PPFConfig",
            "RecognitionConfig"]
 
 #: Local feature detectors: SIFT (default, most distinctive) and ORB (the fast option; AKAZE is gone from OpenCV 5).
@@ -279,10 +280,10 @@ class PPFConfig:
             this many).
         max_depth_m: scene points farther than this are ignored (the Xtion's depth is too coarse beyond).
         plane_distance_m, plane_iterations: RANSAC of the large planes (1.2 cm: Xtion noise at 1-1.5 m).
-        plane_min_area_m2: a plane with at least this area (points x voxel face)... (the cracker box's front is
-            0.035 m^2)
-        plane_min_width_m: ...and whose inliers spread at least this across the plane's narrower axis (5-95 %
-            percentiles; the widest YCB box face is 0.16 m).
+        plane_min_area_m2, plane_min_width_m: a plane is a support or background surface (table, floor, tray) and
+            is removed when it has at least this area (its inliers x the voxel face) and its inliers spread at
+            least this across its narrower axis (5-95 % percentiles): more than any model face (the cracker box's
+            front is 0.035 m^2 and 0.16 m wide), so a box's face is never taken for the table.
         max_planes: planes removed at most (table, floor, a wall).
         seed: seed of the plane RANSAC (same frame, same planes, same detections).
         cluster_eps_m, min_cluster_points: Euclidean clusters of the remaining points (DBSCAN radius); smaller

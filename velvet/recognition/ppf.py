@@ -16,7 +16,10 @@ of (model points x alpha bins). The accumulator's peaks are poses T = T_s^-1 R_x
 reference points are clustered (centre and rotation close) and a cluster's score is the sum of its votes.
 
 The hypotheses (best clusters per model) then go through the pipeline's ICP and back-projection verification and
-its non-maximum suppression, like feature hypotheses.
+its non-maximum suppression, like feature hypotheses. Depth agreement alone accepts a shape on part of a larger
+surface (a box on a bottle's front), so PPF detections are also checked here and scored by: :func:`boundary_support`
+(the silhouette's border is a border in the depth), :func:`normal_agreement` (the measured normals are the model's)
+and :func:`support_gap` (the object stands on one of the removed planes).
 """
 
 from __future__ import annotations
@@ -433,6 +436,7 @@ def ppf_scene(segmentation: Segmentation, *, config: PPFConfig = PPFConfig()) ->
     """The scene points PPF voting uses: patch cells off the large planes, thinned to the model voxel, in
     Euclidean clusters, with normals facing the camera."""
     import open3d as o3d
+    from scipy.spatial import cKDTree
 
     labels = segmentation.labels
     grid = segmentation.points_camera
@@ -446,14 +450,10 @@ def ppf_scene(segmentation: Segmentation, *, config: PPFConfig = PPFConfig()) ->
     thinned = np.asarray(cloud.points)
     # normals on the full grid (more points per plane fit than the thinned cloud), then taken at the thinned points
     full = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    full.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=config.normal_radius_m, max_nn=config.normal_max_nn))
+    full.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=config.normal_radius_m,
+                                                               max_nn=config.normal_max_nn))
     full.orient_normals_towards_camera_location(np.zeros(3))
-    tree = o3d.geometry.KDTreeFlann(full)
-    full_normals = np.asarray(full.normals)
-    normals = np.empty_like(thinned)
-    for k, p in enumerate(thinned):
-        _, nearest, _ = tree.search_knn_vector_3d(p, 1)
-        normals[k] = full_normals[nearest[0]]
+    normals = np.asarray(full.normals)[cKDTree(points).query(thinned)[1]]
     keep, planes = _remove_planes(o3d, thinned, config)
     thinned, normals = thinned[keep], normals[keep]
     if len(thinned) < config.min_cluster_points:
