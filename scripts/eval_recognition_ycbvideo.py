@@ -20,6 +20,7 @@ Writes docs/results/recognition_ycbvideo.json and docs/results/recognition_ycbvi
 models rendered with velvet.render at their poses over the colour image, labelled; the by-eye boxes thin white).
 
     .venv/bin/python scripts/eval_recognition_ycbvideo.py [--realdata ../shared/realdata] [--frames 0,1,2,3,4]
+        [--rerun out/ycbvideo.rrd]
 """
 
 from __future__ import annotations
@@ -186,6 +187,9 @@ def main() -> int:
     parser.add_argument("--out", type=Path, default=REPO / "docs" / "results" / "recognition_ycbvideo.json")
     parser.add_argument("--pictures", type=Path, default=REPO / "docs" / "results")
     parser.add_argument("--jpeg-quality", type=int, default=85, help="overlay JPEG quality (pictures stay < 200 kB)")
+    parser.add_argument("--rerun", type=Path, default=None, metavar="FILE.rrd",
+                        help="also save a rerun recording of the timed runs (patches, detections overlaid, models in "
+                             "3-D under world/objects/; the logging then counts in the per-frame times)")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     import cv2
@@ -208,10 +212,16 @@ def main() -> int:
     t = time.perf_counter()
     geometric = GeometricLibrary.build(library, config=config.geometric)
     geometric_build_seconds = time.perf_counter() - t
+    for model, table in geometric.models.values():
+        model_info[model.name].update(ppf_points=len(table.points), ppf_pairs=table.n_pairs,
+                                      diameter_m=model.diameter_m)
     t = time.perf_counter()
     fpfh = GeometricLibrary.build(library, config=fpfh_config.geometric)
     fpfh_build_seconds = time.perf_counter() - t
     warm_up(library)
+    from velvet.viz import open_recorder
+
+    recorder = open_recorder(args.rerun)
     by_name = {m.name: m for m in models}
     records = []
     for frame in frames:
@@ -219,7 +229,7 @@ def main() -> int:
         visible = VISIBLE[source]
         load_before = os.getloadavg()
         t = time.perf_counter()
-        result = recognize(frame, library, config=config, geometric=geometric)
+        result = recognize(frame, library, config=config, geometric=geometric, recorder=recorder)
         seconds = time.perf_counter() - t
         load_after = os.getloadavg()
         # the comparisons, after the timed run (same frame, same models)
@@ -285,6 +295,7 @@ def main() -> int:
         "expected_present": list(EXPECTED_PRESENT), "objects": list(OBJECTS), "models": model_info,
         "train_seconds": train_seconds, "geometric_build_seconds": geometric_build_seconds,
         "fpfh_build_seconds": fpfh_build_seconds, "summary": summary,
+        "rerun_recording": None if args.rerun is None else str(args.rerun),
         "config": to_jsonable(config), "frames": records, "loadavg_end": os.getloadavg(),
         "total_seconds": time.perf_counter() - started}
     atomic_write_json(args.out, report)
