@@ -177,9 +177,24 @@ def test_no_path_within_the_time_limit_is_reported(scene):
     # OMPL checks its time limit between RRT-Connect iterations (one iteration may take longer than
     # the limit): with 0.05 rad steps the first iteration cannot get around the wall, and 0.1 ms
     # leaves no second one.
-    plan = plan_motion(checker, Q_START, Q_GOAL, seed=0, config=MotionConfig(time_limit_s=1e-4, range_rad=0.05))
+    plan = plan_motion(checker, Q_START, Q_GOAL, seed=0,
+                       config=MotionConfig(max_checks=None, time_limit_s=1e-4, range_rad=0.05))
     assert not plan.success and plan.reason == "no_path" and plan.path is None
     assert plan.planning_time_s < 0.5
+
+
+def test_the_check_budget_ends_planning_at_the_same_point_every_time(scene):
+    arm, table, wall = scene
+    checker = CollisionChecker(arm, obstacles=[table, wall])
+    config = MotionConfig(max_checks=200, range_rad=0.05)
+    first = plan_motion(checker, Q_START, Q_GOAL, seed=0, config=config)
+    again = plan_motion(checker, Q_START, Q_GOAL, seed=0, config=config)
+    assert not first.success and first.reason == "no_path" and "within 200 checks" in first.message
+    # stopped by the count (OMPL asks between iterations: one 0.05 rad extension is a few checks over)
+    assert 200 <= first.checks < 300
+    assert again.checks == first.checks
+    # a budget that suffices finds the path
+    assert plan_motion(checker, Q_START, Q_GOAL, seed=0, config=MotionConfig(range_rad=0.05)).success
 
 
 def test_goal_in_collision_and_unreachable_goals_are_reported(scene):

@@ -20,7 +20,9 @@ Motion planning (:func:`plan_motion`) uses OMPL's RRT-Connect in the 7-D joint s
 limits, the checker as OMPL's state validity checker with a fine edge resolution, OMPL's path
 simplifier, and then re-checks the returned path densely (every joint moves at most
 ``recheck_step_rad`` between checked states); a simplified path that fails the re-check falls back to
-the unsimplified one, which is re-checked the same way. OMPL's random seed is set before each plan,
+the unsimplified one, which is re-checked the same way. Planning ends after a budget of validity
+checks (``MotionConfig.max_checks``; a wall-clock limit only as a far safety bound), so whether a path
+is found does not depend on the machine's speed. OMPL's random seed is set before each plan,
 so a plan is deterministic for a seed (OMPL 2.0.1 keeps one process-wide seed generator: seeding it
 again restarts the same sequence, see ``_seed_ompl``). :func:`plan_to_pose` adds IK (collision-free
 solutions, the gripper's half-turn twin too).
@@ -563,8 +565,13 @@ class MotionConfig:
     """Joint-space planning with OMPL's RRT-Connect.
 
     Attributes:
-        time_limit_s: planning time budget (RRT-Connect stops at its first solution; OMPL checks
-            the limit between iterations, so a plan may overrun it by one iteration).
+        max_checks: the planning budget, in state-validity checks of RRT-Connect (it stops at its first
+            solution; OMPL asks between iterations, so a plan may overrun it by one iteration's checks).
+            A count, not a time, so that whether a plan is found does not depend on the machine's speed
+            or load; None: the time limit alone. 30000: ~4.5 s at the 6.0-6.8k checks/s measured on the
+            pick cell at load 6.4 (the 5 s time limit this replaces).
+        time_limit_s: wall-clock safety bound on planning (whichever comes first ends it). 30 s: far
+            beyond ``max_checks`` on this machine even under load, so only a runaway search meets it.
         edge_step_rad: OMPL's motion-check resolution as a joint-space (Euclidean) distance between
             checked states; bounds every joint's step too. 0.02 rad (1.1 deg): with 1 cm margins a
             link 1 m from the joint moves 2 cm between checks at most, and the re-check below catches
@@ -580,7 +587,8 @@ class MotionConfig:
         ik: inverse kinematics settings for :func:`plan_to_pose`.
     """
 
-    time_limit_s: float = 5.0
+    max_checks: int | None = 30000
+    time_limit_s: float = 30.0
     edge_step_rad: float = 0.02
     range_rad: float = 0.0
     simplify: str = "shortcut"
@@ -591,6 +599,8 @@ class MotionConfig:
         if self.time_limit_s <= 0 or self.edge_step_rad <= 0 or self.recheck_step_rad <= 0 or self.range_rad < 0:
             raise ConfigError("MotionConfig: time_limit_s, edge_step_rad and recheck_step_rad must be > 0, "
                               "range_rad >= 0")
+        if self.max_checks is not None and self.max_checks < 1:
+            raise ConfigError(f"MotionConfig.max_checks must be >= 1 or None, got {self.max_checks}")
         if self.simplify not in SIMPLIFIERS:
             raise ConfigError(f"MotionConfig.simplify: {self.simplify!r} is not one of {', '.join(SIMPLIFIERS)}")
 
@@ -603,8 +613,9 @@ class MotionPlan:
         success: ``path`` is collision-free on the dense re-check, from start to goal.
         reason: ``"ok"``, ``"no_ik"`` (no joint solution for the goal pose), ``"start_in_collision"``,
             ``"goal_in_collision"`` (the goal configuration, or every IK solution found, is in
-            collision), ``"no_path"`` (none within the time limit), ``"recheck_failed"`` (the planner's
-            path collided on the dense re-check, simplified and raw alike).
+            collision), ``"no_path"`` (none within the check budget or the time limit),
+            ``"recheck_failed"`` (the planner's path collided on the dense re-check, simplified and raw
+            alike).
         path: (K, 7) joint waypoints, rad (start first, goal last), or None; move linearly between them.
         q_goal: (7,) the goal configuration (from IK for :func:`plan_to_pose`) or None.
         path_length_rad: joint-space (Euclidean) length of ``path``; raw_path_length_rad: of the
@@ -717,11 +728,19 @@ def plan_motion(checker: CollisionChecker, q_start: np.ndarray, q_goal: np.ndarr
             start_state[i], goal_state[i] = float(q_start[i]), float(q_goal[i])
         setup.setStartAndGoalStates(start_state, goal_state)
         t0 = time.perf_counter()
-        status = setup.solve(config.time_limit_s)
+        budget = ob.timedPlannerTerminationCondition(config.time_limit_s)
+        if config.max_checks is not None:
+            planning_checks0, limit = checker.checks, config.max_checks
+            budget = ob.plannerOrTerminationCondition(
+                ob.PlannerTerminationCondition(lambda: checker.checks - planning_checks0 >= limit), budget)
+        status = setup.solve(budget)
         planning_time = time.perf_counter() - t0
         if not setup.haveExactSolutionPath():
-            return _failed("no_path", f"RRT-Connect found no path within {config.time_limit_s:g} s ({status})",
-                           checks=checker.checks - checks0, q_goal=q_goal,
+            spent = checker.checks - checks0
+            within = f"{config.max_checks} checks" if config.max_checks is not None and \
+                planning_time < config.time_limit_s else f"{config.time_limit_s:g} s"
+            return _failed("no_path", f"RRT-Connect found no path within {within} ({spent} checks, "
+                           f"{planning_time:.2f} s; {status})", checks=spent, q_goal=q_goal,
                            planning_time_s=planning_time)
 
         def states(path) -> np.ndarray:
