@@ -492,9 +492,10 @@ def choose_look_pose(eye_m: np.ndarray, target_m: np.ndarray, *, camera, volume_
         nearest = float(z[ahead][seen].min()) if seen.any() else math.inf
         if ahead.all() and nearest >= min_depth_m:
             return LookPose(T_world_camera, eye, target, k * step_m, nearest, min_depth_m)
-    raise PickError(f"no look pose within {max_step_back_m:g} m behind the camera at {eye0.round(3).tolist()} m keeps "
-                    f"the objects' volume {lo.round(3).tolist()}..{hi.round(3).tolist()} m at least {min_depth_m:.2f} m "
-                    f"deep (reached {nearest:.2f} m); raise PickConfig.look_eye_m or look_max_step_back_m")
+    raise PickError(f"no look pose within {max_step_back_m:g} m behind the camera at {eye0.round(3).tolist()} m "
+                    f"keeps the objects' volume {lo.round(3).tolist()}..{hi.round(3).tolist()} m at least "
+                    f"{min_depth_m:.2f} m deep (reached {nearest:.2f} m); raise PickConfig.look_eye_m or "
+                    "look_max_step_back_m")
 
 
 def _objects_extent(meshes) -> tuple[float, float]:
