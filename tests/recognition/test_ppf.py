@@ -120,12 +120,15 @@ def test_support_gap_is_small_for_an_object_on_the_table_only():
 def test_untextured_ycb_mesh_rendered_on_a_table_is_found_by_ppf(realdata):
     """The simulate-then-recover check of the YCB-Video path: the untextured mustard bottle mesh rendered on the
     synthetic table at a known pose (sensor noise on), trained from plain renders, recovered by the PPF source
-    within 1 cm (centre and ADD-S)."""
+    within 1 cm (centre and ADD-S), although the model's colours disagree with the scene's."""
     mesh, texture, _ = load_textured_mesh(realdata / "ycb-meshes" / "ycb" / "meshes" / f"{MUSTARD}_textured.gltf")
     texture = _plain(texture)
     training = TrainingConfig(mesh_views=TRAINING_VIEWS)
     features = train_feature_model(MUSTARD, mesh, render_mesh_views(mesh, texture, config=training), config=training)
-    model = ObjectModel.build(MUSTARD, features, Mesh(mesh.vertices, mesh.faces, None))
+    # the model keeps the mesh's generated label colours, as `velvet train --from-mesh` stores them, while the
+    # scene shows the object plain grey: shape detections must not be vetoed by colours that are not the object's
+    assert mesh.vertex_colors is not None
+    model = ObjectModel.build(MUSTARD, features, mesh)
     # "always": the shading of the grey renders gives SIFT a few dozen nodes, about auto mode's threshold
     config = RecognitionConfig(geometric=GeometricConfig(mode="always"))
     library = ModelLibrary.build([model])
@@ -147,6 +150,11 @@ def test_untextured_ycb_mesh_rendered_on_a_table_is_found_by_ppf(realdata):
                             geometry.transform_points(T_true, centre))
     adds = _adds(model.surface_points, best.T_camera_object, T_true)
     assert offset < TRANSLATION_TOLERANCE_M and adds < ADDS_TOLERANCE_M, (offset, adds, best.evidence)
+    # the same model without colours scores the same: colour does not enter a shape detection's score
+    plain = ModelLibrary.build([ObjectModel.build(MUSTARD, features, Mesh(mesh.vertices, mesh.faces, None))])
+    again = recognize(frame, plain, config=config, geometric=GeometricLibrary.build(plain, config=config.geometric))
+    assert best.evidence.color_agreement is not None and again.detections[0].evidence.color_agreement is None
+    assert again.detections[0].score == pytest.approx(best.score)
 
 
 def test_ppf_config_names_a_bad_value():

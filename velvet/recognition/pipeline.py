@@ -211,8 +211,12 @@ def recognize(frame: RGBDFrame, models: ModelLibrary | Sequence[ObjectModel], *,
                 log.debug("PPF hypothesis %s at t=%s m: boundary support %.2f, normal agreement %s, support gap %s m, "
                           "rejected", model.name, np.round(T[:3, 3], 3), boundary, normals_agree, gap)
                 continue
-            # of two labels at one place, the one whose outline and surface orientation match wins the NMS
-            score *= boundary * (1.0 if normals_agree is None else normals_agree)
+            # of two labels at one place, the one whose outline and surface orientation match wins the NMS; no colour
+            # factor: shape hypotheses serve models whose appearance is unusable, and a mesh trained --from-mesh
+            # without its texture carries generated colours (measured: with them, velvet recognize found nothing on
+            # the YCB-Video demo frames where the same meshes without colours found 9 of 10)
+            score = score_of(verification, feature_inliers, use_color=False) * boundary * \
+                (1.0 if normals_agree is None else normals_agree)
             if score < config.geometric.ppf.min_score:
                 continue
         evidence = Evidence(feature_inliers=feature_inliers, clique_size=clique_size,

@@ -132,10 +132,11 @@ def verify_pose(model: ObjectModel, T_camera_object: np.ndarray, grid_points_cam
                         int(occluded.sum()), color_agreement, agree, near)
 
 
-def score_of(verification: Verification, feature_inliers: int) -> float:
-    """Confidence in [0, 1]: depth agreement x (1 - free space) x feature support x colour (if known)."""
+def score_of(verification: Verification, feature_inliers: int, *, use_color: bool = True) -> float:
+    """Confidence in [0, 1]: depth agreement x (1 - free space) x feature support x colour (if known and
+    ``use_color``)."""
     support = 1.0 - np.exp(-feature_inliers / _FEATURE_SUPPORT_SCALE)
-    color = 1.0 if verification.color_agreement is None else \
+    color = 1.0 if verification.color_agreement is None or not use_color else \
         1.0 - _COLOR_WEIGHT + _COLOR_WEIGHT * verification.color_agreement
     return float(verification.inlier_fraction * (1.0 - verification.free_fraction) * support * color)
 
