@@ -397,7 +397,7 @@ def _ransac_plane(points: np.ndarray, *, distance_m: float, iterations: int, rng
     return np.append(normal, -normal @ centre), inliers
 
 
-def _remove_planes(o3d, points: np.ndarray, config: PPFConfig) -> tuple[np.ndarray, list]:
+def _remove_planes(points: np.ndarray, config: PPFConfig) -> tuple[np.ndarray, list]:
     """Mask of points off every large plane (and not behind it, seen from the camera), and the planes."""
     rng = np.random.default_rng(config.seed)
     keep = np.ones(len(points), bool)
@@ -454,7 +454,7 @@ def ppf_scene(segmentation: Segmentation, *, config: PPFConfig = PPFConfig()) ->
                                                                max_nn=config.normal_max_nn))
     full.orient_normals_towards_camera_location(np.zeros(3))
     normals = np.asarray(full.normals)[cKDTree(points).query(thinned)[1]]
-    keep, planes = _remove_planes(o3d, thinned, config)
+    keep, planes = _remove_planes(thinned, config)
     thinned, normals = thinned[keep], normals[keep]
     if len(thinned) < config.min_cluster_points:
         return empty
