@@ -145,6 +145,10 @@ def test_velvet_clear_clears_a_small_table_the_same_in_two_processes(database, t
             assert rejection["reason"] and rejection["message"]
     assert report["sim_time_s"] > 0
     assert f"{report['successes']} of 2 placed" in out
+    # what the camera rendered, and how far the look pose stepped back for the 22 cm box
+    assert report["camera_appearance"] == {"box_flat": "synthetic generator texture",
+                                           "box_tall": "synthetic generator texture"}
+    assert report["look_pose"]["step_back_m"] > 0 and report["look_pose"]["nearest_depth_m"] >= 0.55
 
 
 def test_poses_that_differ_in_their_last_bits_snap_to_one():

@@ -146,9 +146,15 @@ def execute(args: argparse.Namespace, recorder: Recorder, *, command: str, on_ta
     clear = ClearConfig(pick=config) if args.max_looks is None else ClearConfig(pick=config, max_looks=args.max_looks)
     with session.cell:
         result = session.clear(config=clear, only=only)
+    look = session.look_pose
     report = {"format": REPORT_FORMAT, "command": command, "db": str(args.db), "seed": args.seed,
               "objects": names, "target": only, "pull_in": config.pull_in,
-              "pose_noise": {"mm": args.pose_noise[0], "deg": args.pose_noise[1]}, **result.report()}
+              "pose_noise": {"mm": args.pose_noise[0], "deg": args.pose_noise[1]},
+              "camera_appearance": {o.name: o.appearance for o in table_objects},
+              "look_pose": {"eye_m": [round(float(v), 4) for v in look.eye_m], "step_back_m": round(look.step_back_m, 4),
+                            "nearest_depth_m": round(look.nearest_depth_m, 4) if math.isfinite(look.nearest_depth_m)
+                            else None},
+              **result.report()}
     atomic_write_json(report_path, report)
     write_config(report_path, config)
     wanted = [only] if only is not None else names
