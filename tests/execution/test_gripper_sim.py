@@ -74,7 +74,9 @@ def test_blocked_proximal_phalanges_stall_with_contact_and_the_distal_ones_keep_
     assert any(link.endswith("proximal_belt") or link.endswith("proximal") for link in touching)
     assert abs(alpha_later - result.alpha_rad) < BLOCKED_TOLERANCE_RAD  # the proximal joints stay blocked
     assert min(distal_at_stall) > 0.3  # wrapping past the block while the proximal stands still
-    assert min(distal_later) > min(distal_at_stall) + 0.5
+    # the final squeeze wraps them on, towards their stop (unobstructed equilibrium beyond pi/2 here)
+    assert min(distal_later) > min(distal_at_stall) + 0.3
+    assert min(distal_later) > 0.8 * MODEL.distal_max_rad
 
 
 def test_a_belt_pulls_a_pressed_box_at_the_belt_speed_beyond_its_joint_travel():

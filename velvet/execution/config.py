@@ -155,7 +155,8 @@ class GripperSimConfig:
         contact_torque_nm: current threshold of closing, as torque per proximal joint, N m
             (assumption: 11 N at the fingertip).
         final_torque_nm: threshold of the final squeeze after the pull-in, N m per joint (the 2015
-            driver raises the closing current; assumption: twice the contact threshold).
+            driver raises the closing current; assumption: three times the contact threshold, see
+            distal_transmission).
         stall_sample_s / stall_angle_rad / stall_samples: contact = the opening angle moves less
             than 0.01 rad between 3 consecutive samples 0.2 s apart (NOTES.md, 2015 driver).
         fully_closed_margin_rad: a stall within this of alpha_max is "fully closed" (nothing held).
@@ -163,12 +164,17 @@ class GripperSimConfig:
         distal_rest_rad: spring rest angle; below 0, so the spring presses the distal phalanx against
             its extended stop with ``k * |rest|`` (assumption: 0.15 N m, above the tendon share of
             the torque free closing needs, even against the fingers' weight; at the contact
-            threshold the distal phalanx wraps to about 0.5 rad when nothing stops it).
+            threshold the distal phalanx wraps to about 1 rad when nothing stops it).
         distal_damping_nms: viscous damping of the distal joints (keeps the explicit spring stable).
-        distal_transmission: distal tendon torque per unit proximal motor torque (assumption: 0.2,
-            so at the contact threshold an unobstructed distal phalanx wraps to ~0.5 rad and under
-            the final squeeze to its stop; with 0.4 it wrapped past the pull-in's 0.2 rad stop
-            criterion at contact already, and pull-in never ran on boxes held at the fingertips).
+        distal_transmission: distal tendon torque per unit proximal motor torque (assumption: 0.3;
+            at the contact threshold an unobstructed distal phalanx wraps to ~1 rad). What holds an
+            envelope is this ratio, not the squeeze: under the lift the proximal phalanges push the
+            object out through the fingertips unless the distal ones hold it in. Measured on 11
+            planned grasps (4 envelopes of the ball, 3 of the tall box, drum, keg, 2 pinches):
+            0.2 with a 3 N m squeeze held 4 (every ball envelope slid out, the distal phalanges
+            opening from 0.45 rad to 0), 0.2 with 6 N m held 3, 0.3 with 4.5 N m held 8, 0.4 with
+            3 N m held 6 of 8 tried; with 0.4 an earlier gripper wrapped past the pull-in's 0.2 rad
+            stop criterion at contact on boxes held at the fingertips, and pull-in never ran.
         belt_speed_mps: belt speed when driven (NOTES.md: the 2015 driver pulls in at 60 mm/s).
         belt_force_n: belt motor force limit, N (below the URDF's 50 N effort; assumption: 30 N,
             with 10 N belts slipped under a box wedged between the fingers instead of pulling it).
@@ -197,7 +203,7 @@ class GripperSimConfig:
 
     closing_speed_radps: float = 1.0
     contact_torque_nm: float = 1.5
-    final_torque_nm: float = 3.0
+    final_torque_nm: float = 4.5
     stall_sample_s: float = 0.2
     stall_angle_rad: float = 0.01
     stall_samples: int = 3
@@ -205,7 +211,7 @@ class GripperSimConfig:
     distal_stiffness_nm_per_rad: float = 0.3
     distal_rest_rad: float = -0.5
     distal_damping_nms: float = 0.02
-    distal_transmission: float = 0.2
+    distal_transmission: float = 0.3
     belt_speed_mps: float = 0.06
     belt_force_n: float = 30.0
     belt_reset_m: float = 0.002
