@@ -8,7 +8,10 @@ camera can show a scanned object, the first look's detections on seeded tables:
   (reproduced here for the before figure);
 - ``stored_mesh``: the stored mesh, each face in the mean of its vertex colours (the fallback);
 - ``full_mesh``: the full-resolution scan mesh with its vertex colours (what the pipeline renders when the
-  database points to it: velvet.execution.scene.camera_appearance).
+  database points to it: velvet.execution.scene.camera_appearance);
+- ``scan_views_stored`` / ``scan_views_full``: the stored / full-resolution mesh textured from the scan's
+  recorded colour images (velvet.execution.camera.scan_view_texture: each face from the view that saw it
+  most frontally).
 
 The database is built with the real CLI (``--work DIR``, reused when it exists): a synthetic marker
 recording and map, a 60-view synthetic scan of each object (``velvet synth scan`` + ``velvet scan
@@ -40,7 +43,7 @@ log = logging.getLogger("eval_wrist_appearance")
 ROOT = Path(__file__).resolve().parents[1]
 #: A detection within this of the simulated pose is the object (velvet.execution.pick.BODY_MATCH_M).
 MATCH_M = 0.05
-VARIANTS = ("old_texture", "stored_mesh", "full_mesh")
+VARIANTS = ("old_texture", "stored_mesh", "full_mesh", "scan_views_stored", "scan_views_full")
 
 
 def velvet(*args: str) -> None:
@@ -91,8 +94,19 @@ def looks_of(db, name: str) -> dict:
     full = full_resolution_mesh(db, name)
     if full is None:
         raise SystemExit(f"{db.path}: {name!r} has no readable full-resolution scan mesh; re-scan it")
+    from velvet.execution.camera import scan_view_texture
+    from velvet.execution.scene import recorded_scan_views
+
     stored = record.mesh
-    return {"old_texture": (None, old_texture(stored)),
+    views = recorded_scan_views(db, name)
+    if views is None:
+        raise SystemExit(f"{db.path}: the recording of {name!r}'s scan cannot be read")
+    (stored_views, covered_stored), (full_views, covered_full) = (scan_view_texture(stored, views),
+                                                                 scan_view_texture(full, views))
+    log.info("%s: scan-view texture covers %.3f of the stored mesh's faces, %.3f of the full mesh's", name,
+             covered_stored, covered_full)
+    return {"scan_views_stored": (None, stored_views), "scan_views_full": (full, full_views),
+            "old_texture": (None, old_texture(stored)),
             "stored_mesh": (None, vertex_color_texture(stored.vertices, stored.faces, stored.vertex_colors)),
             "full_mesh": (full, vertex_color_texture(full.vertices, full.faces, full.vertex_colors))}
 
@@ -127,6 +141,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--objects", default="ball,keg", help="synthetic objects to scan (comma-separated)")
     parser.add_argument("--tables", type=int, default=6, help="seeded tables per variant")
+    parser.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated, of " + ", ".join(VARIANTS))
     parser.add_argument("--work", type=Path, default=ROOT / "out" / "eval_wrist_appearance")
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "eval_wrist_appearance.json")
     args = parser.parse_args()
@@ -142,7 +157,7 @@ def main() -> int:
         looks = {name: looks_of(db, name) for name in names}
         faces = {name: {"stored": len(db.get_object(name).mesh.faces), "full": len(looks[name]["full_mesh"][0].faces)}
                  for name in names}
-        for variant in VARIANTS:
+        for variant in args.variants.split(","):
             tables = []
             for seed in range(args.tables):
                 tables.append(run_table(db, names, looks, variant, seed))
@@ -154,6 +169,8 @@ def main() -> int:
                                 "median_look_wall_s": float(np.median([t["look_wall_s"] for t in tables])),
                                 "tables": tables}
             log.info("%s: recall %s", variant, recall)
+    previous = json.loads(args.out.read_text()).get("variants", {}) if args.out.exists() else {}
+    results = {**{k: v for k, v in previous.items() if k in VARIANTS}, **results}  # a partial run keeps the rest
     report = {"objects": names, "tables": args.tables, "faces": faces, "match_m": MATCH_M, "variants": results,
               "training": "velvet train on the scan's recorded views", "loadavg_start": list(load_start),
               "loadavg_end": list(os.getloadavg()), "cpu_count": os.cpu_count(), "python": platform.python_version(),

@@ -100,3 +100,36 @@ def test_vertex_colours_are_rendered_on_their_own_faces_and_a_camera_mesh_replac
     expected = face_colors[face[inner]].astype(float)
     chroma = rendered / rendered.sum(axis=1, keepdims=True)
     np.testing.assert_allclose(chroma, expected / expected.sum(axis=1, keepdims=True), atol=0.02)
+
+
+def test_scan_view_texture_takes_each_face_from_a_view_that_sees_it():
+    from velvet.datasets.synth.generate import xtion_camera
+    from velvet.execution.camera import scan_view_texture
+
+    camera = xtion_camera()
+    # a 10 cm square facing +z, and below it a triangle facing -z (no view looks at it)
+    vertices = np.array([[-0.05, -0.05, 0], [0.05, -0.05, 0], [0.05, 0.05, 0], [-0.05, 0.05, 0],
+                         [-0.05, -0.05, -0.02], [0.05, -0.05, -0.02], [0.05, 0.05, -0.02]], dtype=float)
+    faces = np.array([[0, 1, 2], [0, 2, 3], [4, 6, 5]])
+    mesh = Mesh(vertices, faces, np.full((7, 3), 77))
+    T_object_camera = np.array([[1, 0, 0, 0], [0, -1, 0, 0], [0, 0, -1, 0.6], [0, 0, 0, 1.0]])  # 0.6 m above
+    u, v = np.meshgrid(np.arange(camera.width), np.arange(camera.height))
+    gradient = np.stack([u % 256, v % 256, np.full_like(u, 9)], axis=-1).astype(np.uint8)
+    seen = (gradient, np.full((camera.height, camera.width), 0.6), camera, T_object_camera)
+    # the same pose, but something stood 30 cm in front of the square: that view must not texture it
+    blocked = (np.full_like(gradient, 255), np.full((camera.height, camera.width), 0.3), camera, T_object_camera)
+    texture, covered = scan_view_texture(mesh, [blocked, seen])
+    assert abs(covered - 2 / 3) < 1e-12
+    # the square's corners sample the gradient where they project
+    for f in (0, 1):
+        for corner, vertex in zip(texture.face_uv[f], faces[f]):
+            s, r = corner
+            p = vertices[vertex] - T_object_camera[:3, 3]
+            p = p @ T_object_camera[:3, :3]
+            assert abs(s - (camera.fx * p[0] / p[2] + camera.cx)) < 1e-9
+            assert abs(r - (camera.fy * p[1] / p[2] + camera.cy)) < 1e-9  # the only view used is first in the atlas
+            row, column = int(round(r)), int(round(s))
+            np.testing.assert_array_equal(texture.image[row, column], gradient[row, column])
+    # the unseen face keeps its vertex colour
+    s, r = texture.face_uv[2, 0]
+    np.testing.assert_array_equal(texture.image[int(r), int(s)], [77, 77, 77])

@@ -317,11 +317,16 @@ def test_the_wrist_camera_renders_the_full_resolution_scan_mesh_when_the_databas
     metrics = {"mesh": {"full_resolution": {"faces": len(full.faces), "path": str(full_path),
                                             "sha256": hashlib.sha256(full_path.read_bytes()).hexdigest()}}}
     with ModelDatabase.open(tmp_path / "scan.db", create=True) as db:
-        db.store_scan("scanned", stored, dataset="nowhere", config={}, metrics=metrics, provenance={})
+        # the recording the scan was fused from is gone: no view texture, the vertex colours instead (and a warning)
+        T_object_camera = np.eye(4)
+        T_object_camera[2, 3] = 0.6
+        db.store_scan("scanned", stored, dataset=str(tmp_path / "moved_recording"), config={}, metrics=metrics,
+                      provenance={}, view_poses={0: T_object_camera})
         db.add_object("plain", stored, provenance={})
         mesh, texture, what = camera_appearance(db, "scanned")
         assert mesh is not None and len(mesh.faces) == len(full.faces) and "full-resolution" in what
-        assert len(texture.face_uv) == len(mesh.faces)
+        assert len(texture.face_uv) == len(mesh.faces) and "vertex colours" in what
+        assert "moved_recording" in caplog.text and "cannot be read" in caplog.text
         # an object that was not scanned: its stored mesh's vertex colours
         mesh, texture, what = camera_appearance(db, "plain")
         assert mesh is None and len(texture.face_uv) == len(stored.faces) and what.startswith("stored mesh")

@@ -32,7 +32,8 @@ if TYPE_CHECKING:  # the renderer and the sensor model load numba: imported when
     from ..datasets.synth.sensor import SensorConfig
     from ..render import RenderConfig
 
-__all__ = ["WristCameraConfig", "WristFrame", "WristCamera", "default_T_gripper_camera", "vertex_color_texture"]
+__all__ = ["WristCameraConfig", "WristFrame", "WristCamera", "default_T_gripper_camera", "vertex_color_texture",
+           "scan_view_texture"]
 
 #: Surface labels: 0 the table, 1..K the objects in the order added, this for the gripper's boxes.
 GRIPPER_LABEL = 1000
@@ -122,6 +123,81 @@ def vertex_color_texture(vertices: np.ndarray, faces: np.ndarray, vertex_colors:
     uv = np.repeat(np.stack([k % columns, k // columns], axis=-1).astype(np.float64)[:, None, :], 3, axis=1)
     normals = Mesh(vertices, faces).face_normals()
     return Texture(image.reshape(rows, columns, 3), uv, np.repeat(normals[:, None, :], 3, axis=1))
+
+
+#: A face is textured from a recorded view only where the view's measured depth at the face centre is
+#: within this of the face (else something else was in front of it there), m.
+VIEW_DEPTH_TOLERANCE_M = 0.01
+#: ... and where it faces the camera at least this much (cosine; flatter views stretch the texture).
+VIEW_MIN_COSINE = 0.3
+
+
+def scan_view_texture(mesh: Mesh, views) -> tuple[object, float]:
+    """A velvet.render Texture of ``mesh`` (object frame) from the colour images it was scanned from, and
+    the fraction of faces textured so.
+
+    ``views`` are (color (H, W, 3) uint8, depth_m (H, W), PinholeCamera, T_object_camera (4, 4)) of one
+    size. Each face takes the view that sees it most frontally among those where it is in the image, faces
+    the camera (``VIEW_MIN_COSINE``) and is not hidden (the view's measured depth at its centre within
+    ``VIEW_DEPTH_TOLERANCE_M``); its corners' texture coordinates are their projections into that view's
+    image, stacked into one atlas. Faces no view saw (the bottom a scan never looks at) keep the mean of
+    their vertex colours (grey without colours) in texels below the images.
+    """
+    from ..render import Texture
+
+    faces = mesh.faces
+    corners = mesh.vertices[faces]                       # (F, 3, 3)
+    centres = corners.mean(axis=1)
+    normals = mesh.face_normals()
+    best_cos = np.full(len(faces), VIEW_MIN_COSINE)
+    best = np.full(len(faces), -1)
+    height, width = views[0][0].shape[:2]
+    for k, (color, depth, camera, T_object_camera) in enumerate(views):
+        if color.shape[:2] != (height, width):
+            raise ValueError(f"scan_view_texture: view {k} is {color.shape[:2]}, the first {(height, width)}")
+        R, t = T_object_camera[:3, :3], T_object_camera[:3, 3]
+        p = (centres - t) @ R                             # face centres in the camera frame
+        z = p[:, 2]
+        ok = z > 1e-3
+        u = np.where(ok, camera.fx * p[:, 0] / np.where(ok, z, 1.0) + camera.cx, -1.0)
+        v = np.where(ok, camera.fy * p[:, 1] / np.where(ok, z, 1.0) + camera.cy, -1.0)
+        ok &= (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1)
+        ui, vi = np.rint(u[ok]).astype(int), np.rint(v[ok]).astype(int)
+        measured = np.zeros(len(faces))
+        measured[ok] = depth[vi, ui]
+        ok &= np.abs(measured - z) <= VIEW_DEPTH_TOLERANCE_M
+        towards = t - centres
+        cosine = np.einsum("ij,ij->i", normals, towards) / np.linalg.norm(towards, axis=1)
+        better = ok & (cosine > best_cos)
+        best[better], best_cos[better] = k, cosine[better]
+    used = np.unique(best[best >= 0])
+    slot = np.full(len(views), -1)
+    slot[used] = np.arange(len(used))
+    unseen = np.flatnonzero(best < 0)
+    fill_rows = -(-len(unseen) // width) if len(unseen) else 0
+    image = np.zeros((len(used) * height + max(fill_rows, 1), width, 3), np.uint8)
+    for k in used:
+        image[slot[k] * height:(slot[k] + 1) * height] = views[k][0]
+    uv = np.zeros(faces.shape + (2,))
+    for k in used:
+        chosen = np.flatnonzero(best == k)
+        _, _, camera, T_object_camera = views[k]
+        R, t = T_object_camera[:3, :3], T_object_camera[:3, 3]
+        p = (corners[chosen].reshape(-1, 3) - t) @ R
+        uk = camera.fx * p[:, 0] / p[:, 2] + camera.cx
+        vk = camera.fy * p[:, 1] / p[:, 2] + camera.cy
+        # corners stay on their image (the sampler would wrap into the neighbouring one)
+        uv[chosen] = np.stack([np.clip(uk, 0, width - 1.001), np.clip(vk, 0, height - 1.001) + slot[k] * height],
+                              axis=-1).reshape(-1, 3, 2)
+    if len(unseen):
+        base = len(used) * height
+        colors = (np.asarray(mesh.vertex_colors, dtype=np.float64)[faces[unseen]].mean(axis=1)
+                  if mesh.vertex_colors is not None else np.full((len(unseen), 3), 170.0))
+        rows, cols = np.divmod(np.arange(len(unseen)), width)
+        image[base + rows, cols] = np.clip(np.rint(colors), 0, 255).astype(np.uint8)
+        uv[unseen] = np.stack([cols, base + rows], axis=-1).astype(np.float64)[:, None, :]
+    texture = Texture(image, uv, np.repeat(normals[:, None, :], 3, axis=1))
+    return texture, 1.0 - len(unseen) / max(len(faces), 1)
 
 
 def _plain_texture(mesh: Mesh, rgb: tuple[int, int, int]):

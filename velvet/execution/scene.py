@@ -9,8 +9,8 @@ released above it falls off the table's side and counts as placed.
 :func:`seeded_table` draws non-overlapping resting poses (bounding circles in the table plane) for a
 seeded cluttered table. :func:`camera_appearance` finds how the wrist camera renders a database object:
 the synthetic generator's texture when the stored mesh is the generator's mesh (the objects of the tests
-and of scripts/eval_execution.py), else the full-resolution scan mesh's vertex colours where the database
-points to it, else the stored mesh's vertex colours.
+and of scripts/eval_execution.py), else the scan's recorded colour images projected onto the
+full-resolution scan mesh (or the stored one), else vertex colours.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from .objects import SimObject, add_object
 from .world import SimWorld
 
 __all__ = ["CellConfig", "Cell", "TableObject", "build_cell", "seeded_table", "object_appearance",
-           "camera_appearance", "full_resolution_mesh", "SceneError"]
+           "camera_appearance", "full_resolution_mesh", "recorded_scan_views", "SceneError"]
 
 log = logging.getLogger(__name__)
 
@@ -271,27 +271,64 @@ def full_resolution_mesh(db, name: str) -> Mesh | None:
     return Mesh.from_ply_bytes(data)
 
 
+def recorded_scan_views(db, name: str) -> list | None:
+    """[(color, depth_m, camera, T_object_camera)] of the views ``name``'s latest scan fused, read from the
+    recording the scan came from (what ``velvet train`` trains on), or None when the object has no stored
+    scan views or the recording cannot be opened (logged)."""
+    from ..datasets.recorded import open_dataset
+
+    views = db.scan_views(name)
+    scans = db.scans(name)
+    if not views or not scans:
+        return None
+    try:
+        dataset = open_dataset(scans[-1].dataset)
+        out = []
+        for view in views:
+            frame = dataset[view.frame_index]
+            out.append((frame.color, frame.depth_m, frame.camera, np.asarray(view.T_object_camera)))
+    except Exception as error:  # a moved or partial recording: the camera falls back to vertex colours
+        log.warning("object %s: the recording of its scan (%s) cannot be read (%s); the wrist camera uses "
+                    "vertex colours", name, scans[-1].dataset, error)
+        return None
+    return out
+
+
 def camera_appearance(db, name: str, record=None) -> tuple[Mesh | None, object | None, str]:
     """(mesh for the wrist camera or None for the stored one, its texture or None for grey, what it is) of
     database object ``name``, as faithful to the object's own look as the database allows:
 
     1. the synthetic generator's texture when the stored mesh is the generator's mesh (:func:`object_appearance`);
-    2. the full-resolution scan mesh with its vertex colours (:func:`full_resolution_mesh`: voxel-sized faces
-       where the planner-ready stored mesh has ~20k larger ones);
-    3. the stored mesh's vertex colours;
+    2. the object's mesh textured from the colour images its scan was fused from
+       (:func:`recorded_scan_views`, :func:`velvet.execution.camera.scan_view_texture`: the very images
+       ``velvet train`` trains on), on the full-resolution scan mesh where the database points to it
+       (:func:`full_resolution_mesh`), else on the stored mesh; faces no view saw keep vertex colours;
+    3. the full-resolution scan mesh's vertex colours, else the stored mesh's;
     4. grey.
-    The simulation collides with the stored mesh in every case.
+    The simulation collides with the stored mesh in every case. Measured (scripts/eval_wrist_appearance.py,
+    docs/results/eval_wrist_appearance.json, 6 seeded tables of a scanned ball and keg, models trained on
+    the scan's views): ball / keg found on 6 / 6 tables with recorded views on either mesh and with the
+    full-resolution vertex colours, on 4 / 6 with the stored mesh's vertex colours.
     """
-    from .camera import vertex_color_texture
+    from .camera import scan_view_texture, vertex_color_texture
 
     record = db.get_object(name) if record is None else record
     texture = object_appearance(name, record.mesh, record.provenance)
     if texture is not None:
         return None, texture, "synthetic generator texture"
     full = full_resolution_mesh(db, name)
-    if full is not None and full.vertex_colors is not None and len(full.faces):
-        return full, vertex_color_texture(full.vertices, full.faces, full.vertex_colors), \
-            f"full-resolution scan mesh ({len(full.faces)} faces, vertex colours)"
+    if full is not None and not len(full.faces):
+        full = None
+    mesh = record.mesh if full is None else full
+    which = "stored mesh" if full is None else "full-resolution scan mesh"
+    views = recorded_scan_views(db, name)
+    if views:
+        texture, covered = scan_view_texture(mesh, views)
+        return full, texture, (f"{which} ({len(mesh.faces)} faces) textured from {len(views)} recorded scan views "
+                               f"({100 * covered:.0f} % of its faces, the rest vertex colours)")
+    if mesh.vertex_colors is not None:
+        return full, vertex_color_texture(mesh.vertices, mesh.faces, mesh.vertex_colors), \
+            f"{which} ({len(mesh.faces)} faces, vertex colours)"
     if record.mesh.vertex_colors is not None:
         return None, vertex_color_texture(record.mesh.vertices, record.mesh.faces, record.mesh.vertex_colors), \
             f"stored mesh ({len(record.mesh.faces)} faces, vertex colours)"
