@@ -134,3 +134,22 @@ def test_velvet_energy_normals_follow_the_distance_field_at_an_edge(box):
     e = velvet_energy(points, normals, geometry.closest_points_and_normals, np.array([[0, 1]]), config=config)
     # Distances 1 cm, aligned; the pair's axis is the diagonal, along the normals: no friction-cone term.
     np.testing.assert_allclose(e, [2 * 0.01 / config.distance_scale_m], atol=1e-4)
+
+
+def test_gravity_lever_is_the_offset_across_the_axis_plus_the_height_above_it():
+    from velvet.grasping.energy import gravity_lever
+
+    def lever(com, p, u):
+        # one opposing pair whose closest points lie at p +- u (the axis through p along u)
+        p, u = np.asarray(p, float), np.asarray(u, float)
+        closest = np.stack([p + u, p - u])[None]
+        return float(gravity_lever(np.asarray(com, float), closest, np.array([[0, 1]]))[0])
+
+    # exact: a horizontal axis 5 cm below the centre of mass (an inverted pendulum) -> 5 cm
+    assert lever([0, 0, 0.10], [0, 0, 0.05], [0.02, 0, 0]) == pytest.approx(0.05, abs=1e-12)
+    # hanging below the axis costs nothing; 3 cm beside it (across the axis) costs 3 cm
+    assert lever([0, 0, 0.10], [0, 0, 0.15], [0.02, 0, 0]) == pytest.approx(0.0, abs=1e-12)
+    assert lever([0, 0.03, 0.10], [0, 0, 0.15], [0.02, 0, 0]) == pytest.approx(0.03, abs=1e-12)
+    # an offset along the axis and any offset about a vertical axis give no torque
+    assert lever([0.04, 0, 0.10], [0, 0, 0.15], [0.02, 0, 0]) == pytest.approx(0.0, abs=1e-12)
+    assert lever([0.02, 0.01, 0.10], [0, 0, 0.10], [0, 0, 0.02]) == pytest.approx(0.0, abs=1e-12)

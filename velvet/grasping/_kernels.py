@@ -337,14 +337,15 @@ def _antipodal_side(mx, my, mz, ux, uy, uz, cone_rad):  # pragma: no cover - com
 
 @numba.njit(cache=True)
 def grid_velvet_energy(T, alpha, signs, q, joints, normals_q, pair_plus, pair_minus, values, origin, inv_voxel,
-                       inv_scale, alignment_weight, cone_rad, antipodal_weight, touch_epsilon,
-                       out):  # pragma: no cover - compiled
+                       inv_scale, alignment_weight, cone_rad, antipodal_weight, push_weight, center_of_mass,
+                       inv_lever_scale, touch_epsilon, out):  # pragma: no cover - compiled
     """The velvet energy (velvet.grasping.energy.velvet_energy) of M states on the signed-distance grid.
 
     Arguments as :func:`grid_contact_energy`, plus ``pair_plus`` / ``pair_minus`` (P,) contact
     indices of the opposing pairs, the alignment weight, the friction cone's half angle (rad) and
-    the antipodal weight (per radian outside the cone). Surface normals at the closest points are
-    the grid's normalised gradient (beyond the grid: -o / |o|).
+    the antipodal and push weights (per radian outside the cone), the object's (3,) centre of mass
+    and 1 / the lever scale (the gravity term; 0 switches it off). Surface normals at the closest
+    points are the grid's normalised gradient (beyond the grid: -o / |o|).
     """
     n_c = signs.shape[0]
     qx = np.empty(n_c)
@@ -382,17 +383,31 @@ def grid_velvet_energy(T, alpha, signs, q, joints, normals_q, pair_plus, pair_mi
             qy[k] = y + oy
             qz[k] = z + oz
             dist = np.sqrt(ox * ox + oy * oy + oz * oz)
+            wx, wy, wz = _normal_to_object(T, m, signs[k], sp, cp, normals_q, k)
             if dist > touch_epsilon:
-                wx, wy, wz = _normal_to_object(T, m, signs[k], sp, cp, normals_q, k)
                 cos = (wx * ox + wy * oy + wz * oz) / dist
                 total += alignment_weight * (1.0 - cos)
             total += dist * inv_scale
+            # the contact pushes along its normal w: within the cone about the inward surface normal
+            total += push_weight * _antipodal_side(wx, wy, wz, -mx[k], -my[k], -mz[k], cone_rad)
+        ax = 0.0
+        ay = 0.0
+        az = 0.0
+        px = 0.0
+        py = 0.0
+        pz = 0.0
         for p in range(pair_plus.shape[0]):
             i = pair_plus[p]
             j = pair_minus[p]
             ux = qx[i] - qx[j]
             uy = qy[i] - qy[j]
             uz = qz[i] - qz[j]
+            ax += ux
+            ay += uy
+            az += uz
+            px += 0.5 * (qx[i] + qx[j])
+            py += 0.5 * (qy[i] + qy[j])
+            pz += 0.5 * (qz[i] + qz[j])
             un = np.sqrt(ux * ux + uy * uy + uz * uz)
             if un > touch_epsilon:
                 ux /= un
@@ -402,4 +417,25 @@ def grid_velvet_energy(T, alpha, signs, q, joints, normals_q, pair_plus, pair_mi
                                              + _antipodal_side(mx[j], my[j], mz[j], -ux, -uy, -uz, cone_rad))
             else:  # both contacts meet the surface at one point: no grip across the object
                 total += antipodal_weight * 2.0 * (0.5 * np.pi - cone_rad)
+        an = np.sqrt(ax * ax + ay * ay + az * az)
+        if inv_lever_scale > 0.0 and pair_plus.shape[0] > 0 and an > touch_epsilon:
+            total += _gravity_lever(center_of_mass, px / pair_plus.shape[0], py / pair_plus.shape[0],
+                                    pz / pair_plus.shape[0], ax / an, ay / an, az / an) * inv_lever_scale
         out[m] = total
+
+
+@numba.njit(cache=True, inline="always")
+def _gravity_lever(c, px, py, pz, ux, uy, uz):  # pragma: no cover - compiled
+    """Lever (m) of gravity (object frame -z) about the grasp axis through (px, py, pz) along unit u:
+    the centre of mass's horizontal offset across the axis (a static torque) plus its height above
+    the axis (an inverted pendulum: any tilt grows), see velvet.grasping.energy.gravity_lever."""
+    rx = c[0] - px
+    ry = c[1] - py
+    rz = c[2] - pz
+    along = rx * ux + ry * uy + rz * uz
+    rx -= along * ux  # the part of r perpendicular to the axis
+    ry -= along * uy
+    rz -= along * uz
+    # r x z . u = ry ux - rx uy: the horizontal offset across the axis
+    across = abs(ry * ux - rx * uy)
+    return across + max(rz, 0.0)

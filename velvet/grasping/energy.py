@@ -29,7 +29,7 @@ from typing import Callable
 import numpy as np
 
 __all__ = ["DEFAULT_DISTANCE_SCALE_M", "ENERGIES", "VelvetEnergyConfig", "contact_energy_terms", "contact_energy",
-           "antipodal_terms", "distance_field_normals", "velvet_energy"]
+           "antipodal_terms", "push_terms", "gravity_lever", "distance_field_normals", "velvet_energy"]
 
 #: Energies the planner can minimise: the paper's Eq. 1, or velvet's (Eq. 1 recalibrated plus an
 #: antipodal friction-cone term, see :class:`VelvetEnergyConfig`).
@@ -87,14 +87,30 @@ def contact_energy(contacts: np.ndarray, normals: np.ndarray,
 class VelvetEnergyConfig:
     """The velvet energy: Eq. 1 with recalibrated weights plus a friction-cone (antipodal) term.
 
-        E = sum_c ( w_a (1 - n_c . o_c / |o_c|) + |o_c| / s )
+        E = sum_c ( w_a (1 - n_c . o_c / |o_c|) + |o_c| / s + w_p max(0, angle(n_c, -m_c) - atan mu) )
             + w_f sum_(i, j) ( max(0, angle(m_i, u_ij) - atan mu) + max(0, angle(m_j, -u_ij) - atan mu) )
+            + lever(c, axis) / s_g
 
     (i, j) are the opposing contact pairs (same place on the plus and the minus finger), q their
     closest surface points, u_ij = (q_i - q_j) / |q_i - q_j| the grasp axis and m the outward surface
     normals at q. A pair squeezes the object only if both surface normals lie in the friction cone
     about that axis; the paper's energy never asks for it (on box_flat its best pinches rest splayed
     fingertips on one face, which needs mu >= cot alpha ~ 1.15 to lift, issue 15).
+
+    The push term asks each contact's own normal n_c (the direction the belt presses) to lie in the
+    friction cone about the inward surface normal -m_c at its closest point. The antipodal term
+    alone accepts splayed fingertips pinching two parallel faces: their surface normals are
+    antipodal, but a finger at opening alpha presses its tip at 90 deg - alpha to the face, and
+    beyond atan(mu) the squeeze itself pushes the object out of the hand (measured: the top pinches
+    of the flat box, alpha ~ 62 deg, and of the drum, ~ 47 deg, slid out under the lift although
+    their surface normals were antipodal).
+
+    The optional gravity term (:func:`gravity_lever`) weighs where the centre of mass c hangs from the grasp
+    axis (through the mean midpoint of the opposing pairs' closest points, along their mean axis),
+    with gravity along the object frame's -z (the resting pose the grasp is executed in): two
+    contacts resist a turn about their axis only by torsional friction, a few mm of patch, so a
+    centre of mass beside the axis twists the object out and one above it is an inverted pendulum
+    (the keg pinched 3.4 cm below its centre of mass swung 20 deg in the fingers during the lift).
 
     Attributes:
         distance_scale_m: s (5 mm instead of 3 mm: with w_a it lets the alignment weigh as much as a
@@ -104,6 +120,14 @@ class VelvetEnergyConfig:
             cone half-angle is 26.6 deg).
         antipodal_weight: w_f per radian outside the cone (6: fingertips splayed on one face, 63 deg
             outside on both sides, add 13 of E_max = 20; an antipodal pair adds 0).
+        push_weight: w_p per radian by which a contact's normal leaves the cone about the inward
+            surface normal (see above; 6 like w_f: on the five paper objects, 40 pinches each, the
+            10 best held 20 of 50 with it, 18 without).
+        lever_scale_m: s_g, the lever (m) that costs 1 (None, the default: no gravity term). Tried
+            at 1 cm (a keg pinched 3.4 cm below its centre of mass adds 3.4) on the five paper
+            objects, 40 grasps per flavour, the 10 best tested: it held fewer (pinch 17 of 50
+            instead of 21, envelope 10 of 40 instead of 20; the keg held none either way), so it
+            is off.
         palm_lift_m: the envelope's palm contact sits this far above the proximal joints' height
             (None: the belt inset, i.e. the belt surface of the open fingers' roots, the deepest an
             object can reach between them; the paper's contact at the joint height is 12-14 mm below
@@ -114,14 +138,22 @@ class VelvetEnergyConfig:
     alignment_weight: float = 4.0
     friction_mu: float = 0.5
     antipodal_weight: float = 6.0
+    push_weight: float = 6.0
+    lever_scale_m: float | None = None
     palm_lift_m: float | None = None
 
     def __post_init__(self) -> None:
         from ..errors import ConfigError
 
         if self.distance_scale_m <= 0 or self.alignment_weight < 0 or self.friction_mu < 0 \
-                or self.antipodal_weight < 0:
+                or self.antipodal_weight < 0 or self.push_weight < 0 \
+                or (self.lever_scale_m is not None and not self.lever_scale_m > 0):
             raise ConfigError("VelvetEnergyConfig: distance_scale_m must be > 0, the weights and mu >= 0")
+
+    @property
+    def inv_lever_scale(self) -> float:
+        """1 / lever_scale_m, 0 without a gravity term."""
+        return 0.0 if self.lever_scale_m is None else 1.0 / self.lever_scale_m
 
     @property
     def cone_rad(self) -> float:
@@ -165,9 +197,32 @@ def distance_field_normals(points: np.ndarray, closest: np.ndarray, face_normals
     return np.where(length > TOUCH_EPSILON_M, direction, face_normals)
 
 
+def gravity_lever(center_of_mass: np.ndarray, closest: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    """(...,) lever (m) of gravity about the grasp axis: the centre of mass's horizontal offset across
+    the axis plus its height above it (0 below), gravity along the object frame's -z.
+
+    Args:
+        center_of_mass: (3,) object frame, metres.
+        closest: (..., C, 3) closest surface points of the contacts.
+        pairs: (P, 2) opposing contact indices; the axis runs through the mean of the pairs'
+            midpoints along the mean of their directions (plus minus minus).
+    """
+    pairs = np.asarray(pairs)
+    qi, qj = closest[..., pairs[:, 0], :], closest[..., pairs[:, 1], :]
+    axis = (qi - qj).sum(axis=-2)
+    length = np.linalg.norm(axis, axis=-1, keepdims=True)
+    u = np.divide(axis, length, out=np.zeros_like(axis), where=length > TOUCH_EPSILON_M)
+    r = np.asarray(center_of_mass, dtype=np.float64) - 0.5 * (qi + qj).mean(axis=-2)
+    r = r - np.einsum("...i,...i->...", r, u)[..., None] * u
+    across = np.abs(r[..., 1] * u[..., 0] - r[..., 0] * u[..., 1])
+    lever = across + np.maximum(r[..., 2], 0.0)
+    return np.where(length[..., 0] > TOUCH_EPSILON_M, lever, 0.0)
+
+
 def velvet_energy(contacts: np.ndarray, normals: np.ndarray,
                   closest_points_and_normals: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
-                  pairs: np.ndarray, *, config: VelvetEnergyConfig = VelvetEnergyConfig()) -> np.ndarray:
+                  pairs: np.ndarray, *, config: VelvetEnergyConfig = VelvetEnergyConfig(),
+                  center_of_mass: np.ndarray | None = None) -> np.ndarray:
     """The velvet energy (:class:`VelvetEnergyConfig`) of a batch of states.
 
     Args:
@@ -175,6 +230,8 @@ def velvet_energy(contacts: np.ndarray, normals: np.ndarray,
         closest_points_and_normals: maps (N, 3) points to their closest surface points and the
             outward unit surface normals there (e.g. :meth:`ObjectGeometry.closest_points_and_normals`).
         pairs: (P, 2) indices of the opposing contacts (plus finger, minus finger).
+        center_of_mass: (3,) the object's centre of mass (object frame) for the gravity term
+            (None: no gravity term).
 
     Returns:
         (...,) energies (dimensionless, >= 0).
@@ -186,4 +243,16 @@ def velvet_energy(contacts: np.ndarray, normals: np.ndarray,
     alignment, dist = contact_energy_terms(contacts, normals, closest)
     energy = (config.alignment_weight * alignment + dist / config.distance_scale_m).sum(axis=-1)
     antipodal = antipodal_terms(closest, surface_normals, np.asarray(pairs), cone_rad=config.cone_rad)
-    return energy + config.antipodal_weight * antipodal.sum(axis=-1)
+    push = push_terms(normals, surface_normals, cone_rad=config.cone_rad)
+    energy = energy + config.antipodal_weight * antipodal.sum(axis=-1) + config.push_weight * push.sum(axis=-1)
+    if center_of_mass is not None and config.lever_scale_m is not None and len(pairs):
+        energy = energy + gravity_lever(center_of_mass, closest, pairs) * config.inv_lever_scale
+    return energy
+
+
+def push_terms(normals: np.ndarray, surface_normals: np.ndarray, *, cone_rad: float) -> np.ndarray:
+    """(..., C) radians by which each contact's normal (..., C, 3) leaves the friction cone of
+    half-angle ``cone_rad`` about the inward surface normal (minus ``surface_normals`` (..., C, 3),
+    unit) at its closest point (see :class:`VelvetEnergyConfig`)."""
+    cos = -np.einsum("...i,...i->...", np.asarray(normals, dtype=np.float64), surface_normals)
+    return np.maximum(np.arccos(np.clip(cos, -1.0, 1.0)) - cone_rad, 0.0)

@@ -173,6 +173,7 @@ class ObjectGeometry:
         vertex_normals: (V, 3) outward unit normals (area-weighted face normals).
         principal_axes: (3, 3) rows = principal directions of the surface, largest spread first.
         centroid: (3,) area-weighted surface centroid.
+        center_of_mass: (3,) centre of mass of the enclosed solid at uniform density, metres.
         support_z_m: height of the table plane (the lowest vertex) or None without a support plane.
         min_width_m: narrowest width (see :func:`min_width_m`).
         sdf_origin / sdf_voxel_m / sdf_values: signed-distance grid (negative inside), (nx, ny, nz)
@@ -189,6 +190,7 @@ class ObjectGeometry:
     vertex_normals: np.ndarray
     principal_axes: np.ndarray
     centroid: np.ndarray
+    center_of_mass: np.ndarray
     support_z_m: float | None
     min_width_m: float
     sdf_origin: np.ndarray
@@ -440,7 +442,8 @@ def prepare_object(mesh: Mesh, *, name: str = "object",
     sdf = np.where(inside, -distance, distance)
     support = float(repaired.vertices[:, 2].min()) if config.support_plane else None
     return ObjectGeometry(name=name, mesh=repaired, repairs=repairs, vertex_normals=normals,
-                          principal_axes=axes, centroid=centroid, support_z_m=support,
+                          principal_axes=axes, centroid=centroid,
+                          center_of_mass=np.asarray(tm.center_mass, dtype=np.float64), support_z_m=support,
                           min_width_m=min_width_m(repaired.vertices), sdf_origin=lo.astype(np.float64),
                           sdf_voxel_m=float(voxel), sdf_values=np.ascontiguousarray(sdf, dtype=np.float64),
                           nthreads=nthreads, source_faces=source_faces,

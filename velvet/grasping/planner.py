@@ -341,7 +341,7 @@ def energy_of_contacts(geometry: ObjectGeometry, points: np.ndarray, normals: np
     """(...,) exact energies (``config.energy``) of (..., C, 3) object-frame contacts and normals."""
     if config.energy == "velvet":
         return velvet_energy(points, normals, geometry.closest_points_and_normals, pairs,
-                             config=config.velvet_energy)
+                             config=config.velvet_energy, center_of_mass=geometry.center_of_mass)
     return contact_energy(points, normals, geometry.closest_points, distance_scale_m=config.distance_scale_m)
 
 
@@ -406,7 +406,7 @@ class GraspProblem:
             grid_velvet_energy(T, alpha, signs, q, joints, self._contact_normals, self.pairs[:, 0].copy(),
                                self.pairs[:, 1].copy(), g.sdf_values, g.sdf_origin, 1.0 / g.sdf_voxel_m,
                                1.0 / v.distance_scale_m, v.alignment_weight, v.cone_rad, v.antipodal_weight,
-                               TOUCH_EPSILON_M, out)
+                               v.push_weight, g.center_of_mass, v.inv_lever_scale, TOUCH_EPSILON_M, out)
         else:
             grid_contact_energy(T, alpha, signs, q, joints, self._contact_normals, g.sdf_values, g.sdf_origin,
                                 1.0 / g.sdf_voxel_m, 1.0 / self.config.distance_scale_m, TOUCH_EPSILON_M, out)
