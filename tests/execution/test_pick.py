@@ -89,7 +89,10 @@ def _run(database, seed: int) -> dict:
 
 
 def test_a_seeded_pick_is_deterministic_and_a_recognition_miss_is_reported(database):
-    first, second = _run(database, 5), _run(database, 5)
+    # Seed 2: a table whose flat box is retrieved at the second attempt (the box's pinch grasps hold only
+    # now and then in simulation: with the physics of b456546, seeds 1, 3 and 4 dropped it twice, 2 and 6
+    # retrieved it; the assertions below are about determinism and the reported miss, not the seed).
+    first, second = _run(database, 2), _run(database, 2)
     assert first["report"] == second["report"]
     np.testing.assert_array_equal(first["q"], second["q"])
     report = first["report"]
