@@ -152,6 +152,8 @@ def test_velvet_clear_clears_a_small_table_the_same_in_two_processes(database, t
     assert report["camera_appearance"] == {"box_flat": "synthetic generator texture",
                                            "box_tall": "synthetic generator texture"}
     assert report["look_pose"]["step_back_m"] > 0 and report["look_pose"]["nearest_depth_m"] >= 0.55
+    # the convex decompositions are kept beside the database for the next run
+    assert len(list((database.parent / f"{database.name}.convex").glob("convex_*.npz"))) == 2
 
 
 def test_poses_that_differ_in_their_last_bits_snap_to_one():

@@ -10,6 +10,7 @@ import json
 import logging
 import math
 import os
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +29,9 @@ REPORT_FORMAT = 1
 
 def add_execution_options(parser: argparse.ArgumentParser) -> None:
     """Options shared by ``velvet pick`` and ``velvet clear``."""
-    parser.add_argument("--db", type=Path, required=True, metavar="DB", help="the model database file")
+    parser.add_argument("--db", type=Path, required=True, metavar="DB",
+                        help="the model database file (the objects' convex decompositions are kept in DB.convex/ "
+                             "beside it, when its folder is writable)")
     parser.add_argument("--seed", type=int, default=0,
                         help="random seed of the table, the sensor noise, IK restarts and planning (default: 0)")
     parser.add_argument("--no-pull-in", action="store_true", help="close and squeeze without the belts' pull-in")
@@ -85,6 +88,14 @@ def pick_config(args: argparse.Namespace):
                       pose_noise_rad=math.radians(args.pose_noise[1]))
 
 
+def decomposition_cache(db_path: Path) -> str | None:
+    """The folder beside the database where the objects' convex decompositions are kept between runs
+    (``<DB>.convex/``; coacd needed 92 s for a scanned ball's 49 parts at load ~6), or None (memory only)
+    when the database's folder is not writable."""
+    folder = db_path.resolve().parent
+    return str(folder / f"{db_path.name}.convex") if os.access(folder, os.W_OK) else None
+
+
 def read_scene(path: Path, db) -> list[tuple[str, np.ndarray]]:
     """[(name, T_world_object)] of a SCENE file (objects standing as stored on the table)."""
     from ..execution.scene import CellConfig
@@ -119,13 +130,14 @@ def execute(args: argparse.Namespace, recorder: Recorder, *, command: str, on_ta
     write the report, print the summary. Exit status 0 when everything asked for was placed, else 1."""
     from ..db import ModelDatabase
     from ..execution.pick import ClearConfig, load_table_objects, open_session
+    from ..execution.config import ObjectConfig
     from ..execution.scene import CellConfig, seeded_table
 
     check_execution_arguments(args)
     report_path = args.report or args.db.with_name(f"{args.db.name}.{command}.json")
     check_outputs({"--report": report_path}, db=args.db, with_config=True)
     config = pick_config(args)
-    cell_config = CellConfig()
+    cell_config = CellConfig(objects=replace(ObjectConfig(), cache_dir=decomposition_cache(args.db)))
     rng = np.random.default_rng(args.seed)
     with ModelDatabase.open(args.db, create=False, readonly=True) as db:
         if scene is not None:
