@@ -164,7 +164,8 @@ def main() -> int:
                 log.info("%s table %d: %s", variant, seed, tables[-1]["found"])
             recall = {name: sum(name in t["found"] for t in tables) / len(tables) for name in names}
             errors = [f["error_m"] for t in tables for f in t["found"].values()]
-            results[variant] = {"recall": recall, "median_error_m": float(np.median(errors)) if errors else None,
+            results[variant] = {"loadavg_after": list(os.getloadavg()),  # look times compare within one run only
+                                "recall": recall, "median_error_m": float(np.median(errors)) if errors else None,
                                 "false_detections": sum(t["false_detections"] for t in tables),
                                 "median_look_wall_s": float(np.median([t["look_wall_s"] for t in tables])),
                                 "tables": tables}
