@@ -144,6 +144,32 @@ def test_pull_in_draws_a_squeezed_box_towards_the_palm_and_stops_on_a_sensor_cri
     assert result.success
 
 
+def test_pull_in_on_an_object_that_cannot_move_stops_for_lack_of_progress():
+    # A fixed box between the fingertips: the belts slide on it (their friction is below the belt
+    # motors' force, so they never stall) and the fingers can neither open nor wrap.
+    with SimWorld(WorldConfig(gravity_mps2=0.0), table=False) as world:
+        gripper, _ = _gripper_at(world, 0.5)
+        box = _fixed_box(world, (0.03, 0.02, 0.02), (0.0, MODEL.joint_y_m + 0.115, 1.0))
+        assert gripper.close().contact
+        travel_before = gripper.belt_travel_m
+        pulled = gripper.pull_in(object_body=box)
+        slid = np.abs(gripper.belt_travel_m - travel_before).max()
+    assert pulled.stop_reason == "no progress"
+    # it stops one progress window after the start (sampled every belt_stall_period_s)
+    assert CONFIG.pull_in_progress_window_s <= pulled.duration_s <= \
+        CONFIG.pull_in_progress_window_s + 2 * CONFIG.belt_stall_period_s
+    assert slid > 0.5 * CONFIG.belt_speed_mps * CONFIG.pull_in_progress_window_s  # the belts ran meanwhile
+
+
+def test_belt_resets_beyond_the_belt_overhang_are_refused():
+    from velvet.errors import ConfigError
+
+    with SimWorld(table=False) as world:
+        with pytest.raises(ConfigError, match="belt_overhang_m"):
+            add_floating_gripper(world, np.eye(4), 0.5,
+                                 config=GripperSimConfig(belt_reset_m=2.5 * MODEL.belt_overhang_m))
+
+
 def test_sticky_belts_hold_and_slippy_belts_let_the_object_slide():
     """A squeezed box pushed along the fingers by a constant force: held belts stop it, free ones do not."""
     alpha = 1.0
