@@ -663,9 +663,15 @@ class PickSession:
         self._plan_seed = (self._plan_seed * 1103515245 + 12345) % (2**31 - 1)
         return self._plan_seed
 
+    def _measured_q(self) -> np.ndarray:
+        """The arm's joint state clipped into its joint limits: pybullet's limits are soft, and an arm
+        pushed against a stop (a grasp blocked on the table) sits a little beyond it, which plan_motion
+        refuses (it stopped a 20-table evaluation: joint 4 at -2.0944 rad, its -120 deg stop)."""
+        return np.clip(self.arm.joint_positions(), self.arm.config.lower, self.arm.config.upper)
+
     def _plan_and_follow(self, checker: CollisionChecker, q_goal: np.ndarray):
         t0 = time.perf_counter()
-        plan = plan_motion(checker, self.arm.joint_positions(), q_goal, seed=self._plan_seed_next(),
+        plan = plan_motion(checker, self._measured_q(), q_goal, seed=self._plan_seed_next(),
                            config=self.config.motion)
         self.timings["planning"] += time.perf_counter() - t0
         if plan.success:
@@ -757,7 +763,7 @@ class PickSession:
     def feasible(self, name: str, body: int | None, candidate: Candidate, rank: int):
         """(plan to the pre-grasp, approach path) or a Rejection."""
         c = self.config
-        q_now = self.arm.joint_positions()
+        q_now = self._measured_q()
         T_pre = candidate.T_world_gripper @ make_transform(None, [0.0, -c.pregrasp_distance_m, 0.0])
         touch = [self.cell.table_id] + ([body] if body is not None else [])
 
