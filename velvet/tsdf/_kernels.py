@@ -458,3 +458,33 @@ def gauss_newton_terms(sdf, weight, points, R, t, origin, voxel_size, min_weight
     if n:
         centroid /= n
     return H, b, cost, n, centroid
+
+
+@njit(cache=True)
+def subset_faces(faces, keep_face, n_vertices):
+    """Faces ``keep_face`` (F,) bool of ``faces`` (F, 3), renumbered onto the vertices they use.
+
+    Returns ``(used (V,) bool, faces (K, 3))``: the vertices some kept face uses, and the kept faces
+    indexing ``vertices[used]`` (same integer type as ``faces``).
+    """
+    used = np.zeros(n_vertices, dtype=np.bool_)
+    n_keep = 0
+    for f in range(faces.shape[0]):
+        if keep_face[f]:
+            n_keep += 1
+            for c in range(3):
+                used[faces[f, c]] = True
+    remap = np.full(n_vertices, -1, dtype=np.int64)
+    k = 0
+    for v in range(n_vertices):
+        if used[v]:
+            remap[v] = k
+            k += 1
+    out = np.empty((n_keep, 3), dtype=faces.dtype)
+    j = 0
+    for f in range(faces.shape[0]):
+        if keep_face[f]:
+            for c in range(3):
+                out[j, c] = remap[faces[f, c]]
+            j += 1
+    return used, out

@@ -12,6 +12,7 @@ import numpy as np
 from numba import njit
 
 from ..mesh import Mesh
+from ._kernels import subset_faces
 
 log = logging.getLogger(__name__)
 
@@ -207,34 +208,8 @@ def _component_stats(faces, labels, vertices, n_components):
     return sizes, lo, hi
 
 
-@njit(cache=True)
-def _subset_faces(faces, keep_face, n_vertices):
-    """(V,) bool: vertex used by a kept face, and the kept faces renumbered onto the used vertices."""
-    used = np.zeros(n_vertices, dtype=np.bool_)
-    n_keep = 0
-    for f in range(faces.shape[0]):
-        if keep_face[f]:
-            n_keep += 1
-            for c in range(3):
-                used[faces[f, c]] = True
-    remap = np.full(n_vertices, -1, dtype=np.int64)
-    k = 0
-    for v in range(n_vertices):
-        if used[v]:
-            remap[v] = k
-            k += 1
-    out = np.empty((n_keep, 3), dtype=np.int64)
-    j = 0
-    for f in range(faces.shape[0]):
-        if keep_face[f]:
-            for c in range(3):
-                out[j, c] = remap[faces[f, c]]
-            j += 1
-    return used, out
-
-
 def _subset(mesh: Mesh, face_keep: np.ndarray) -> Mesh:
-    used, faces = _subset_faces(mesh.faces, np.ascontiguousarray(face_keep, dtype=np.bool_), len(mesh.vertices))
+    used, faces = subset_faces(mesh.faces, np.ascontiguousarray(face_keep, dtype=np.bool_), len(mesh.vertices))
     colors = None if mesh.vertex_colors is None else mesh.vertex_colors[used]
     return Mesh(mesh.vertices[used], faces, colors)
 

@@ -21,7 +21,7 @@ import numpy as np
 from numba import njit, prange
 
 from ..mesh import Mesh
-from ._kernels import CACHE, PARALLEL
+from ._kernels import CACHE, PARALLEL, subset_faces
 
 __all__ = ["marching_tetrahedra", "EDGE_DIRECTIONS"]
 
@@ -301,31 +301,6 @@ def _emit_triangles(tets, tri_count, tri_lo_dir, corners, mask, base, blocks, bl
     return faces
 
 
-@njit(cache=True)
-def _compact(faces, n_vertices):
-    """Drop vertices no face uses (edges whose tetrahedra all touch unobserved samples)."""
-    used = np.zeros(n_vertices, dtype=np.bool_)
-    n_used = 0
-    for f in range(faces.shape[0]):
-        for v in range(3):
-            if not used[faces[f, v]]:
-                used[faces[f, v]] = True
-                n_used += 1
-    if n_used == n_vertices:
-        return faces, np.arange(n_vertices)
-    remap = np.full(n_vertices, -1, dtype=np.int64)
-    n = 0
-    for v in range(n_vertices):
-        if used[v]:
-            remap[v] = n
-            n += 1
-    out = np.empty_like(faces)
-    for f in range(faces.shape[0]):
-        for v in range(3):
-            out[f, v] = remap[faces[f, v]]
-    return out, remap
-
-
 def marching_tetrahedra(sdf: np.ndarray, *, weight: np.ndarray | None = None, min_weight: float = 0.0,
                         voxel_size: float = 1.0, origin=(0.0, 0.0, 0.0), color: np.ndarray | None = None
                         ) -> Mesh:
@@ -361,8 +336,8 @@ def marching_tetrahedra(sdf: np.ndarray, *, weight: np.ndarray | None = None, mi
     n_faces = int(tcounts.sum())
     faces = _emit_triangles(_TETS, _TRI_COUNT, _TRI_LO_DIR, _CORNERS, mask, base, blocks, BLOCK, tstart, n_faces,
                             cubes, bits, ncubes, _POPCOUNT)
-    faces, remap = _compact(faces, n_vertices)
-    keep = remap >= 0
+    # drop vertices no face uses (edges whose tetrahedra all touch unobserved samples)
+    keep, faces = subset_faces(faces, np.ones(len(faces), dtype=np.bool_), n_vertices)
     if not keep.all():
         positions = positions[keep]
         edge_of = edge_of[keep]
