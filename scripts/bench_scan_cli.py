@@ -58,8 +58,7 @@ def main() -> int:
         report = json.loads((work / f"{args.object}.scan.json").read_text())
         runs.append({"wall_s": round(wall, 3), "load_before": load_before, "load_after": os.getloadavg(),
                      "stages_s": {key: round(value, 3) for key, value in report["metrics"]["timings_s"].items()},
-                     "faces": report["metrics"]["mesh"].get("faces") if isinstance(report["metrics"].get("mesh"),
-                                                                                 dict) else None})
+                     "faces": report["metrics"]["mesh"]["faces"]})
         print(f"run {k}: {wall:.2f} s wall at load {load_before[0]:.2f}", flush=True)
     walls = [r["wall_s"] for r in runs]
     out = {"object": args.object, "views": len(list((work / recording / "color").iterdir())), "runs": runs,

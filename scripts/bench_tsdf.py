@@ -290,6 +290,12 @@ def _stats_s(values) -> dict:
     return {"median": float(np.median(v)), "min": float(v.min()), "n": int(len(v))}
 
 
+def _write_results(out: Path, results: dict) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=2) + "\n")
+    print(f"wrote {out}")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dataset", type=Path, default=None, help="a `velvet synth scan` recording (default: make one)")
@@ -306,9 +312,7 @@ def main() -> int:
             results = json.loads(args.out.read_text()) if args.out.exists() else {}
             results["scene_fusion"] = _scene_fusion(work) | {"load_average_1_5_15_at_start": start_load,
                                                              "load_average_1_5_15_at_end": list(os.getloadavg())}
-            args.out.parent.mkdir(parents=True, exist_ok=True)
-            args.out.write_text(json.dumps(results, indent=2) + "\n")
-            print(f"wrote {args.out}")
+            _write_results(args.out, results)
         finally:
             shutil.rmtree(work, ignore_errors=True)
         return 0
@@ -405,9 +409,7 @@ def main() -> int:
         if SCENE.exists():
             results["scene_fusion"] = _scene_fusion(work)
         results["load_average_1_5_15_at_end"] = list(os.getloadavg())
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(results, indent=2) + "\n")
-        print(f"wrote {args.out}")
+        _write_results(args.out, results)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return 0
