@@ -306,24 +306,31 @@ def depth_noise_statistics(corners_px: np.ndarray, length_m: float, depth_m: np.
             predicted = 1.0 / (rays @ p)
         residual = np.where(valid, (z - predicted) / sigma, 0.0)
         r = residual[keep]
-        scale = MAD_TO_SIGMA * float(np.median(np.abs(r - np.median(r))))
+        scale = MAD_TO_SIGMA * _median(np.abs(r - _median(r)))
         if not np.isfinite(scale) or scale <= 0:
             return None
         keep = valid & np.isfinite(residual) & (np.abs(residual) <= NOISE_GATE_SIGMAS * scale)
     e = np.where(keep, residual, 0.0).reshape(n, n)
     k = keep.reshape(n, n)
     b = max(NOISE_MIN_BLOCK_SIDE, n // NOISE_BLOCKS_PER_SIDE)
-    sum_block_sq = sum_sq = 0.0
-    for i in range(0, n - b + 1, b):
-        for j in range(0, n - b + 1, b):
-            if k[i:i + b, j:j + b].sum() < 0.5 * b * b:
-                continue
-            block = e[i:i + b, j:j + b]
-            sum_block_sq += float(block.sum()) ** 2
-            sum_sq += float(np.sum(block ** 2))
+    m = n // b  # whole b x b blocks per side; a remainder strip is left out
+    blocks = e[:m * b, :m * b].reshape(m, b, m, b)
+    used = k[:m * b, :m * b].reshape(m, b, m, b).sum(axis=(1, 3)) >= 0.5 * b * b  # mostly valid blocks
+    sum_block_sq = float(np.sum(blocks.sum(axis=(1, 3))[used] ** 2))
+    sum_sq = float(np.sum((blocks ** 2).sum(axis=(1, 3))[used]))
     if sum_sq <= 0:
         return None
     return scale ** 2, sum_block_sq, sum_sq
+
+
+def _median(x: np.ndarray) -> float:
+    """Median of a non-empty 1-D array (np.median's result; its per-call overhead was most of the
+    noise statistics' time on marker-sized samples)."""
+    half = len(x) // 2
+    if len(x) % 2:
+        return float(np.partition(x, half)[half])
+    part = np.partition(x, (half - 1, half))
+    return 0.5 * float(part[half - 1] + part[half])
 
 
 def estimate_depth_noise(observations: Sequence) -> DepthNoiseEstimate | None:

@@ -365,7 +365,10 @@ def calibrated_observations(dataset, *, config: AcquisitionConfig = AcquisitionC
         report["depth_correction"] = None if correction is None else correction.to_dict()
     if correction is None and final_config is config and first_config is config:
         return CalibratedObservations(first, config, None, noise, report)
-    second = reobserve(dataset, first, config=final_config, depth_correction=correction)
+    # the noise statistics are estimated from the first pass only: the second pass does not compute
+    # them again (on a 60-view scan that was ~1 s of unused work)
+    second = reobserve(dataset, first, config=replace(final_config, estimate_depth_noise=False),
+                       depth_correction=correction)
     return CalibratedObservations(second, final_config, correction, noise, report)
 
 

@@ -97,11 +97,19 @@ def _config(args) -> TSDFConfig:
 
 
 def _versions() -> dict:
-    import numba
-    import open3d
+    # from the installed metadata: importing open3d only for its version took 0.7 s of every scan
+    from importlib.metadata import PackageNotFoundError, version
 
-    return {"velvet": __version__, "numpy": np.__version__, "numba": numba.__version__, "open3d": open3d.__version__,
-            "python": platform.python_version()}
+    def installed(*distributions: str) -> str | None:
+        for distribution in distributions:
+            try:
+                return version(distribution)
+            except PackageNotFoundError:
+                continue
+        return None
+
+    return {"velvet": __version__, "numpy": np.__version__, "numba": installed("numba"),
+            "open3d": installed("open3d", "open3d-cpu"), "python": platform.python_version()}
 
 
 def synthetic_model_alignment(dataset, *, reference_id: int, T_world_object: np.ndarray):
