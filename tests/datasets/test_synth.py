@@ -262,6 +262,18 @@ def test_projector_shadow_beside_a_box_has_the_structured_light_width():
     assert abs(columns.size - expected_px) <= 1.0, (columns.size, expected_px)
 
 
+def test_object_dimensions_can_be_overridden_and_bad_ones_are_refused():
+    mesh, _ = make_object("drum", dimensions={"radius_m": 0.11})
+    low, high = mesh.bounds()
+    hoop_proud = 0.4 * object_dimensions("drum")["hoop_m"]  # the hoops stand out of the shell
+    assert np.allclose((high - low)[:2], 2 * (0.11 + hoop_proud), atol=1e-9)
+    assert high[2] == pytest.approx(object_dimensions("drum")["height_m"], abs=1e-9)
+    with pytest.raises(ValueError, match="radius_belly_m"):  # names the parameters that exist
+        make_object("drum", dimensions={"radius_belly_m": 0.05})
+    with pytest.raises(ValueError, match="positive"):
+        make_object("ball", dimensions={"radius_m": -0.01})
+
+
 @pytest.mark.parametrize("name", object_names())
 def test_objects_have_stated_size_and_textures_with_features(name):
     mesh, texture = make_object(name)

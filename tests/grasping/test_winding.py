@@ -35,9 +35,14 @@ def _tm(mesh: Mesh) -> trimesh.Trimesh:
     return trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
 
 
+#: The 5-litre party keg the single-ray failures above were found on (the built-in keg was that size
+#: until it was made graspable by the Velvet Fingers, see velvet.datasets.synth.objects).
+PARTY_KEG_DIMENSIONS = {"radius_rim_m": 0.080, "radius_belly_m": 0.088, "height_m": 0.25}
+
+
 @pytest.fixture(scope="module")
 def keg():
-    mesh, _ = make_object("keg")
+    mesh, _ = make_object("keg", dimensions=PARTY_KEG_DIMENSIONS)
     return mesh
 
 

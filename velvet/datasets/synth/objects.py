@@ -4,18 +4,31 @@ Every object frame has its origin at the centre of the object's base on the tabl
 object stands on the table top (z = 0) at ``T_world_object = translation (x, y, 0) @ yaw``.
 
 The paper names the objects only (two boxes, a beer barrel, a ball, a drum); the dimensions here
-are chosen to be typical of such objects and to fit the Velvet Fingers' ~0.30 m opening:
+are chosen to be typical of such objects and to fit the Velvet Fingers' hand (VF2 numbers in
+../shared/NOTES.md). Its widest pinch whose contacts face each other is ~14 cm: straight fingers at
+opening alpha press their tips at 90 deg - alpha to the object, and beyond the friction angle (38.7
+deg at the simulated belt-object mu 0.8) the squeeze pushes the object out of the hand, which puts
+the fingertips' gap at <= ~13-17 cm; the distal phalanges bend only when the proximal ones are
+blocked, and an object much wider than the proximal phalanges (7 cm each) cannot be enveloped.
+The paper's gripper retrieved all five of its objects, so each one's graspable width is within that:
 
 =========  ==================================================================================
 name       shape, metres
 =========  ==================================================================================
 box_tall   cereal-type box 0.16 (x) x 0.06 (y) x 0.22 (z)
 box_flat   tea/shoe-type box 0.20 x 0.12 x 0.08
-keg        5-litre party keg: barrel of revolution, radius 0.080 at the rims (z = 0.012 and
-           0.238) bulging to 0.088 at mid height, height 0.25, 6 mm rim rings
+keg        small beer barrel: barrel of revolution, radius 0.056 at the rims (z = 0.012 and
+           0.188) bulging to 0.062 at mid height, height 0.20, 6 mm rim rings
 ball       ball of diameter 0.14 (radius 0.07), resting on its lowest point
-drum       toy drum: cylinder radius 0.11, height 0.14, with 8 mm hoops at top and bottom
+drum       hand drum: cylinder radius 0.055, height 0.14, with 8 mm hoops at top and bottom
+           (3.2 mm proud of the shell)
 =========  ==================================================================================
+
+Until 2026-12-24 the keg was a 5-litre party keg (radius 0.080-0.088, height 0.25) and the drum a
+toy drum of radius 0.11 and height 0.14. Neither was graspable by this hand: in simulation none of
+their planned pinch or envelope grasps held (docs/results/eval_grasps.json of that date), with
+every pinch splayed at the friction angle; the smaller ones hold (pinch with pull-in 9 of the 10
+best each). ``make_object(name, dimensions={...})`` still builds any size.
 
 Textures look like printed packaging (labels, bands, text, bar codes, logos) so that ORB/SIFT find
 keypoints; each object's texture is generated from a fixed seed, so it is the same in every run.
@@ -54,9 +67,9 @@ _REVOLVE_STEPS = 128
 _DIMENSIONS = {
     "box_tall": {"shape": "box", "size_m": (0.16, 0.06, 0.22)},
     "box_flat": {"shape": "box", "size_m": (0.20, 0.12, 0.08)},
-    "keg": {"shape": "keg", "radius_rim_m": 0.080, "radius_belly_m": 0.088, "height_m": 0.25, "rim_m": 0.006},
+    "keg": {"shape": "keg", "radius_rim_m": 0.056, "radius_belly_m": 0.062, "height_m": 0.20, "rim_m": 0.006},
     "ball": {"shape": "ball", "radius_m": 0.07},
-    "drum": {"shape": "drum", "radius_m": 0.11, "height_m": 0.14, "hoop_m": 0.008},
+    "drum": {"shape": "drum", "radius_m": 0.055, "height_m": 0.14, "hoop_m": 0.008},
 }
 
 _PALETTES = {
@@ -408,11 +421,24 @@ def _ball_texture(rng, palette):
     return side
 
 
-def make_object(name: str) -> tuple[Mesh, Texture]:
+def make_object(name: str, *, dimensions: dict | None = None) -> tuple[Mesh, Texture]:
     """Build object ``name`` (see :func:`object_names`): a metric mesh in its own frame (base centre on
-    the table, z up) with vertex colours, and its :class:`Texture` (per-face corner texture coordinates)."""
+    the table, z up) with vertex colours, and its :class:`Texture` (per-face corner texture coordinates).
+
+    ``dimensions`` overrides some of the parameters (metres) :func:`object_dimensions` lists, e.g.
+    ``make_object("keg", dimensions={"radius_belly_m": 0.088})``; the texture stays the same.
+    """
     _check_name(name)
     d = _DIMENSIONS[name]
+    if dimensions:
+        unknown = sorted(set(dimensions) - set(d) | ({"shape"} & set(dimensions)))
+        if unknown:
+            raise ValueError(f"dimensions: {unknown} cannot be set for {name!r}; its parameters are "
+                             f"{sorted(k for k in d if k != 'shape')}")
+        d = {**d, **dimensions}
+        sizes = np.ravel([v for k, v in d.items() if k != "shape"]).astype(float)
+        if not np.all(np.isfinite(sizes) & (sizes > 0)):
+            raise ValueError(f"dimensions: every size must be a positive number of metres, got {dimensions}")
     rng = np.random.default_rng(_seed_of(name))
     palette = _PALETTES[name]
     if d["shape"] == "box":

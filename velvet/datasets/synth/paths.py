@@ -44,7 +44,8 @@ class HemispherePathConfig:
 
     Attributes:
         distance_m: (min, max) camera distance from the object centre, metres (from 0.65 m the nearest
-            surface of the largest object, the 0.11 m-radius drum, stays beyond the sensor's 0.5 m minimum).
+            surface of the widest object, the flat box with corners 0.12 m from its centre, stays beyond
+            the sensor's 0.5 m minimum).
         elevation_deg: (min, max) elevation above the table plane; the path spirals between them.
         roll_deg: maximum roll (either way).
         turns: revolutions around the object.
