@@ -10,6 +10,10 @@ velvet.execution.pick under three conditions on the same seeds:
 - ``pull_in_noise``: pinch grasps with pull-in, the executor's grasp pose moved by 1 cm and turned by 5 deg;
 - ``no_pull_in_noise``: the same perturbation without pull-in.
 
+With ``--verify`` every pinch grasp is first tested in simulation (velvet.execution.grasp_outcome, as
+`velvet plan --verify` does) and the outcome stored with it; the executor's default ranking then tries the
+grasps that held first (PickConfig.verified_grasps="prefer").
+
 Writes docs/results/eval_execution.json: per condition the objects retrieved (fraction), attempts per
 object, drops, every rejected grasp's reason counted; one pick's wall time with its per-stage breakdown
 (the median pick); simulated time against wall time; the load average. ``--quick`` runs 2 tables, the
@@ -80,6 +84,28 @@ def build_database(path: Path, *, grasps: int, views: int, seed: int) -> dict:
             info[name] = {"grasps": len(result.grasps), "plan_s": round(t_plan, 2),
                           "train_s": round(time.perf_counter() - t0, 2), "reasons": list(result.reasons)}
             log.info("%s: %s", name, info[name])
+    return info
+
+
+def verify_database(path: Path) -> dict:
+    """Store the simulated closing-and-lift outcome (velvet.execution.grasp_outcome, the test `velvet plan
+    --verify` runs) with every pinch grasp that has none; the executor then tries the ones that held first
+    (PickConfig.verified_grasps="prefer"). Returns {object: {tested, held, seconds}}."""
+    from velvet.execution.grasp_test import grasp_outcome
+
+    info = {}
+    with ModelDatabase.open(path) as db:
+        for name in object_names():
+            mesh = db.get_object(name).mesh
+            todo = [g for g in db.grasps(name, flavour="pinch") if g.outcome is None]
+            t0 = time.perf_counter()
+            outcomes = {g.id: grasp_outcome(mesh, g.T_object_gripper, g.alpha_rad, name=name, seed=g.id).to_dict()
+                        for g in todo}
+            if outcomes:
+                db.set_grasp_outcomes(name, outcomes)
+            held = sum(bool(g.outcome and g.outcome.get("success")) for g in db.grasps(name, flavour="pinch"))
+            info[name] = {"tested": len(outcomes), "held": held, "seconds": round(time.perf_counter() - t0, 1)}
+            log.info("verified %s: %s", name, info[name])
     return info
 
 
@@ -170,6 +196,10 @@ def main() -> int:
     parser.add_argument("--grasps", type=int, default=GRASPS_PER_OBJECT, help="pinch grasps planned per object")
     parser.add_argument("--out", type=Path, default=ROOT / "docs/results/eval_execution.json")
     parser.add_argument("--conditions", default="pull_in,pull_in_noise,no_pull_in_noise")
+    parser.add_argument("--verify", action="store_true",
+                        help="test every pinch grasp in simulation first and store the outcomes: the executor then "
+                             "tries the grasps that held first (use its own --work: the outcomes stay in that "
+                             "database)")
     parser.add_argument("--outcomes-only", type=int, default=None, metavar="K",
                         help="only run the grasp-outcome baseline on K pinch grasps per object (into the work folder; "
                              "the next evaluation run includes it)")
@@ -183,6 +213,7 @@ def main() -> int:
     load_start = os.getloadavg()
     started = time.perf_counter()
     built = build_database(db_path, grasps=args.grasps, views=TRAINING_VIEWS, seed=0)
+    verified = verify_database(db_path) if args.verify else None
     if args.outcomes_only is not None:
         atomic_write_json(args.work / "outcomes.json", {"per_object": args.outcomes_only, "loadavg": os.getloadavg(),
                                                         "objects": outcome_baseline(db_path, args.outcomes_only)})
@@ -211,7 +242,7 @@ def main() -> int:
                                                                                   else "partial"),
         "tables": tables, "objects_per_table": args.objects_per_table, "grasps_per_object": args.grasps,
         "training_views": TRAINING_VIEWS, "noise": {"m": NOISE_M, "deg": math.degrees(NOISE_RAD)},
-        "database_built": built, "results": results,
+        "database_built": built, "verified_grasps": verified, "results": results,
         "grasp_outcome_baseline": json.loads((args.work / "outcomes.json").read_text())
         if (args.work / "outcomes.json").exists() else None,
         "runs": runs,

@@ -40,6 +40,11 @@ def add_execution_options(parser: argparse.ArgumentParser) -> None:
                              "(random directions per grasp; default: 0 0)")
     parser.add_argument("--flavor", "--flavour", choices=("pinch", "envelope"), default=None, dest="flavour",
                         help="use only grasps of this flavour (default: all stored grasps)")
+    parser.add_argument("--verified", choices=("prefer", "only", "ignore"), default="prefer",
+                        help="grasps that `velvet plan --verify` tested in simulation: prefer = those that held "
+                             "first, untested next, failed last (the paper's ranking within each; without stored "
+                             "outcomes it is the paper's ranking); only = just those that held; ignore = the "
+                             "paper's ranking (default: prefer)")
     parser.add_argument("--max-looks", type=int, default=None, help="stop after this many looks")
     parser.add_argument("--gui", action="store_true", help="show a pybullet window (needs a display)")
     parser.add_argument("--report", type=Path, default=None, metavar="FILE.json",
@@ -84,8 +89,8 @@ def check_execution_arguments(args: argparse.Namespace) -> None:
 def pick_config(args: argparse.Namespace):
     from ..execution.pick import PickConfig
 
-    return PickConfig(pull_in=not args.no_pull_in, flavour=args.flavour, pose_noise_m=args.pose_noise[0] / 1000.0,
-                      pose_noise_rad=math.radians(args.pose_noise[1]))
+    return PickConfig(pull_in=not args.no_pull_in, flavour=args.flavour, verified_grasps=args.verified,
+                      pose_noise_m=args.pose_noise[0] / 1000.0, pose_noise_rad=math.radians(args.pose_noise[1]))
 
 
 def decomposition_cache(db_path: Path) -> str | None:

@@ -52,7 +52,7 @@ import numpy as np
 
 from ..errors import ConfigError, VelvetError
 from ..geometry import from_rotvec, invert, look_at, make_transform, rotation_angle
-from ..grasping.ranking import ranking_scores
+from ..grasping.ranking import execution_order, ranking_scores
 from ..viz import NullRecorder, Recorder
 from .arm import RobotLogger
 from .config import BeltMode
@@ -98,6 +98,10 @@ class PickError(VelvetError):
     """The pick or clear run cannot start for this input (no grasps, no feature model, nothing to place)."""
 
 
+#: PickConfig.verified_grasps choices.
+VERIFIED_GRASPS = ("prefer", "only", "ignore")
+
+
 @dataclass(frozen=True)
 class PickConfig:
     """One pick: look, recognise, rank, plan, grasp, verify, bin.
@@ -105,6 +109,10 @@ class PickConfig:
     Attributes:
         pull_in: run the pull-in after contact (the paper's strategy).
         flavour: use only grasps of this flavour (``"pinch"`` / ``"envelope"``), None: all.
+        verified_grasps: how the simulated outcomes ``velvet plan --verify`` stores with grasps enter the
+            ranking: ``"prefer"`` (grasps that held first, then untested ones, those that failed last; the
+            paper's score orders each group, so without stored outcomes this is the paper's ranking),
+            ``"only"`` (only grasps that held) or ``"ignore"`` (the paper's ranking whatever is stored).
         max_candidates: grasps tried per object per look, in ranked order (an unreachable one is refused in
             ~1 ms by the reach test, one in collision costs an IK search of ~0.1-0.3 s).
         pose_noise_m / pose_noise_rad: the executor's grasp pose is perturbed by exactly this much (a
@@ -143,6 +151,7 @@ class PickConfig:
 
     pull_in: bool = True
     flavour: str | None = None
+    verified_grasps: str = "prefer"
     max_candidates: int = 30
     pose_noise_m: float = 0.0
     pose_noise_rad: float = 0.0
@@ -170,6 +179,8 @@ class PickConfig:
     def __post_init__(self) -> None:
         if self.flavour not in (None, "pinch", "envelope"):
             raise ConfigError(f"PickConfig.flavour: {self.flavour!r} is not pinch, envelope or None")
+        if self.verified_grasps not in VERIFIED_GRASPS:
+            raise ConfigError(f"PickConfig.verified_grasps: {self.verified_grasps!r} is not one of {VERIFIED_GRASPS}")
         if self.max_candidates < 1:
             raise ConfigError(f"PickConfig.max_candidates must be >= 1, got {self.max_candidates}")
         for name in ("pose_noise_m", "pose_noise_rad", "approach_opening_margin_rad", "lift_m", "hold_s", "release_s",
@@ -210,6 +221,8 @@ class ObjectData:
         T_object_gripper: (N, 4, 4) the grasps' gripper poses in the object frame.
         alpha_rad / energy: (N,) opening angles and energies.
         flavours: (N,) flavour of each grasp.
+        verified: (N,) int8 simulated outcome stored with each grasp (``velvet plan --verify``): 1 held,
+            -1 failed, 0 never tested (all 0 when no grasp carries an outcome).
     """
 
     name: str
@@ -218,6 +231,11 @@ class ObjectData:
     alpha_rad: np.ndarray
     energy: np.ndarray
     flavours: tuple[str, ...]
+    verified: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.verified is None:
+            object.__setattr__(self, "verified", np.zeros(len(self.grasp_ids), dtype=np.int8))
 
     @classmethod
     def from_db(cls, db, name: str, *, flavour: str | None = None) -> "ObjectData":
@@ -228,9 +246,11 @@ class ObjectData:
             raise PickError(f"{db.path}: object {name!r} has no {which}; plan them with "
                             f"`velvet plan --db {db.path} --object {name}`"
                             + (f" --flavor {flavour}" if flavour else ""))
+        verified = np.array([0 if g.outcome is None else (1 if g.outcome.get("success") else -1) for g in grasps],
+                            dtype=np.int8)
         return cls(name, np.array([g.id for g in grasps]), np.stack([g.T_object_gripper for g in grasps]),
                    np.array([g.alpha_rad for g in grasps]), np.array([g.energy for g in grasps]),
-                   tuple(g.flavour for g in grasps))
+                   tuple(g.flavour for g in grasps), verified)
 
 
 @dataclass(frozen=True)
@@ -727,7 +747,8 @@ class PickSession:
 
     # -- ranking ---------------------------------------------------------------------------------
     def rank(self, name: str, T_world_object: np.ndarray) -> list[Candidate]:
-        """The object's stored grasps in the detected pose, twins folded, ranked by the paper's score."""
+        """The object's stored grasps in the detected pose, twins folded, ranked by the paper's score
+        (within the groups ``PickConfig.verified_grasps`` makes of the stored simulated outcomes)."""
         t0 = time.perf_counter()
         data = self.objects[name]
         R_current = self._current_R()
@@ -739,8 +760,8 @@ class PickSession:
             twin.append(not np.array_equal(first, T))
         chosen = np.array(chosen)
         scores = ranking_scores(data.energy, chosen, R_current)
-        order = np.argsort(scores, kind="stable")[: self.config.max_candidates]
         c = self.config
+        order = execution_order(scores, data.verified, verified_grasps=c.verified_grasps)[: c.max_candidates]
         alpha_open = self.arm.config.gripper.alpha_min_rad
         candidates = [Candidate(int(i), int(data.grasp_ids[i]),
                                 perturb_pose(chosen[i], distance_m=c.pose_noise_m, angle_rad=c.pose_noise_rad,
@@ -1028,7 +1049,8 @@ def open_session(db, names: Sequence[str], poses: Sequence[np.ndarray], *, confi
     """A cell with the database objects ``names`` at ``poses`` and a session on it (close ``session.cell``).
 
     Checks before anything is simulated: every object has grasps (of ``config.flavour``; else PickError
-    saying ``velvet plan``) and a feature model (else RecognitionError saying ``velvet train``). A mesh that
+    saying ``velvet plan``; with ``verified_grasps="only"`` one verified to hold, else PickError saying
+    ``velvet plan --verify``) and a feature model (else RecognitionError saying ``velvet train``). A mesh that
     cannot be simulated raises ObjectModelError naming the object.
     """
     from ..recognition import ModelLibrary, load_models
@@ -1036,6 +1058,12 @@ def open_session(db, names: Sequence[str], poses: Sequence[np.ndarray], *, confi
 
     names = list(names)
     objects = {name: ObjectData.from_db(db, name, flavour=config.flavour) for name in names}
+    if config.verified_grasps == "only":
+        unverified = [name for name, data in objects.items() if not np.any(data.verified > 0)]
+        if unverified:
+            raise PickError(f"{db.path}: no grasp of {unverified} is verified to hold, and only verified grasps are "
+                            f"to be used; verify them with `velvet plan --db {db.path} --object NAME --verify N` "
+                            "(N: the best N per flavour are tested in simulation) or rank all grasps (prefer)")
     library = ModelLibrary.build(load_models(db, names)) if names else None
     table_objects = load_table_objects(db, names) if table_objects is None else table_objects
     cell = build_cell(cell_config or CellConfig(), gui=gui)

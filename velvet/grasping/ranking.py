@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["ranking_scores", "rank_grasps"]
+__all__ = ["ranking_scores", "rank_grasps", "execution_order"]
 
 
 def ranking_scores(energies: np.ndarray, R_world_target: np.ndarray, R_world_current: np.ndarray) -> np.ndarray:
@@ -42,3 +42,26 @@ def ranking_scores(energies: np.ndarray, R_world_target: np.ndarray, R_world_cur
 def rank_grasps(energies: np.ndarray, R_world_target: np.ndarray, R_world_current: np.ndarray) -> np.ndarray:
     """(N,) indices of the grasps in execution order (ascending score; ties keep input order)."""
     return np.argsort(ranking_scores(energies, R_world_target, R_world_current), kind="stable")
+
+
+def execution_order(scores: np.ndarray, verified: np.ndarray, *, verified_grasps: str = "prefer") -> np.ndarray:
+    """Indices of the grasps in execution order, with the simulated outcomes stored with them.
+
+    Args:
+        scores: (N,) :func:`ranking_scores`.
+        verified: (N,) outcome of the simulated closing-and-lift test (``velvet plan --verify``): 1 held,
+            -1 failed, 0 never tested.
+        verified_grasps: ``"prefer"``: held, then untested, then failed, each group by ascending score
+            (all untested: :func:`rank_grasps`' order); ``"only"``: the held ones by score;
+            ``"ignore"``: by score alone.
+    """
+    scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+    verified = np.asarray(verified).reshape(-1)
+    if len(verified) != len(scores):
+        raise ValueError(f"execution_order: {len(verified)} verification outcomes for {len(scores)} scores")
+    if verified_grasps == "ignore":
+        return np.argsort(scores, kind="stable")
+    if verified_grasps not in ("prefer", "only"):
+        raise ValueError(f"verified_grasps: {verified_grasps!r} is not prefer, only or ignore")
+    order = np.lexsort((scores, -np.sign(verified)))  # the last key is the primary one; lexsort is stable
+    return order[verified[order] > 0] if verified_grasps == "only" else order
