@@ -340,3 +340,32 @@ def test_the_wrist_camera_renders_the_full_resolution_scan_mesh_when_the_databas
         mesh, _, what = camera_appearance(db, "scanned")
         assert mesh is None and what.startswith("stored mesh")
         assert "SHA-256 differs" in caplog.text
+
+
+def test_the_carry_drops_beside_the_table_and_keeps_the_grippers_tilt(database):
+    # A side grasp's gripper (approach along world +x, tilted 90 deg from the top-down drop pose) over the
+    # table: the carry's swing of the base joint ends beside the table with the same tilt.
+    from velvet.execution.kinematics import fk_gripper, solve_ik
+
+    with ModelDatabase.open(database, readonly=True) as db:
+        objects = load_table_objects(db, ["box_flat"])
+        session = open_session(db, ["box_flat"], [_pose(objects[0].mesh, *HIDDEN_XY, 0.0)],
+                               rng=np.random.default_rng(0), table_objects=objects)
+    with session.cell:
+        # columns: the closing axis (gripper x) along world z, the approach (gripper y) along world +x
+        R_side = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R_side, [0.10, 0.05, 0.70 + 0.30]
+        ik = solve_ik(session.arm, T, rng=np.random.default_rng(0), config=session.config.ik)
+        assert ik.success, ik.message
+        swing = session._drop_swing(ik.q)
+        assert swing is not None
+        q = ik.q.copy()
+        q[0] += swing
+        T_drop = session.arm.T_world_base @ fk_gripper(session.arm.config, q)
+        half = 0.5 * np.array(session.world.config.table_size_m[:2])
+        beyond = np.abs(T_drop[:2, 3]) - half
+        assert beyond.max() >= session.config.drop_margin_m - 1e-9, T_drop[:3, 3]
+        # a turn about the vertical base axis: the approach axis keeps its angle to gravity
+        assert T_drop[2, 1] == pytest.approx(T[2, 1], abs=1e-6)
+        assert T_drop[2, 3] == pytest.approx(T[2, 3], abs=1e-3)

@@ -20,8 +20,9 @@ camera, objects) and a model database's objects (meshes, grasps, feature models)
 4. **Execute**: follow the path, approach, close under the current threshold, pull in (triggered
    automatically from the belt and closing currents, velvet.execution.gripper_sim), squeeze, lift 10 cm
    on a straight line, hold 2 s, verify (the object still touches the fingers, is above the table and did
-   not slide in the fingers), carry it over the bin area beside the table and open: it falls off the
-   table. Then look again, until nothing is detected.
+   not slide in the fingers), carry it beside the table (straight up, then a swing of the base joint,
+   which keeps the gripper's tilt against gravity; else a planned path to a top-down drop pose over the
+   bin area) and open: it falls off the table. Then look again, until nothing is detected.
 
 Where the simulation stands in for robot sensors (documented, not perception): the collision checker
 uses the simulated bodies as its obstacle map (a real cell would use the depth image or the detected
@@ -98,6 +99,10 @@ class PickError(VelvetError):
     """The pick or clear run cannot start for this input (no grasps, no feature model, nothing to place)."""
 
 
+#: Bearings of the base joint the carry tries for its drop point: from the bin's, in 10 deg steps away
+#: from the table, up to 150 deg on.
+DROP_BEARING_STEP_RAD = math.radians(10.0)
+DROP_BEARING_STEPS = 16
 #: PickConfig.verified_grasps choices.
 VERIFIED_GRASPS = ("prefer", "only", "ignore")
 
@@ -146,6 +151,8 @@ class PickConfig:
         motion: RRT-Connect settings.
         collision: clearance margins.
         linear_step_m: Cartesian step of the straight approach and lift.
+        drop_margin_m: the carry releases the object where the palm is at least this far beyond the table's
+            edge (the widest paper object's half diagonal, 0.12 m, plus room), see ``PickSession._carry``.
         recognition: recognition settings (None: RecognitionConfig()).
     """
 
@@ -174,6 +181,7 @@ class PickConfig:
     motion: MotionConfig = field(default_factory=MotionConfig)
     collision: CollisionConfig = field(default_factory=CollisionConfig)
     linear_step_m: float = 0.01
+    drop_margin_m: float = 0.15
     recognition: object | None = None
 
     def __post_init__(self) -> None:
@@ -188,8 +196,10 @@ class PickConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"PickConfig.{name} must be a finite number >= 0, got {value}")
-        if not self.pregrasp_distance_m > 0 or not self.linear_step_m > 0 or not self.look_step_m > 0:
-            raise ConfigError("PickConfig: pregrasp_distance_m, linear_step_m and look_step_m must be > 0")
+        if not (self.pregrasp_distance_m > 0 and self.linear_step_m > 0 and self.look_step_m > 0
+                and self.drop_margin_m >= 0):
+            raise ConfigError("PickConfig: pregrasp_distance_m, linear_step_m and look_step_m must be > 0 and "
+                              "drop_margin_m >= 0")
 
 
 @dataclass(frozen=True)
@@ -908,7 +918,7 @@ class PickSession:
             return attempt(False, "slipped", f"slipped {slip_m * 1e3:.0f} mm in the fingers during lift/hold",
                            pull, slip_m)
         carry_checker = self._checker(obstacles=others, attached=[body])
-        plan = self._plan_and_follow(carry_checker, self.q_bin)
+        plan = self._carry(carry_checker)
         if not plan.success:
             self._release()
             return attempt(False, "no_bin_path", "no path to the bin area with the object: " + plan.message,
@@ -923,6 +933,71 @@ class PickSession:
         self._park(body_name)
         return attempt(True, None, f"placed in the bin area (slip {slip_m * 1e3:.1f} mm"
                                    + (f", pull-in stopped: {pull})" if pull else ")"), pull, slip_m)
+
+    def _carry(self, checker: CollisionChecker):
+        """Carry the held object beside the table without turning it against gravity: rise straight up
+        to the drop height, then swing the base joint (a vertical axis: the gripper keeps its tilt) to the
+        first bearing, from the bin's onwards, whose drop point at the gripper's distance from the base
+        lies ``drop_margin_m`` beyond the table's edge. Else a motion plan to the top-down drop pose.
+
+        The top-down drop pose alone turned side pinches so that the object hung from the fingertips
+        along the approach axis, the direction a splayed pinch holds worst: in 20 seeded tables 5 of 21
+        lifted objects fell on the way.
+        """
+        c = self.config
+        q = self._measured_q()
+        T_now = self.arm.T_world_base @ fk_gripper(self.arm.config, q)
+        T_up = T_now.copy()
+        T_up[2, 3] = max(T_now[2, 3], self.T_bin[2, 3])
+        t0 = time.perf_counter()
+        try:
+            rise = linear_move(checker, q, T_up, step_m=c.linear_step_m, ik=c.ik)
+            if not rise.success:
+                return self._carry_top_down(checker, f"no straight rise to the drop height ({rise.message})")
+            q_up = rise.path[-1]
+            swing = self._drop_swing(q_up)
+            if swing is None:
+                return self._carry_top_down(checker, "no bearing of the base joint puts the drop point beside the table")
+            low, high = self.arm.config.joint_lower_rad[0], self.arm.config.joint_upper_rad[0]
+            # the shorter way round, else the longer one where the joint limits allow only that
+            turns = [q_up[0] + swing, q_up[0] + swing - math.copysign(2.0 * math.pi, swing)]
+            reachable = [q1 for q1 in turns if low <= q1 <= high]
+            if not reachable:
+                return self._carry_top_down(checker, "the base joint cannot swing that far")
+            q_drop = q_up.copy()
+            q_drop[0] = reachable[0]
+            with checker.preserved_state():
+                hit = checker.first_collision_on_path(np.array([q_up, q_drop]), max_step_rad=c.motion.recheck_step_rad)
+            if hit is not None:
+                return self._carry_top_down(checker, f"the swing hits: {hit[1].link} / {hit[1].other}")
+        finally:
+            self.timings["planning"] += time.perf_counter() - t0
+        self._follow(np.concatenate([rise.path, q_drop[None]]))
+        return rise
+
+    def _drop_swing(self, q: np.ndarray) -> float | None:
+        """The base-joint rotation (rad) from ``q`` to the first bearing (from the bin's, away from the
+        table in steps) whose drop point lies ``drop_margin_m`` beyond the table's edge, or None."""
+        T = self.arm.T_world_base @ fk_gripper(self.arm.config, q)
+        base = self.arm.T_world_base[:3, 3]
+        offset = T[:2, 3] - base[:2]
+        radius = float(np.hypot(*offset))
+        bearing = math.atan2(offset[1], offset[0])
+        bin_offset = self.T_bin[:2, 3] - base[:2]
+        first = math.atan2(bin_offset[1], bin_offset[0])
+        away = math.copysign(1.0, first - bearing) if first != bearing else 1.0
+        half_x, half_y = 0.5 * self.world.config.table_size_m[0], 0.5 * self.world.config.table_size_m[1]
+        margin = self.config.drop_margin_m
+        for k in range(DROP_BEARING_STEPS):
+            target = first + away * k * DROP_BEARING_STEP_RAD
+            x, y = base[:2] + radius * np.array([math.cos(target), math.sin(target)])
+            if abs(x) > half_x + margin or abs(y) > half_y + margin:
+                return math.atan2(math.sin(target - bearing), math.cos(target - bearing))
+        return None
+
+    def _carry_top_down(self, checker: CollisionChecker, why: str):
+        log.info("carry by a planned path to the top-down drop pose: %s", why)
+        return self._plan_and_follow(checker, self.q_bin)
 
     def _park(self, name: str) -> None:
         """Take a placed object out of the simulation (static, far below)."""
