@@ -153,3 +153,42 @@ def test_gravity_lever_is_the_offset_across_the_axis_plus_the_height_above_it():
     # an offset along the axis and any offset about a vertical axis give no torque
     assert lever([0.04, 0, 0.10], [0, 0, 0.15], [0.02, 0, 0]) == pytest.approx(0.0, abs=1e-12)
     assert lever([0.02, 0.01, 0.10], [0, 0, 0.10], [0, 0, 0.02]) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_width_pairs_are_the_contacts_either_side_of_a_phalanx():
+    from velvet.grasping.planner import width_pairs
+
+    # the envelope's contacts lie on the phalanges' centre lines: no width pairs, no line term
+    assert len(width_pairs(planning_contacts(PlannerConfig(), "envelope"))) == 0
+    for flavour in ("pinch",):
+        contacts = planning_contacts(PlannerConfig(), flavour)
+        pairs = width_pairs(contacts)
+        assert len(pairs) == 2  # one per finger
+        a, b = contacts.points_local[pairs[:, 0]], contacts.points_local[pairs[:, 1]]
+        np.testing.assert_array_equal(contacts.finger_sign[pairs[:, 0]], contacts.finger_sign[pairs[:, 1]])
+        assert np.all(contacts.finger_sign[pairs[:, 0]] != 0)  # palm contacts have no width pair
+        np.testing.assert_allclose(a * [1, 1, -1], b, atol=1e-12)
+        assert np.all(a[:, 2] > 0)
+
+
+def test_line_term_costs_the_difference_between_a_width_pairs_distances(box):
+    geometry, half = box
+    config = VelvetEnergyConfig()
+    # Two contacts 3.5 cm apart across a finger, facing the +x face: flush (both 5 mm off), then
+    # turned so that one is 4 mm and the other 6 mm off. Each alone costs its distance and alignment
+    # the same either way; the line term adds w_l * 2 mm / s for the turned pair only.
+    normal = np.array([-1.0, 0.0, 0.0])
+    flush = np.array([[[half[0] + 0.005, 0.0, -0.0175], [half[0] + 0.005, 0.0, 0.0175]]])
+    turned = np.array([[[half[0] + 0.004, 0.0, -0.0175], [half[0] + 0.006, 0.0, 0.0175]]])
+    normals = np.broadcast_to(normal, flush.shape)
+    no_pairs = np.zeros((0, 2), dtype=np.int64)
+    width = np.array([[1, 0]])
+    e_flush = velvet_energy(flush, normals, geometry.closest_points_and_normals, no_pairs, config=config,
+                            width_pairs=width)
+    e_turned = velvet_energy(turned, normals, geometry.closest_points_and_normals, no_pairs, config=config,
+                             width_pairs=width)
+    e_turned_alone = velvet_energy(turned, normals, geometry.closest_points_and_normals, no_pairs, config=config)
+    np.testing.assert_allclose(e_flush, [2 * 0.005 / config.distance_scale_m], atol=1e-5)
+    np.testing.assert_allclose(e_turned - e_turned_alone, [config.line_weight * 0.002 / config.distance_scale_m],
+                               atol=1e-5)
+    np.testing.assert_allclose(e_turned_alone, e_flush, atol=1e-5)  # the sum of distances cannot tell them apart

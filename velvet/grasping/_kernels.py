@@ -336,18 +336,20 @@ def _antipodal_side(mx, my, mz, ux, uy, uz, cone_rad):  # pragma: no cover - com
 
 
 @numba.njit(cache=True)
-def grid_velvet_energy(T, alpha, signs, q, joints, normals_q, pair_plus, pair_minus, values, origin, inv_voxel,
-                       inv_scale, alignment_weight, cone_rad, antipodal_weight, push_weight, center_of_mass,
-                       inv_lever_scale, touch_epsilon, out):  # pragma: no cover - compiled
+def grid_velvet_energy(T, alpha, signs, q, joints, normals_q, pair_plus, pair_minus, width_a, width_b, values, origin,
+                       inv_voxel, inv_scale, alignment_weight, cone_rad, antipodal_weight, push_weight, line_weight,
+                       center_of_mass, inv_lever_scale, touch_epsilon, out):  # pragma: no cover - compiled
     """The velvet energy (velvet.grasping.energy.velvet_energy) of M states on the signed-distance grid.
 
     Arguments as :func:`grid_contact_energy`, plus ``pair_plus`` / ``pair_minus`` (P,) contact
     indices of the opposing pairs, the alignment weight, the friction cone's half angle (rad) and
     the antipodal and push weights (per radian outside the cone), the object's (3,) centre of mass
-    and 1 / the lever scale (the gravity term; 0 switches it off). Surface normals at the closest
-    points are the grid's normalised gradient (beyond the grid: -o / |o|).
+    and 1 / the lever scale (the gravity term; 0 switches it off), ``width_a`` / ``width_b`` (W,) the
+    width pairs of the line term and its weight. Surface normals at the closest points are the grid's
+    normalised gradient (beyond the grid: -o / |o|).
     """
     n_c = signs.shape[0]
+    dists = np.empty(n_c)
     qx = np.empty(n_c)
     qy = np.empty(n_c)
     qz = np.empty(n_c)
@@ -383,6 +385,7 @@ def grid_velvet_energy(T, alpha, signs, q, joints, normals_q, pair_plus, pair_mi
             qy[k] = y + oy
             qz[k] = z + oz
             dist = np.sqrt(ox * ox + oy * oy + oz * oz)
+            dists[k] = dist
             wx, wy, wz = _normal_to_object(T, m, signs[k], sp, cp, normals_q, k)
             if dist > touch_epsilon:
                 cos = (wx * ox + wy * oy + wz * oz) / dist
@@ -390,6 +393,8 @@ def grid_velvet_energy(T, alpha, signs, q, joints, normals_q, pair_plus, pair_mi
             total += dist * inv_scale
             # the contact pushes along its normal w: within the cone about the inward surface normal
             total += push_weight * _antipodal_side(wx, wy, wz, -mx[k], -my[k], -mz[k], cone_rad)
+        for w in range(width_a.shape[0]):
+            total += line_weight * abs(dists[width_a[w]] - dists[width_b[w]]) * inv_scale
         ax = 0.0
         ay = 0.0
         az = 0.0

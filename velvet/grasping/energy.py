@@ -89,6 +89,7 @@ class VelvetEnergyConfig:
 
         E = sum_c ( w_a (1 - n_c . o_c / |o_c|) + |o_c| / s + w_p max(0, angle(n_c, -m_c) - atan mu) )
             + w_f sum_(i, j) ( max(0, angle(m_i, u_ij) - atan mu) + max(0, angle(m_j, -u_ij) - atan mu) )
+            + w_l sum_(k, l) | |o_k| - |o_l| | / s
             + lever(c, axis) / s_g
 
     (i, j) are the opposing contact pairs (same place on the plus and the minus finger), q their
@@ -104,6 +105,14 @@ class VelvetEnergyConfig:
     beyond atan(mu) the squeeze itself pushes the object out of the hand (measured: the top pinches
     of the flat box, alpha ~ 62 deg, and of the drum, ~ 47 deg, slid out under the lift although
     their surface normals were antipodal).
+
+    The line term sums over the width pairs (k, l): the two contacts at the same place on a phalanx,
+    one either side of its centre line across the belt's width. A phalanx flush with a face or an edge
+    touches it along a line and is equally far from it at both; one turned a few degrees touches it
+    at a corner only, and two corner contacts diagonally across a box let it pivot out of the hand
+    (measured: the flat box's top-down pinches, planned 3-7 deg off its edges, held 0 of 10; the same
+    grasps turned onto its edges held 3 of 3; the sum of distances alone hardly changes with that turn).
+    Only the pinch has width pairs: the envelope's contacts lie on the phalanges' centre lines.
 
     The optional gravity term (:func:`gravity_lever`) weighs where the centre of mass c hangs from the grasp
     axis (through the mean midpoint of the opposing pairs' closest points, along their mean axis),
@@ -123,6 +132,8 @@ class VelvetEnergyConfig:
         push_weight: w_p per radian by which a contact's normal leaves the cone about the inward
             surface normal (see above; 6 like w_f: on the five paper objects, 40 pinches each, the
             10 best held 20 of 50 with it, 18 without).
+        line_weight: w_l, per distance scale of difference between the two contacts of a width pair
+            (4: a 7 cm fingertip turned 3 deg off a box edge, 1.8 mm, adds 1.5; flush adds 0).
         lever_scale_m: s_g, the lever (m) that costs 1 (None, the default: no gravity term). Tried
             at 1 cm (a keg pinched 3.4 cm below its centre of mass adds 3.4) on the five paper
             objects, 40 grasps per flavour, the 10 best tested: it held fewer (pinch 17 of 50
@@ -139,6 +150,7 @@ class VelvetEnergyConfig:
     friction_mu: float = 0.5
     antipodal_weight: float = 6.0
     push_weight: float = 6.0
+    line_weight: float = 4.0
     lever_scale_m: float | None = None
     palm_lift_m: float | None = None
 
@@ -146,7 +158,7 @@ class VelvetEnergyConfig:
         from ..errors import ConfigError
 
         if self.distance_scale_m <= 0 or self.alignment_weight < 0 or self.friction_mu < 0 \
-                or self.antipodal_weight < 0 or self.push_weight < 0 \
+                or self.antipodal_weight < 0 or self.push_weight < 0 or self.line_weight < 0 \
                 or (self.lever_scale_m is not None and not self.lever_scale_m > 0):
             raise ConfigError("VelvetEnergyConfig: distance_scale_m must be > 0, the weights and mu >= 0")
 
@@ -222,7 +234,7 @@ def gravity_lever(center_of_mass: np.ndarray, closest: np.ndarray, pairs: np.nda
 def velvet_energy(contacts: np.ndarray, normals: np.ndarray,
                   closest_points_and_normals: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
                   pairs: np.ndarray, *, config: VelvetEnergyConfig = VelvetEnergyConfig(),
-                  center_of_mass: np.ndarray | None = None) -> np.ndarray:
+                  center_of_mass: np.ndarray | None = None, width_pairs: np.ndarray | None = None) -> np.ndarray:
     """The velvet energy (:class:`VelvetEnergyConfig`) of a batch of states.
 
     Args:
@@ -232,6 +244,8 @@ def velvet_energy(contacts: np.ndarray, normals: np.ndarray,
         pairs: (P, 2) indices of the opposing contacts (plus finger, minus finger).
         center_of_mass: (3,) the object's centre of mass (object frame) for the gravity term
             (None: no gravity term).
+        width_pairs: (W, 2) indices of the contacts either side of a phalanx's centre line for the line
+            term (None: no line term; see velvet.grasping.planner.width_pairs).
 
     Returns:
         (...,) energies (dimensionless, >= 0).
@@ -245,6 +259,10 @@ def velvet_energy(contacts: np.ndarray, normals: np.ndarray,
     antipodal = antipodal_terms(closest, surface_normals, np.asarray(pairs), cone_rad=config.cone_rad)
     push = push_terms(normals, surface_normals, cone_rad=config.cone_rad)
     energy = energy + config.antipodal_weight * antipodal.sum(axis=-1) + config.push_weight * push.sum(axis=-1)
+    if width_pairs is not None and len(width_pairs):
+        w = np.asarray(width_pairs)
+        energy = energy + config.line_weight * np.abs(dist[..., w[:, 0]] - dist[..., w[:, 1]]).sum(axis=-1) \
+            / config.distance_scale_m
     if center_of_mass is not None and config.lever_scale_m is not None and len(pairs):
         energy = energy + gravity_lever(center_of_mass, closest, pairs) * config.inv_lever_scale
     return energy

@@ -336,12 +336,27 @@ def opposing_pairs(contacts: ContactSet) -> np.ndarray:
     return np.array(pairs, dtype=np.int64).reshape(-1, 2)
 
 
+def width_pairs(contacts: ContactSet) -> np.ndarray:
+    """(W, 2) indices of finger contacts at the same place on a phalanx either side of its centre line
+    (finger-local z negated), for the velvet energy's line term; palm contacts have none."""
+    pairs = []
+    local = contacts.points_local
+    for i in np.flatnonzero((contacts.finger_sign != 0) & (local[:, 2] > 0)):
+        same = np.flatnonzero(contacts.finger_sign == contacts.finger_sign[i])
+        target = local[i] * np.array([1.0, 1.0, -1.0])
+        j = same[np.argmin(np.linalg.norm(local[same] - target, axis=1))]
+        if np.linalg.norm(local[j] - target) < 1e-9:
+            pairs.append((i, j))
+    return np.array(pairs, dtype=np.int64).reshape(-1, 2)
+
+
 def energy_of_contacts(geometry: ObjectGeometry, points: np.ndarray, normals: np.ndarray, pairs: np.ndarray,
-                       config: PlannerConfig) -> np.ndarray:
-    """(...,) exact energies (``config.energy``) of (..., C, 3) object-frame contacts and normals."""
+                       config: PlannerConfig, *, widths: np.ndarray | None = None) -> np.ndarray:
+    """(...,) exact energies (``config.energy``) of (..., C, 3) object-frame contacts and normals
+    (``widths``: the contacts' :func:`width_pairs` for the velvet energy's line term)."""
     if config.energy == "velvet":
         return velvet_energy(points, normals, geometry.closest_points_and_normals, pairs,
-                             config=config.velvet_energy, center_of_mass=geometry.center_of_mass)
+                             config=config.velvet_energy, center_of_mass=geometry.center_of_mass, width_pairs=widths)
     return contact_energy(points, normals, geometry.closest_points, distance_scale_m=config.distance_scale_m)
 
 
@@ -359,6 +374,7 @@ class GraspProblem:
         self.model = config.gripper
         self.contacts: ContactSet = planning_contacts(config, flavour)
         self.pairs = opposing_pairs(self.contacts)
+        self.widths = width_pairs(self.contacts)
         tol = config.collision_tolerance_m
         self._samples = surface_samples(
             config.gripper, spacing_m=config.legality_spacing_m, palm_spacing_m=config.palm_legality_spacing_m,
@@ -404,9 +420,10 @@ class GraspProblem:
         if self.config.energy == "velvet":
             v = self.config.velvet_energy
             grid_velvet_energy(T, alpha, signs, q, joints, self._contact_normals, self.pairs[:, 0].copy(),
-                               self.pairs[:, 1].copy(), g.sdf_values, g.sdf_origin, 1.0 / g.sdf_voxel_m,
-                               1.0 / v.distance_scale_m, v.alignment_weight, v.cone_rad, v.antipodal_weight,
-                               v.push_weight, g.center_of_mass, v.inv_lever_scale, TOUCH_EPSILON_M, out)
+                               self.pairs[:, 1].copy(), self.widths[:, 0].copy(), self.widths[:, 1].copy(),
+                               g.sdf_values, g.sdf_origin, 1.0 / g.sdf_voxel_m, 1.0 / v.distance_scale_m,
+                               v.alignment_weight, v.cone_rad, v.antipodal_weight, v.push_weight, v.line_weight,
+                               g.center_of_mass, v.inv_lever_scale, TOUCH_EPSILON_M, out)
         else:
             grid_contact_energy(T, alpha, signs, q, joints, self._contact_normals, g.sdf_values, g.sdf_origin,
                                 1.0 / g.sdf_voxel_m, 1.0 / self.config.distance_scale_m, TOUCH_EPSILON_M, out)
@@ -419,7 +436,7 @@ class GraspProblem:
     def exact_energy(self, states: np.ndarray, chains: np.ndarray) -> np.ndarray:
         """(M,) energies (``config.energy``) with exact closest points (open3d RaycastingScene)."""
         p, n = self.contacts_object(states, chains)
-        return energy_of_contacts(self.geometry, p, n, self.pairs, self.config)
+        return energy_of_contacts(self.geometry, p, n, self.pairs, self.config, widths=self.widths)
 
     def legal(self, states: np.ndarray, chains: np.ndarray) -> np.ndarray:
         """(M,) bool: no collision-box surface sample is deeper than the tolerance inside the object
