@@ -887,8 +887,11 @@ class PickSession:
             return attempt(False, "no_contact", "the fingers stalled without touching the object", pull)
         T_gripper_object = invert(g.T_world_gripper()) @ obj.pose()
         others = self._bodies(without=[body])
-        # the straight lift may graze a neighbour the object stands (or was pushed) next to; the carry may not
-        lift_checker = self._checker(obstacles=others, attached=[body], attached_may_touch=others)
+        # the straight lift may graze a neighbour the object stands (or was pushed) next to, and the closed
+        # fingers may rest on the table it rises from (9 of 24 refused lifts in 20 tables started touching it);
+        # the carry may not
+        lift_checker = self._checker(obstacles=others, attached=[body], attached_may_touch=others,
+                                     gripper_may_touch=[self.cell.table_id])
         T_now = self.arm.T_world_base @ fk_gripper(self.arm.config, self.arm.joint_positions())
         T_up = T_now.copy()
         T_up[2, 3] += c.lift_m
