@@ -90,7 +90,8 @@ def build_database(path: Path, *, grasps: int, views: int, seed: int) -> dict:
 def verify_database(path: Path) -> dict:
     """Store the simulated closing-and-lift outcome (velvet.execution.grasp_outcome, the test `velvet plan
     --verify` runs) with every pinch grasp that has none; the executor then tries the ones that held first
-    (PickConfig.verified_grasps="prefer"). Returns {object: {tested, held, seconds}}."""
+    (PickConfig.verified_grasps="prefer"). Returns {object: {tested, held, tested_now, seconds}}: grasps with a
+    stored outcome, those that held, and how many were tested by this call (a reused database has them)."""
     from velvet.execution.grasp_test import grasp_outcome
 
     info = {}
@@ -103,8 +104,9 @@ def verify_database(path: Path) -> dict:
                         for g in todo}
             if outcomes:
                 db.set_grasp_outcomes(name, outcomes)
-            held = sum(bool(g.outcome and g.outcome.get("success")) for g in db.grasps(name, flavour="pinch"))
-            info[name] = {"tested": len(outcomes), "held": held, "seconds": round(time.perf_counter() - t0, 1)}
+            stored = [g.outcome for g in db.grasps(name, flavour="pinch") if g.outcome is not None]
+            info[name] = {"tested": len(stored), "held": sum(bool(o.get("success")) for o in stored),
+                          "tested_now": len(outcomes), "seconds": round(time.perf_counter() - t0, 1)}
             log.info("verified %s: %s", name, info[name])
     return info
 
