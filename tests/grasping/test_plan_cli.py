@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 import trimesh
 
 from velvet.cli import main
@@ -65,6 +66,28 @@ def test_plan_all_objects_in_a_process_pool_matches_serial(tmp_path):
     for name in pooled:
         assert len(pooled[name]) == len(serial[name]) > 0
         assert all(np.array_equal(a, b) for a, b in zip(pooled[name], serial[name]))
+
+
+@pytest.mark.slow
+def test_plan_on_a_dask_cluster_matches_serial(tmp_path):
+    pytest.importorskip("distributed", reason="the cluster extra is not installed")
+    db_path = tmp_path / "models.db"
+    _database(db_path)
+    args = ["plan", "--db", str(db_path), "--object", "small_box", "--flavor", "pinch", "--count", "3", *FAST]
+    stored = []
+    for extra in (["--cluster", "local:1"], ["--workers", "1"]):
+        assert main([*args, *extra, "--report", str(tmp_path / "plan.json")]) == 0
+        with ModelDatabase.open(db_path, readonly=True) as db:
+            stored.append([g.T_object_gripper for g in db.grasps("small_box")])
+    assert len(stored[0]) == len(stored[1]) > 0
+    assert all(np.array_equal(a, b) for a, b in zip(*stored))
+
+
+def test_a_malformed_cluster_address_is_refused_before_planning(tmp_path, capsys):
+    db_path = tmp_path / "models.db"
+    _database(db_path)
+    assert main(["plan", "--db", str(db_path), "--all", "--cluster", "local:0"]) != 0
+    assert "local:N" in capsys.readouterr().err
 
 
 def test_unknown_object_is_refused_with_the_names_there(tmp_path, capsys):

@@ -62,6 +62,9 @@ def register(subparsers, parents) -> None:
                         help="grasps per object (mixed: split in half; default: %(default)s)")
     parser.add_argument("--workers", type=int, default=1,
                         help="processes planning in parallel (default: %(default)s; one per core at most)")
+    parser.add_argument("--cluster", default=None, metavar="ADDRESS",
+                        help="plan on a Dask cluster instead (tcp://host:8786, or local:N for N processes here), the "
+                             "executor `velvet reproduce` uses; needs `pip install velvet-grasp[cluster]`")
     parser.add_argument("--seed", type=int, default=0, help="random seed (same seed, same grasps)")
     parser.add_argument("--steps", type=int, default=AnnealingConfig.steps,
                         help="annealing steps per chain, the budget (default: %(default)s)")
@@ -178,17 +181,22 @@ def _check_arguments(args: argparse.Namespace) -> None:
     at_least(args.count, "--count", 1, "0 would plan nothing and delete the stored grasps (remove an object's "
              "grasps with `velvet db remove` or re-plan with a positive count)")
     at_least(args.workers, "--workers", 1)
+    if args.cluster is not None:
+        from ..experiments.executor import ExecutorSpec
+
+        ExecutorSpec(workers=args.workers, cluster=args.cluster)  # a malformed address is refused here
     at_least(args.steps, "--steps", 1)
     at_least(args.max_vertices, "--max-vertices", 1, "0 would try no vertex and replace the stored grasps with none")
     at_least(args.verify, "--verify", 0)
     check_seed(args.seed)
 
 
-def _plan_all(tasks: list[tuple], workers: int, parts: dict, failures: dict) -> None:
+def _plan_all(tasks: list[tuple], workers: int, parts: dict, failures: dict, *, cluster: str | None = None) -> None:
     """Run the (name, flavour, args) planning tasks; results into ``parts``, PlanningErrors into ``failures``.
 
     One worker plans in this process, task by task, so the progress bar moves as tasks finish; several
-    plan in a process pool that an interrupt (Ctrl-C, SIGTERM) stops at once, workers included.
+    plan in a process pool that an interrupt (Ctrl-C, SIGTERM) stops at once, workers included; with
+    ``cluster`` the tasks go to a Dask cluster through velvet.experiments.executor (reproduce's executor).
     """
     def record(name: str, future: cf.Future) -> None:
         try:
@@ -197,6 +205,14 @@ def _plan_all(tasks: list[tuple], workers: int, parts: dict, failures: dict) -> 
             failures[name] = str(error)
             log.error("%s", error)
 
+    if cluster is not None:
+        from ..experiments.executor import ExecutorSpec, open_executor
+
+        with open_executor(ExecutorSpec(workers=workers, cluster=cluster)) as executor:
+            futures = {executor.submit(plan_task, *task_args): name for name, flavour, task_args in tasks}
+            for future in track(cf.as_completed(futures), description="planning", total=len(futures), unit="task"):
+                record(futures[future], future)
+        return
     if workers <= 1:
         executor = SerialExecutor()
         for name, flavour, task_args in track(tasks, description="planning", total=len(tasks), unit="task"):
@@ -235,14 +251,14 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
     check_outputs({"--report": report_path}, db=args.db, with_config=True)
     # a flavour that gets no grasp to plan (mixed with --count 1) keeps its stored grasps
     counts = {flavour: n for flavour, n in split_counts(args.flavour, args.count).items() if n > 0}
-    nthreads = 1 if args.workers > 1 else 0
+    nthreads = 1 if args.workers > 1 or args.cluster is not None else 0
     parts: dict[str, list[PlanningResult]] = {name: [] for name in names}
     failures: dict[str, str] = {}
     tasks = [(name, flavour, (name, meshes[name], flavour, n, config, task_seed(args.seed, name, flavour), nthreads))
              for name in names for flavour, n in counts.items()]
     log.info("planning %d %s grasps for %s (%d tasks, %d worker%s)", args.count, args.flavour, ", ".join(names),
              len(tasks), args.workers, "" if args.workers == 1 else "s")
-    _plan_all(tasks, args.workers, parts, failures)
+    _plan_all(tasks, args.workers, parts, failures, cluster=args.cluster)
     results = {}
     for name in names:
         if name in failures:
