@@ -591,6 +591,8 @@ def plan_flavour(geometry: ObjectGeometry, flavour: str, count: int, *, config: 
     alpha0 = config.initial_alpha_rad[FLAVOURS.index(flavour)]
     d0 = gripper_reach_m(model, alpha0) + config.initial_standoff_m
     order = rng.permutation(len(geometry.mesh.vertices))
+    # a vertex of no face with area (YCB's gelatin box has some) has no normal to approach along
+    order = order[np.linalg.norm(geometry.vertex_normals, axis=1)[order] > 0]
     if config.max_vertices is not None:
         order = order[: config.max_vertices]
     lower_off = np.array([-config.distance_half_range_m, -config.roll_half_range_rad,
