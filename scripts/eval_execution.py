@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from velvet.datasets.synth.objects import make_object, object_names
+from velvet.datasets.synth.objects import make_object, object_names, object_symmetries
 from velvet.db import ModelDatabase
 from velvet.fileio import atomic_write_json
 
@@ -68,7 +68,9 @@ def build_database(path: Path, *, grasps: int, views: int, seed: int) -> dict:
                 continue
             mesh, texture = make_object(name)
             if not db.has_object(name):
-                db.add_object(name, mesh, provenance={"source": "scripts/eval_execution.py", "synth_model": name})
+                # with the shape's symmetries: the executor turns grasps about a vertical one (PickConfig.symmetry_turns)
+                db.add_object(name, mesh, provenance={"source": "scripts/eval_execution.py", "synth_model": name},
+                              symmetries=object_symmetries(name).as_dict())
             record = db.get_object(name)
             t0 = time.perf_counter()
             result = plan_grasps(mesh, "pinch", rng=np.random.default_rng([seed, len(name)]), count=grasps, name=name)

@@ -369,3 +369,25 @@ def test_the_carry_drops_beside_the_table_and_keeps_the_grippers_tilt(database):
         # a turn about the vertical base axis: the approach axis keeps its angle to gravity
         assert T_drop[2, 1] == pytest.approx(T[2, 1], abs=1e-6)
         assert T_drop[2, 3] == pytest.approx(T[2, 3], abs=1e-3)
+
+
+def test_upright_symmetries_turn_grasps_about_the_vertical_axis_only():
+    from velvet.datasets.synth.objects import object_symmetries
+    from velvet.execution.pick import upright_symmetry_transforms
+
+    # the drum: 12 turns about z (its half turn about x would put a grasp under the table)
+    drum = upright_symmetry_transforms(object_symmetries("drum"), turns=12)
+    assert len(drum) == 12
+    angles = sorted(math.degrees(math.atan2(T[1, 0], T[0, 0])) % 360 for T in drum)
+    np.testing.assert_allclose(angles, np.arange(0, 360, 30), atol=1e-9)
+    assert all(np.allclose(T[:3, 2], [0, 0, 1]) and np.allclose(T[:3, 3], 0) for T in drum)
+    # a box: the identity and its half turn about z; the ball: one vertical axis of its three
+    box = upright_symmetry_transforms(object_symmetries("box_flat"), turns=12)
+    assert len(box) == 2
+    mesh, _ = make_object("box_flat")
+    turned = mesh.vertices @ box[1][:3, :3].T + box[1][:3, 3]
+    assert cKDTree(mesh.vertices).query(turned)[0].max() < 1e-9  # the shape onto itself
+    assert len(upright_symmetry_transforms(object_symmetries("ball"), turns=12)) == 12
+    assert len(upright_symmetry_transforms(object_symmetries("drum"), turns=1)) == 1
+    with pytest.raises(ValueError, match="turns"):
+        upright_symmetry_transforms(object_symmetries("drum"), turns=0)

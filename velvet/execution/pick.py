@@ -118,6 +118,11 @@ class PickConfig:
             ranking: ``"prefer"`` (grasps that held first, then untested ones, those that failed last; the
             paper's score orders each group, so without stored outcomes this is the paper's ranking),
             ``"only"`` (only grasps that held) or ``"ignore"`` (the paper's ranking whatever is stored).
+        symmetry_turns: each stored grasp is also tried turned about the object's vertical continuous
+            symmetry (a keg, a drum, a ball; stored with the object in the database) in this many even steps
+            of a full turn, and by its upright discrete ones (a box's half turn), see
+            :func:`upright_symmetry_transforms` (1: the stored grasps only). Of a drum's 24 planned pinches
+            the 10 that hold were side grasps the arm reached from almost none of the places on the table.
         max_candidates: grasps tried per object per look, in ranked order (an unreachable one is refused in
             ~1 ms by the reach test, one in collision costs an IK search of ~0.1-0.3 s).
         pose_noise_m / pose_noise_rad: the executor's grasp pose is perturbed by exactly this much (a
@@ -159,6 +164,7 @@ class PickConfig:
     pull_in: bool = True
     flavour: str | None = None
     verified_grasps: str = "prefer"
+    symmetry_turns: int = 12
     max_candidates: int = 30
     pose_noise_m: float = 0.0
     pose_noise_rad: float = 0.0
@@ -189,6 +195,8 @@ class PickConfig:
             raise ConfigError(f"PickConfig.flavour: {self.flavour!r} is not pinch, envelope or None")
         if self.verified_grasps not in VERIFIED_GRASPS:
             raise ConfigError(f"PickConfig.verified_grasps: {self.verified_grasps!r} is not one of {VERIFIED_GRASPS}")
+        if self.symmetry_turns < 1:
+            raise ConfigError(f"PickConfig.symmetry_turns must be >= 1, got {self.symmetry_turns}")
         if self.max_candidates < 1:
             raise ConfigError(f"PickConfig.max_candidates must be >= 1, got {self.max_candidates}")
         for name in ("pose_noise_m", "pose_noise_rad", "approach_opening_margin_rad", "lift_m", "hold_s", "release_s",
@@ -248,8 +256,13 @@ class ObjectData:
             object.__setattr__(self, "verified", np.zeros(len(self.grasp_ids), dtype=np.int8))
 
     @classmethod
-    def from_db(cls, db, name: str, *, flavour: str | None = None) -> "ObjectData":
-        """Raises PickError when the object has no grasps (of ``flavour``), saying how to plan them."""
+    def from_db(cls, db, name: str, *, flavour: str | None = None, symmetry_turns: int = 1) -> "ObjectData":
+        """The object's stored grasps, each also turned by the object's upright symmetries
+        (:func:`upright_symmetry_transforms` with ``symmetry_turns``; the copies keep their grasp's id,
+        energy and outcome). Raises PickError when the object has no grasps (of ``flavour``), saying how
+        to plan them."""
+        from ..datasets.synth.objects import ObjectSymmetries
+
         grasps = db.grasps(name, flavour=flavour)
         if not grasps:
             which = f"{flavour} grasps" if flavour else "grasps"
@@ -258,9 +271,46 @@ class ObjectData:
                             + (f" --flavor {flavour}" if flavour else ""))
         verified = np.array([0 if g.outcome is None else (1 if g.outcome.get("success") else -1) for g in grasps],
                             dtype=np.int8)
-        return cls(name, np.array([g.id for g in grasps]), np.stack([g.T_object_gripper for g in grasps]),
-                   np.array([g.alpha_rad for g in grasps]), np.array([g.energy for g in grasps]),
-                   tuple(g.flavour for g in grasps), verified)
+        symmetries = ObjectSymmetries.from_dict(db.get_object(name).symmetries, source=f"{db.path}: {name}")
+        copies = upright_symmetry_transforms(symmetries, turns=symmetry_turns)
+        T = np.stack([g.T_object_gripper for g in grasps])
+        n = len(copies)
+        return cls(name, np.tile([g.id for g in grasps], n), (copies[:, None] @ T[None]).reshape(-1, 4, 4),
+                   np.tile([g.alpha_rad for g in grasps], n), np.tile([g.energy for g in grasps], n),
+                   tuple(g.flavour for g in grasps) * n, np.tile(verified, n))
+
+
+#: Cosine above which a symmetry axis counts as vertical (the object frame's z, up on the table).
+UPRIGHT_COS = 1.0 - 1e-6
+
+
+def upright_symmetry_transforms(symmetries, *, turns: int) -> np.ndarray:
+    """(K, 4, 4) T_object_object of the object's symmetries that keep it standing as it stands on the
+    table (object frame z up): the identity, the discrete ones that leave z up, and ``turns`` evenly
+    spaced rotations about each vertical continuous axis combined with them. A grasp turned by one of
+    them grasps the same shape in the same way from another side (a drum's side pinch from wherever
+    the arm reaches it); the others would turn it under the table.
+
+    Args:
+        symmetries: velvet.datasets.synth.objects.ObjectSymmetries (metres, object frame).
+        turns: rotations per full turn of a continuous symmetry (1: none).
+    """
+    if turns < 1:
+        raise ValueError(f"turns: must be >= 1, got {turns}")
+    discrete = [np.eye(4)] + [np.asarray(T, dtype=np.float64) for T in symmetries.discrete
+                              if float(np.asarray(T)[2, 2]) > UPRIGHT_COS]
+    out = list(discrete)
+    for axis, offset in symmetries.continuous:
+        axis = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
+        if abs(axis[2]) <= UPRIGHT_COS or turns == 1:
+            continue
+        offset = np.asarray(offset, dtype=np.float64)
+        for k in range(1, turns):
+            R = from_rotvec(axis * (2.0 * math.pi * k / turns))[:3, :3]
+            turn = make_transform(R, offset - R @ offset)  # about the axis through offset
+            out += [turn @ D for D in discrete]
+        break  # a second vertical axis (a sphere lists x, y and z) adds nothing
+    return np.array(out)
 
 
 @dataclass(frozen=True)
@@ -1135,7 +1185,8 @@ def open_session(db, names: Sequence[str], poses: Sequence[np.ndarray], *, confi
     from .scene import CellConfig, build_cell
 
     names = list(names)
-    objects = {name: ObjectData.from_db(db, name, flavour=config.flavour) for name in names}
+    objects = {name: ObjectData.from_db(db, name, flavour=config.flavour, symmetry_turns=config.symmetry_turns)
+               for name in names}
     if config.verified_grasps == "only":
         unverified = [name for name, data in objects.items() if not np.any(data.verified > 0)]
         if unverified:

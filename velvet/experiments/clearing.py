@@ -100,7 +100,9 @@ def clearing_task(task: ClearingTask) -> dict:
 
     started = time.perf_counter()
     rng = np.random.default_rng(task.seed)
-    config = PickConfig(flavour="pinch", pull_in=task.pull_in)
+    # the paper's protocol: its ranking of the stored grasps, none turned by symmetries or reordered by
+    # simulated outcomes (velvet's defaults for both)
+    config = PickConfig(flavour="pinch", pull_in=task.pull_in, verified_grasps="ignore", symmetry_turns=1)
     cell_config = CellConfig(objects=ObjectConfig(cache_dir=task.convex_cache))
     with ModelDatabase.open(task.db, create=False, readonly=True) as db:
         names = list(task.objects)
