@@ -11,7 +11,7 @@ from velvet.errors import ConfigError
 from velvet.execution.arm import GRIPPER_LINK_NAME, ArmConfig, load_robot
 from velvet.execution.kinematics import (HALF_TURN_ABOUT_APPROACH, IKConfig, dh_frames, fk_flange, fk_gripper,
                                          grasp_twins, jacobian_gripper, pose_error, solve_ik, urdf_link_frames,
-                                         wrist_reach_bounds)
+                                         wrist_reach_bounds, wrist_reach_m)
 from velvet.geometry import from_rotvec, rotation_distance
 
 pybullet = pytest.importorskip("pybullet")
@@ -111,6 +111,21 @@ def test_ik_says_when_a_target_is_out_of_reach(arm):
     assert result.seeds == 0  # decided from the reach shell, no search
     near, reach = wrist_reach_bounds(CONFIG)
     assert reach == pytest.approx(0.79) and near == pytest.approx(math.sqrt(0.4**2 + 0.39**2 - 0.4 * 0.39))
+
+
+def test_batched_wrist_reach_is_the_forward_kinematics_wrist_centre_and_decides_like_ik(arm):
+    rng = np.random.default_rng(5)
+    q = rng.uniform(np.array(CONFIG.lower) * 0.9, np.array(CONFIG.upper) * 0.9, (20, 7))
+    T = arm.T_world_base[None] @ fk_gripper(CONFIG, q)
+    # the wrist centre is where joints 5-7 meet: its distance from the shoulder (joint 2's axis) is the
+    # triangle of the upper arm, the forearm and joint 4's bend
+    a, b = CONFIG.upper_arm_m, CONFIG.forearm_m
+    expected = np.sqrt(a * a + b * b + 2 * a * b * np.cos(q[:, 3]))
+    np.testing.assert_allclose(wrist_reach_m(arm, T), expected, atol=1e-9)
+    far = np.eye(4)
+    far[:3, 3] = arm.T_world_base[:3, 3] + (1.5, 0.0, 0.3)
+    assert wrist_reach_m(arm, far) > wrist_reach_bounds(CONFIG)[1]
+    assert solve_ik(arm, far, rng=np.random.default_rng(0)).reason == "out_of_reach"
 
 
 def test_ik_reports_a_pose_inside_the_shell_but_beyond_the_joint_limits(arm):

@@ -152,6 +152,16 @@ def wrist_reach_bounds(config: ArmConfig) -> tuple[float, float]:
     return math.sqrt(a * a + b * b + 2.0 * a * b * math.cos(bend)), a + b
 
 
+def wrist_reach_m(arm, T_world_gripper: np.ndarray) -> np.ndarray:
+    """(...,) shoulder-to-wrist-centre distance (m) for (..., 4, 4) gripper poses: the first test of
+    :func:`solve_ik` (outside :func:`wrist_reach_bounds` no joint solution exists)."""
+    cfg = arm.config
+    T = np.asarray(T_world_gripper, dtype=np.float64)
+    T_base_flange = (invert(arm.T_world_base) @ T) @ invert(cfg.T_flange_gripper)
+    wrist = T_base_flange[..., :3, 3] - cfg.flange_m * T_base_flange[..., :3, 2]
+    return np.linalg.norm(wrist - np.array([0.0, 0.0, cfg.shoulder_height_m]), axis=-1)
+
+
 def grasp_twins(T_world_gripper: np.ndarray, R_world_current: np.ndarray | None = None) -> np.ndarray:
     """(2, 4, 4) a gripper pose and its twin under the gripper's half-turn symmetry about +y.
 
@@ -352,9 +362,7 @@ def solve_ik(arm: LoadedArm, T_world_gripper: np.ndarray, *, rng: np.random.Gene
     T_base_target = invert(arm.T_world_base) @ T_world_gripper
 
     # 1. the wrist centre must lie in the shell the upper arm and forearm can span.
-    T_base_flange = T_base_target @ invert(cfg.T_flange_gripper)
-    wrist = T_base_flange[:3, 3] - cfg.flange_m * T_base_flange[:3, 2]
-    reach = float(np.linalg.norm(wrist - np.array([0.0, 0.0, cfg.shoulder_height_m])))
+    reach = float(wrist_reach_m(arm, T_world_gripper))
     near, far = wrist_reach_bounds(cfg)
     if not near - ik.reach_slack_m <= reach <= far + ik.reach_slack_m:
         return IKResult(None, False, "out_of_reach", math.inf, math.inf, 0, 0, time.perf_counter() - start,

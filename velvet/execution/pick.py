@@ -57,7 +57,7 @@ from ..grasping.ranking import execution_order, ranking_scores
 from ..viz import NullRecorder, Recorder
 from .arm import RobotLogger
 from .config import BeltMode
-from .kinematics import IKConfig, fk_gripper, grasp_twins, solve_ik
+from .kinematics import IKConfig, fk_gripper, grasp_twins, solve_ik, wrist_reach_bounds, wrist_reach_m
 from .motion import CollisionChecker, CollisionConfig, MotionConfig, linear_move, plan_motion, time_path
 from .scene import Cell
 
@@ -821,7 +821,15 @@ class PickSession:
         chosen = np.array(chosen)
         scores = ranking_scores(data.energy, chosen, R_current)
         c = self.config
-        order = execution_order(scores, data.verified, verified_grasps=c.verified_grasps)[: c.max_candidates]
+        order = execution_order(scores, data.verified, verified_grasps=c.verified_grasps)
+        # the candidates whose grasp and pre-grasp the arm can span first (the IK's ~1 us reach test): the
+        # symmetry-turned copies put many out of reach, which a cut at max_candidates would otherwise keep
+        T_pre = chosen[order] @ make_transform(None, [0.0, -c.pregrasp_distance_m, 0.0])
+        near, far = wrist_reach_bounds(self.arm.config)
+        slack = c.ik.reach_slack_m
+        reach = np.stack([wrist_reach_m(self.arm, chosen[order]), wrist_reach_m(self.arm, T_pre)])
+        spanned = np.all((reach >= near - slack) & (reach <= far + slack), axis=0)
+        order = np.concatenate([order[spanned], order[~spanned]])[: c.max_candidates]
         alpha_open = self.arm.config.gripper.alpha_min_rad
         candidates = [Candidate(int(i), int(data.grasp_ids[i]),
                                 perturb_pose(chosen[i], distance_m=c.pose_noise_m, angle_rad=c.pose_noise_rad,
