@@ -156,6 +156,8 @@ class PickConfig:
         motion: RRT-Connect settings.
         collision: clearance margins.
         linear_step_m: Cartesian step of the straight approach and lift.
+        lift_tolerance_m: the straight lift (and the carry's rise) may leave its line by this much (see
+            ``PickSession._lift_ik``).
         drop_margin_m: the carry releases the object where the palm is at least this far beyond the table's
             edge (the widest paper object's half diagonal, 0.12 m, plus room), see ``PickSession._carry``.
         recognition: recognition settings (None: RecognitionConfig()).
@@ -187,6 +189,7 @@ class PickConfig:
     motion: MotionConfig = field(default_factory=MotionConfig)
     collision: CollisionConfig = field(default_factory=CollisionConfig)
     linear_step_m: float = 0.01
+    lift_tolerance_m: float = 0.006
     drop_margin_m: float = 0.15
     recognition: object | None = None
 
@@ -954,7 +957,7 @@ class PickSession:
         T_up = T_now.copy()
         T_up[2, 3] += c.lift_m
         t0 = time.perf_counter()
-        lift = linear_move(lift_checker, self.arm.joint_positions(), T_up, step_m=c.linear_step_m, ik=c.ik)
+        lift = linear_move(lift_checker, self.arm.joint_positions(), T_up, step_m=c.linear_step_m, ik=self._lift_ik())
         self.timings["planning"] += time.perf_counter() - t0
         if not lift.success:
             self._retreat()
@@ -995,6 +998,13 @@ class PickSession:
         return attempt(True, None, f"placed in the bin area (slip {slip_m * 1e3:.1f} mm"
                                    + (f", pull-in stopped: {pull})" if pull else ")"), pull, slip_m)
 
+    def _lift_ik(self) -> IKConfig:
+        """IK tolerances of the straight lift and rise with an object held: the line may bend by
+        ``lift_tolerance_m`` (a grasp's 1 mm is for placing the fingers; of the lifts refused in 20
+        tables 12 had lost the line, 11 of them by 1.2-5.9 mm, near the arm's reach)."""
+        ik = self.config.ik
+        return replace(ik, position_tolerance_m=max(ik.position_tolerance_m, self.config.lift_tolerance_m))
+
     def _carry(self, checker: CollisionChecker):
         """Carry the held object beside the table without turning it against gravity: rise straight up
         to the drop height, then swing the base joint (a vertical axis: the gripper keeps its tilt) to the
@@ -1012,7 +1022,7 @@ class PickSession:
         T_up[2, 3] = max(T_now[2, 3], self.T_bin[2, 3])
         t0 = time.perf_counter()
         try:
-            rise = linear_move(checker, q, T_up, step_m=c.linear_step_m, ik=c.ik)
+            rise = linear_move(checker, q, T_up, step_m=c.linear_step_m, ik=self._lift_ik())
             if not rise.success:
                 return self._carry_top_down(checker, f"no straight rise to the drop height ({rise.message})")
             q_up = rise.path[-1]
