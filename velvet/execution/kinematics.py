@@ -50,6 +50,8 @@ __all__ = [
     "refine_ik",
     "pybullet_ik_once",
     "wrist_reach_bounds",
+    "wrist_reach_m",
+    "in_reach_shell",
     "grasp_twins",
     "HALF_TURN_ABOUT_APPROACH",
 ]
@@ -160,6 +162,14 @@ def wrist_reach_m(arm, T_world_gripper: np.ndarray) -> np.ndarray:
     T_base_flange = (invert(arm.T_world_base) @ T) @ invert(cfg.T_flange_gripper)
     wrist = T_base_flange[..., :3, 3] - cfg.flange_m * T_base_flange[..., :3, 2]
     return np.linalg.norm(wrist - np.array([0.0, 0.0, cfg.shoulder_height_m]), axis=-1)
+
+
+def in_reach_shell(config: ArmConfig, reach_m: np.ndarray, *, slack_m: float) -> np.ndarray:
+    """(...,) bool: wrist reaches ``reach_m`` (:func:`wrist_reach_m`) within the arm's
+    :func:`wrist_reach_bounds` widened by ``slack_m`` (outside it no joint solution exists)."""
+    near, far = wrist_reach_bounds(config)
+    reach_m = np.asarray(reach_m)
+    return (reach_m >= near - slack_m) & (reach_m <= far + slack_m)
 
 
 def grasp_twins(T_world_gripper: np.ndarray, R_world_current: np.ndarray | None = None) -> np.ndarray:
@@ -363,8 +373,8 @@ def solve_ik(arm: LoadedArm, T_world_gripper: np.ndarray, *, rng: np.random.Gene
 
     # 1. the wrist centre must lie in the shell the upper arm and forearm can span.
     reach = float(wrist_reach_m(arm, T_world_gripper))
-    near, far = wrist_reach_bounds(cfg)
-    if not near - ik.reach_slack_m <= reach <= far + ik.reach_slack_m:
+    if not in_reach_shell(cfg, reach, slack_m=ik.reach_slack_m):
+        near, far = wrist_reach_bounds(cfg)
         return IKResult(None, False, "out_of_reach", math.inf, math.inf, 0, 0, time.perf_counter() - start,
                         f"the wrist centre would be {reach:.3f} m from the shoulder; the arm spans "
                         f"{near:.3f}-{far:.3f} m")

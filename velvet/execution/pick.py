@@ -57,7 +57,7 @@ from ..grasping.ranking import execution_order, ranking_scores
 from ..viz import NullRecorder, Recorder
 from .arm import RobotLogger
 from .config import BeltMode
-from .kinematics import IKConfig, fk_gripper, grasp_twins, solve_ik, wrist_reach_bounds, wrist_reach_m
+from .kinematics import IKConfig, fk_gripper, grasp_twins, in_reach_shell, solve_ik, wrist_reach_m
 from .motion import CollisionChecker, CollisionConfig, MotionConfig, linear_move, plan_motion, time_path
 from .scene import Cell
 
@@ -827,11 +827,10 @@ class PickSession:
         order = execution_order(scores, data.verified, verified_grasps=c.verified_grasps)
         # the candidates whose grasp and pre-grasp the arm can span first (the IK's ~1 us reach test): the
         # symmetry-turned copies put many out of reach, which a cut at max_candidates would otherwise keep
-        T_pre = chosen[order] @ make_transform(None, [0.0, -c.pregrasp_distance_m, 0.0])
-        near, far = wrist_reach_bounds(self.arm.config)
-        slack = c.ik.reach_slack_m
-        reach = np.stack([wrist_reach_m(self.arm, chosen[order]), wrist_reach_m(self.arm, T_pre)])
-        spanned = np.all((reach >= near - slack) & (reach <= far + slack), axis=0)
+        T_grasp = chosen[order]
+        T_pre = T_grasp @ make_transform(None, [0.0, -c.pregrasp_distance_m, 0.0])
+        spanned = np.all([in_reach_shell(self.arm.config, wrist_reach_m(self.arm, T), slack_m=c.ik.reach_slack_m)
+                          for T in (T_grasp, T_pre)], axis=0)
         order = np.concatenate([order[spanned], order[~spanned]])[: c.max_candidates]
         alpha_open = self.arm.config.gripper.alpha_min_rad
         candidates = [Candidate(int(i), int(data.grasp_ids[i]),
@@ -1015,36 +1014,43 @@ class PickSession:
         along the approach axis, the direction a splayed pinch holds worst: in 20 seeded tables 5 of 21
         lifted objects fell on the way.
         """
+        t0 = time.perf_counter()
+        rise, path, why = self._swing_carry_path(checker)
+        self.timings["planning"] += time.perf_counter() - t0
+        if path is None:
+            log.info("carry by a planned path to the top-down drop pose: %s", why)
+            return self._plan_and_follow(checker, self.q_bin)
+        self._follow(path)
+        return rise
+
+    def _swing_carry_path(self, checker: CollisionChecker):
+        """(the rise's LinearMove, the joint path rise + swing, None) of :meth:`_carry`, or (None, None, why
+        not)."""
         c = self.config
         q = self._measured_q()
         T_now = self.arm.T_world_base @ fk_gripper(self.arm.config, q)
         T_up = T_now.copy()
         T_up[2, 3] = max(T_now[2, 3], self.T_bin[2, 3])
-        t0 = time.perf_counter()
-        try:
-            rise = linear_move(checker, q, T_up, step_m=c.linear_step_m, ik=self._lift_ik())
-            if not rise.success:
-                return self._carry_top_down(checker, f"no straight rise to the drop height ({rise.message})")
-            q_up = rise.path[-1]
-            swing = self._drop_swing(q_up)
-            if swing is None:
-                return self._carry_top_down(checker, "no bearing of the base joint puts the drop point beside the table")
-            low, high = self.arm.config.joint_lower_rad[0], self.arm.config.joint_upper_rad[0]
-            # the shorter way round, else the longer one where the joint limits allow only that
-            turns = [q_up[0] + swing, q_up[0] + swing - math.copysign(2.0 * math.pi, swing)]
-            reachable = [q1 for q1 in turns if low <= q1 <= high]
-            if not reachable:
-                return self._carry_top_down(checker, "the base joint cannot swing that far")
-            q_drop = q_up.copy()
-            q_drop[0] = reachable[0]
-            with checker.preserved_state():
-                hit = checker.first_collision_on_path(np.array([q_up, q_drop]), max_step_rad=c.motion.recheck_step_rad)
-            if hit is not None:
-                return self._carry_top_down(checker, f"the swing hits: {hit[1].link} / {hit[1].other}")
-        finally:
-            self.timings["planning"] += time.perf_counter() - t0
-        self._follow(np.concatenate([rise.path, q_drop[None]]))
-        return rise
+        rise = linear_move(checker, q, T_up, step_m=c.linear_step_m, ik=self._lift_ik())
+        if not rise.success:
+            return None, None, f"no straight rise to the drop height ({rise.message})"
+        q_up = rise.path[-1]
+        swing = self._drop_swing(q_up)
+        if swing is None:
+            return None, None, "no bearing of the base joint puts the drop point beside the table"
+        low, high = self.arm.config.joint_lower_rad[0], self.arm.config.joint_upper_rad[0]
+        # the shorter way round, else the longer one where the joint limits allow only that
+        turns = [q_up[0] + swing, q_up[0] + swing - math.copysign(2.0 * math.pi, swing)]
+        reachable = [q1 for q1 in turns if low <= q1 <= high]
+        if not reachable:
+            return None, None, "the base joint cannot swing that far"
+        q_drop = q_up.copy()
+        q_drop[0] = reachable[0]
+        with checker.preserved_state():
+            hit = checker.first_collision_on_path(np.array([q_up, q_drop]), max_step_rad=c.motion.recheck_step_rad)
+        if hit is not None:
+            return None, None, f"the swing hits: {hit[1].link} / {hit[1].other}"
+        return rise, np.concatenate([rise.path, q_drop[None]]), None
 
     def _drop_swing(self, q: np.ndarray) -> float | None:
         """The base-joint rotation (rad) from ``q`` to the first bearing (from the bin's, away from the
@@ -1065,10 +1071,6 @@ class PickSession:
             if abs(x) > half_x + margin or abs(y) > half_y + margin:
                 return math.atan2(math.sin(target - bearing), math.cos(target - bearing))
         return None
-
-    def _carry_top_down(self, checker: CollisionChecker, why: str):
-        log.info("carry by a planned path to the top-down drop pose: %s", why)
-        return self._plan_and_follow(checker, self.q_bin)
 
     def _park(self, name: str) -> None:
         """Take a placed object out of the simulation (static, far below)."""
