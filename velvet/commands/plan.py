@@ -205,13 +205,16 @@ def _plan_all(tasks: list[tuple], workers: int, parts: dict, failures: dict, *, 
             failures[name] = str(error)
             log.error("%s", error)
 
+    def collect(executor: cf.Executor) -> None:
+        futures = {executor.submit(plan_task, *task_args): name for name, flavour, task_args in tasks}
+        for future in track(cf.as_completed(futures), description="planning", total=len(futures), unit="task"):
+            record(futures[future], future)
+
     if cluster is not None:
         from ..experiments.executor import ExecutorSpec, open_executor
 
         with open_executor(ExecutorSpec(workers=workers, cluster=cluster)) as executor:
-            futures = {executor.submit(plan_task, *task_args): name for name, flavour, task_args in tasks}
-            for future in track(cf.as_completed(futures), description="planning", total=len(futures), unit="task"):
-                record(futures[future], future)
+            collect(executor)
         return
     if workers <= 1:
         executor = SerialExecutor()
@@ -220,9 +223,7 @@ def _plan_all(tasks: list[tuple], workers: int, parts: dict, failures: dict, *, 
         return
     executor = make_executor(workers)
     try:
-        futures = {executor.submit(plan_task, *task_args): name for name, flavour, task_args in tasks}
-        for future in track(cf.as_completed(futures), description="planning", total=len(futures), unit="task"):
-            record(futures[future], future)
+        collect(executor)
     except BaseException:
         stop_executor(executor)
         raise
