@@ -1062,7 +1062,8 @@ class PickSession:
         bearing = math.atan2(offset[1], offset[0])
         bin_offset = self.T_bin[:2, 3] - base[:2]
         first = math.atan2(bin_offset[1], bin_offset[0])
-        away = math.copysign(1.0, first - bearing) if first != bearing else 1.0
+        # step on in the direction the shorter turn from the gripper to the bin takes
+        away = 1.0 if math.sin(first - bearing) >= 0.0 else -1.0
         half_x, half_y = 0.5 * self.world.config.table_size_m[0], 0.5 * self.world.config.table_size_m[1]
         margin = self.config.drop_margin_m
         for k in range(DROP_BEARING_STEPS):
