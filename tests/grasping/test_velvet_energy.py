@@ -13,7 +13,7 @@ from velvet.errors import ConfigError
 from velvet.grasping.energy import VelvetEnergyConfig, antipodal_terms, velvet_energy
 from velvet.grasping.gripper import contact_set, contacts_gripper
 from velvet.grasping.objects import prepare_object
-from velvet.grasping.planner import PlannerConfig, energy_of_contacts, opposing_pairs, planning_contacts
+from velvet.grasping.planner import PlannerConfig, energy_of_contacts, opposing_pairs, planning_contacts, width_pairs
 from velvet.mesh import Mesh
 
 CONE = VelvetEnergyConfig().cone_rad
@@ -88,8 +88,8 @@ def test_a_squeeze_across_the_box_costs_less_than_fingertips_on_its_top(box):
     alpha_near = alphas[k]
     points, normals, _ = _pinch_contacts_across(half, alpha_near, depth=0.02)
     gap = points[:, 0].max() - half[0]
-    pairs = opposing_pairs(contacts)
-    squeeze = energy_of_contacts(geometry, points[None], normals[None], pairs, config)[0]
+    pairs, widths = opposing_pairs(contacts), width_pairs(contacts)
+    squeeze = energy_of_contacts(geometry, points[None], normals[None], pairs, config, widths=widths)[0]
     # A gap off both faces and antipodal: the distances and the fingertips' tilt against the faces
     # (contact normal (-sin alpha, ...) against o = -x) remain, no friction-cone term.
     v = config.velvet_energy
@@ -98,7 +98,7 @@ def test_a_squeeze_across_the_box_costs_less_than_fingertips_on_its_top(box):
     # Opened wide over the top face: the fingertips rest on it (Eq. 1 likes that, velvet's does not).
     wide = alphas[np.argmin(np.abs(p[:, 0, 0] - 0.025))]
     points, normals, _ = _pinch_contacts_across(half, wide, depth=0.0)
-    top = energy_of_contacts(geometry, points[None], normals[None], pairs, config)[0]
+    top = energy_of_contacts(geometry, points[None], normals[None], pairs, config, widths=widths)[0]
     assert top > squeeze + config.velvet_energy.antipodal_weight * (math.pi / 2 - CONE)
 
 
@@ -156,8 +156,6 @@ def test_gravity_lever_is_the_offset_across_the_axis_plus_the_height_above_it():
 
 
 def test_width_pairs_are_the_contacts_either_side_of_a_phalanx():
-    from velvet.grasping.planner import width_pairs
-
     # the envelope's contacts lie on the phalanges' centre lines: no width pairs, no line term
     assert len(width_pairs(planning_contacts(PlannerConfig(), "envelope"))) == 0
     for flavour in ("pinch",):

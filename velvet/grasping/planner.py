@@ -351,9 +351,12 @@ def width_pairs(contacts: ContactSet) -> np.ndarray:
 
 
 def energy_of_contacts(geometry: ObjectGeometry, points: np.ndarray, normals: np.ndarray, pairs: np.ndarray,
-                       config: PlannerConfig, *, widths: np.ndarray | None = None) -> np.ndarray:
-    """(...,) exact energies (``config.energy``) of (..., C, 3) object-frame contacts and normals
-    (``widths``: the contacts' :func:`width_pairs` for the velvet energy's line term)."""
+                       config: PlannerConfig, *, widths: np.ndarray) -> np.ndarray:
+    """(...,) exact energies (``config.energy``) of (..., C, 3) object-frame contacts and normals.
+
+    ``pairs`` / ``widths``: the contacts' :func:`opposing_pairs` and :func:`width_pairs` (the velvet
+    energy's friction-cone and line terms; both required, so that no caller gets a velvet energy other
+    than the planner's; the paper's energy uses neither)."""
     if config.energy == "velvet":
         return velvet_energy(points, normals, geometry.closest_points_and_normals, pairs,
                              config=config.velvet_energy, center_of_mass=geometry.center_of_mass, width_pairs=widths)
