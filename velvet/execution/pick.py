@@ -133,6 +133,10 @@ class PickConfig:
             opening (the planner's alpha is where the belts touch the object: approaching at it drags the
             fingertips along the object's sides), then close onto it.
         lift_m: lift on a straight line (issue 11: 10 cm).
+        lift_tilts_deg: where the straight vertical lift cannot keep its line (near the arm's reach the
+            IK lost it by 5-10 mm in 15 of 60 keg picks), the lift is tried again along these directions,
+            tilted from the vertical towards the arm's base by these angles (deg), rising ``lift_m`` all
+            the same: drawing the hand in shortens the reach.
         hold_s: hold still after the lift (issue 11: 2 s).
         max_close_s: closing gives up after this (a stall is normally found within ~1.5 s).
         max_slip_m: verification: the object may move at most this relative to the gripper from the end
@@ -173,6 +177,7 @@ class PickConfig:
     pregrasp_distance_m: float = 0.10
     approach_opening_margin_rad: float = 0.35
     lift_m: float = 0.10
+    lift_tilts_deg: tuple[float, ...] = (30.0, 50.0)
     hold_s: float = 2.0
     max_close_s: float = 4.0
     max_slip_m: float = 0.02
@@ -202,6 +207,8 @@ class PickConfig:
             raise ConfigError(f"PickConfig.symmetry_turns must be >= 1, got {self.symmetry_turns}")
         if self.max_candidates < 1:
             raise ConfigError(f"PickConfig.max_candidates must be >= 1, got {self.max_candidates}")
+        if not all(0.0 <= t < 80.0 for t in self.lift_tilts_deg):
+            raise ConfigError(f"PickConfig.lift_tilts_deg: every tilt must lie in [0, 80) deg, got {self.lift_tilts_deg}")
         for name in ("pose_noise_m", "pose_noise_rad", "approach_opening_margin_rad", "lift_m", "hold_s", "release_s",
                      "settle_s", "look_depth_margin_m", "look_max_step_back_m"):
             value = getattr(self, name)
@@ -220,7 +227,9 @@ class ClearConfig:
     Attributes:
         pick: the settings of each pick.
         max_looks: looks before the run stops (a safety bound: each look is followed by one attempt).
-        max_attempts_per_object: attempts on one object before it is left on the table.
+        max_attempts_per_object: picks of one object (executed attempts, and looks where none of its grasps
+            was feasible) before it is left on the table. An object without a feasible grasp is looked at
+            again only after an attempt on another object has changed the table.
     """
 
     pick: PickConfig = field(default_factory=PickConfig)
@@ -446,7 +455,8 @@ class ClearResult:
         timings_s: wall seconds per stage over the run.
         sim_time_s / wall_s: simulated and wall time of the run.
         stop_reason: why the run stopped (``"clear"``: nothing detected; ``"max_looks"``; ``"gave_up"``: every
-            detected object failed ``max_attempts_per_object`` times or had no feasible grasp).
+            detected object failed ``max_attempts_per_object`` times or has had no feasible grasp since the
+            last attempt).
     """
 
     picks: tuple[PickResult, ...]
@@ -952,11 +962,8 @@ class PickSession:
         # the carry may not
         lift_checker = self._checker(obstacles=others, attached=[body], attached_may_touch=others,
                                      gripper_may_touch=[self.cell.table_id])
-        T_now = self.arm.T_world_base @ fk_gripper(self.arm.config, self.arm.joint_positions())
-        T_up = T_now.copy()
-        T_up[2, 3] += c.lift_m
         t0 = time.perf_counter()
-        lift = linear_move(lift_checker, self.arm.joint_positions(), T_up, step_m=c.linear_step_m, ik=self._lift_ik())
+        lift = self._lift(lift_checker)
         self.timings["planning"] += time.perf_counter() - t0
         if not lift.success:
             self._retreat()
@@ -996,6 +1003,27 @@ class PickSession:
         self._park(body_name)
         return attempt(True, None, f"placed in the bin area (slip {slip_m * 1e3:.1f} mm"
                                    + (f", pull-in stopped: {pull})" if pull else ")"), pull, slip_m)
+
+    def _lift(self, checker: CollisionChecker):
+        """The lift's LinearMove: ``lift_m`` straight up, else up and drawn in towards the arm's base along
+        the first of ``lift_tilts_deg`` that keeps its line (the failed vertical one if none does)."""
+        c = self.config
+        q = self.arm.joint_positions()
+        T_now = self.arm.T_world_base @ fk_gripper(self.arm.config, q)
+        inward = self.arm.T_world_base[:2, 3] - T_now[:2, 3]
+        inward = inward / max(float(np.linalg.norm(inward)), 1e-9)
+        first = None
+        for tilt_deg in (0.0,) + tuple(c.lift_tilts_deg):
+            T_up = T_now.copy()
+            T_up[2, 3] += c.lift_m
+            T_up[:2, 3] += c.lift_m * math.tan(math.radians(tilt_deg)) * inward
+            lift = linear_move(checker, q, T_up, step_m=c.linear_step_m, ik=self._lift_ik())
+            if lift.success:
+                if tilt_deg:
+                    log.info("lift tilted %.0f deg towards the base (the vertical one: %s)", tilt_deg, first.message)
+                return lift
+            first = first or lift
+        return first
 
     def _lift_ik(self) -> IKConfig:
         """IK tolerances of the straight lift and rise with an object held: the line may bend by
@@ -1117,6 +1145,9 @@ class PickSession:
         sim0 = self.world.sim_time_s
         picks: list[PickResult] = []
         failures: dict[str, int] = {}
+        # object -> attempts executed on the table when it last had no feasible grasp: it is tried again
+        # once an attempt elsewhere has changed the table (a neighbour taken away frees its grasps)
+        blocked_at: dict[str, int] = {}
         detected: set[str] = set()
         false_detections = []
         looks = 0
@@ -1137,7 +1168,8 @@ class PickSession:
                 detected.add(d.name)
                 if only is not None and d.name != only:
                     continue
-                if failures.get(d.name, 0) < config.max_attempts_per_object:
+                executed = sum(p.attempt is not None for p in picks)
+                if failures.get(d.name, 0) < config.max_attempts_per_object and blocked_at.get(d.name) != executed:
                     choices.append((d, T_world_object))
             if not seen.detections:
                 nothing_to_do = looks == 1
@@ -1154,8 +1186,8 @@ class PickSession:
             picks.append(result)
             if not result.success:
                 failures[detection.name] = failures.get(detection.name, 0) + 1
-                if result.attempt is None:  # nothing feasible from here: this look will not change
-                    failures[detection.name] = config.max_attempts_per_object
+                if result.attempt is None:  # nothing feasible from here until the table changes
+                    blocked_at[detection.name] = sum(p.attempt is not None for p in picks)
             elif only is not None:
                 stop = "clear"
                 break
