@@ -10,8 +10,9 @@ velvet.execution.pick under three conditions on the same seeds:
 - ``pull_in_noise``: pinch grasps with pull-in, the executor's grasp pose moved by 1 cm and turned by 5 deg;
 - ``no_pull_in_noise``: the same perturbation without pull-in.
 
-With ``--verify`` every pinch grasp is first tested in simulation (velvet.execution.grasp_outcome, as
-`velvet plan --verify` does) and the outcome stored with it; the executor's default ranking then tries the
+With ``--verify`` the 24 lowest-energy pinch grasps of each object are first tested in simulation
+(velvet.execution.grasp_outcome with pull-in, as `velvet plan --verify 24` does without it) and the outcomes
+stored with them; the executor's default ranking then tries the
 grasps that held first (PickConfig.verified_grasps="prefer").
 
 Writes docs/results/eval_execution.json: per condition the objects retrieved (fraction), attempts per
@@ -46,8 +47,12 @@ ROOT = Path(__file__).resolve().parents[1]
 #: Tables of the full evaluation (issue 11: at least 20) and of --quick.
 FULL_TABLES = 20
 QUICK_TABLES = 2
-#: Pinch grasps planned per object (the executor tries the ranked ones until one is feasible).
-GRASPS_PER_OBJECT = 24
+#: Pinch grasps planned per object: `velvet plan`'s default (PlannerConfig.grasps_per_flavour). With 24 (the
+#: first 24 the planner found, until 2026-12-24) the flat box had none that held: its best of 400 (E 2.4) are
+#: centred top-down pinches across its width that a 24-grasp run never reaches (best E 6.4).
+GRASPS_PER_OBJECT = 400
+#: --verify tests this many lowest-energy pinch grasps per object (`velvet plan --verify N`).
+VERIFY_PER_OBJECT = 24
 #: Rendered training views per object (the recognition tests' 10 see every side once; more is surer).
 TRAINING_VIEWS = 16
 #: Issue 11's grasp-pose perturbation: 1 cm and 5 deg.
@@ -89,20 +94,25 @@ def build_database(path: Path, *, grasps: int, views: int, seed: int) -> dict:
     return info
 
 
-def verify_database(path: Path) -> dict:
+def verify_database(path: Path, *, per_object: int) -> dict:
     """Store the simulated closing-and-lift outcome (velvet.execution.grasp_outcome, the test `velvet plan
-    --verify` runs) with every pinch grasp that has none; the executor then tries the ones that held first
+    --verify` runs, here with the executor's pull-in) with the ``per_object`` lowest-energy pinch grasps of
+    each object that have none; the executor then tries the ones that held first
     (PickConfig.verified_grasps="prefer"). Returns {object: {tested, held, tested_now, seconds}}: grasps with a
     stored outcome, those that held, and how many were tested by this call (a reused database has them)."""
+    from velvet.execution.config import GraspTestConfig
     from velvet.execution.grasp_test import grasp_outcome
 
+    config = GraspTestConfig(pull_in=True)
     info = {}
     with ModelDatabase.open(path) as db:
         for name in object_names():
             mesh = db.get_object(name).mesh
-            todo = [g for g in db.grasps(name, flavour="pinch") if g.outcome is None]
+            best = sorted(db.grasps(name, flavour="pinch"), key=lambda g: g.energy)[:per_object]
+            todo = [g for g in best if g.outcome is None]
             t0 = time.perf_counter()
-            outcomes = {g.id: grasp_outcome(mesh, g.T_object_gripper, g.alpha_rad, name=name, seed=g.id).to_dict()
+            outcomes = {g.id: grasp_outcome(mesh, g.T_object_gripper, g.alpha_rad, name=name, seed=g.id,
+                                            config=config).to_dict()
                         for g in todo}
             if outcomes:
                 db.set_grasp_outcomes(name, outcomes)
@@ -195,7 +205,7 @@ def main() -> int:
     parser.add_argument("--tables", type=int, default=None, help="number of seeded tables (overrides --quick)")
     parser.add_argument("--objects-per-table", type=int, default=3,
                         help="objects of the five on each table (default: %(default)s; five do not fit reachably)")
-    parser.add_argument("--work", type=Path, default=Path("/tmp/velvet_eval_execution24"),
+    parser.add_argument("--work", type=Path, default=Path("/tmp/velvet_eval_execution"),
                         help="work folder (the database is reused from there)")
     parser.add_argument("--grasps", type=int, default=GRASPS_PER_OBJECT, help="pinch grasps planned per object")
     parser.add_argument("--out", type=Path, default=ROOT / "docs/results/eval_execution.json")
@@ -217,7 +227,7 @@ def main() -> int:
     load_start = os.getloadavg()
     started = time.perf_counter()
     built = build_database(db_path, grasps=args.grasps, views=TRAINING_VIEWS, seed=0)
-    verified = verify_database(db_path) if args.verify else None
+    verified = verify_database(db_path, per_object=VERIFY_PER_OBJECT) if args.verify else None
     if args.outcomes_only is not None:
         atomic_write_json(args.work / "outcomes.json", {"per_object": args.outcomes_only, "loadavg": os.getloadavg(),
                                                         "objects": outcome_baseline(db_path, args.outcomes_only)})
@@ -255,6 +265,7 @@ def main() -> int:
         "notes": "objects drawn per seed from the five paper objects; success = released over the bin area and "
                  "fell off the table; attempts = executed grasps; drops = attempts that lost the object after "
                  "it was lifted (slipped, dropped)",
+        "verified_per_object": VERIFY_PER_OBJECT if args.verify else 0,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(args.out, out)

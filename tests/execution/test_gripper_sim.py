@@ -161,6 +161,27 @@ def test_pull_in_on_an_object_that_cannot_move_stops_for_lack_of_progress():
     assert slid > 0.5 * CONFIG.belt_speed_mps * CONFIG.pull_in_progress_window_s  # the belts ran meanwhile
 
 
+def test_a_pull_in_without_progress_is_followed_by_a_regrip_that_closes_on_the_object_again():
+    # The fixed box between the fingertips again: after the belts slid on it the fingers open by
+    # regrip_open_rad and close onto it anew, stalling where they stood; with regrip_open_rad 0 they do not.
+    outcomes = {}
+    for config in (CONFIG, GripperSimConfig(regrip_open_rad=0.0)):
+        with SimWorld(WorldConfig(gravity_mps2=0.0), table=False) as world:
+            T = np.eye(4)
+            T[2, 3] = 1.0
+            gripper, _ = add_floating_gripper(world, T, 0.5, config=config)
+            box = _fixed_box(world, (0.03, 0.02, 0.02), (0.0, MODEL.joint_y_m + 0.115, 1.0))
+            outcomes[config.regrip_open_rad] = gripper.grasp(object_body=box, pull_in=True)
+    regripped, plain = outcomes[CONFIG.regrip_open_rad], outcomes[0.0]
+    assert regripped.pull_in.stop_reason == "no progress" and plain.pull_in.stop_reason == "no progress"
+    assert plain.regrip is None
+    assert regripped.regrip is not None and regripped.regrip.contact
+    # re-closed from regrip_open_rad wider: a closing that moved, not a stall where it stood
+    assert regripped.regrip.duration_s >= CONFIG.stall_samples * CONFIG.stall_sample_s
+    assert regripped.regrip.alpha_rad == pytest.approx(regripped.close.alpha_rad, abs=CONFIG.stall_angle_rad * 3)
+    assert regripped.success
+
+
 def test_belt_resets_beyond_the_belt_overhang_are_refused():
     from velvet.errors import ConfigError
 

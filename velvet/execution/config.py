@@ -191,10 +191,18 @@ class GripperSimConfig:
             much (beyond the 2015 driver, whose operator stopped it by hand). Measured on a box pinched
             at the fingertips: drawn in, it opened the fingers by 0.11 rad in 0.4 s at 60 mm/s, then
             slipped back on the belts and repeated that cycle until the 15 s timeout (0.9 m of belt).
-            1 s is two such cycles; 0.01 rad is the stall test's resolution.
+            0.3 s: 0.01 rad (the stall test's resolution) is a fifth of what that box gained per 0.1 s, and
+            belts rubbing on an object that does not come in turn it: the flat box's 10 lowest-energy
+            pinches (of 400) held 1 with a 1 s window, 10 with 0.3 s and the regrip below, 8 without
+            pull-in; ball, keg, drum and tall box 10 of 10 either way.
         belt_stall_step_m / belt_stall_period_s / belt_stall_samples: belts stalled = they moved less
             than 1e-4 m per 10 ms for 20 consecutive samples (NOTES.md; measured on the belt's
             commanded travel relative to the phalanx, which stops when the motor saturates).
+        regrip_open_rad: after a pull-in that made no progress (the belts slid on the object) the fingers
+            open by this much and close again before the final squeeze (0: never). The sliding belts
+            turn what they rub on: a flat box pinched at its top edges, held without pull-in, crept out
+            of the fingers after a 1.5 s pull-in (23 mm during the hold, turned 2.5 deg), and held
+            again when re-closed on first (beyond the 2015 driver).
         palm_reach_m: the object "reached the palm" when it is within this of the palm box.
         squeeze_s: duration of the final squeeze, s (time for the fingers to settle under it).
         gear_max_force: maximal force of the gear constraint (it must never give: far above the
@@ -219,10 +227,11 @@ class GripperSimConfig:
     pull_in_timeout_s: float = 15.0
     pull_in_wrap_rad: float = 0.2
     pull_in_progress_rad: float = 0.01
-    pull_in_progress_window_s: float = 1.0
+    pull_in_progress_window_s: float = 0.3
     belt_stall_step_m: float = 1e-4
     belt_stall_period_s: float = 0.01
     belt_stall_samples: int = 20
+    regrip_open_rad: float = 0.1
     palm_reach_m: float = 0.003
     squeeze_s: float = 0.5
     gear_max_force: float = 1000.0
@@ -237,6 +246,8 @@ class GripperSimConfig:
                   pull_in_progress_rad=self.pull_in_progress_rad,
                   pull_in_progress_window_s=self.pull_in_progress_window_s,
                   gear_max_force=self.gear_max_force)
+        if self.regrip_open_rad < 0:
+            raise ConfigError(f"GripperSimConfig: regrip_open_rad must be >= 0, got {self.regrip_open_rad}")
         if self.stall_samples < 1 or self.belt_stall_samples < 1:
             raise ConfigError("GripperSimConfig: stall_samples and belt_stall_samples must be >= 1")
         if self.distal_rest_rad > 0:

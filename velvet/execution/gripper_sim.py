@@ -149,6 +149,8 @@ class GraspResult:
     Attributes:
         close: the closing step.
         pull_in: the pull-in (None when skipped: disabled, nothing held, or fully closed).
+        regrip: the re-closing after a pull-in that made no progress (None: none; see
+            GripperSimConfig.regrip_open_rad).
         wrapped: both distal phalanges past the wrap angle at the end.
         alpha_rad / distal_rad: joint angles at the end.
         success: the 2015 driver's test: contact and not fully closed at the end.
@@ -160,6 +162,7 @@ class GraspResult:
     alpha_rad: float
     distal_rad: tuple[float, float]
     success: bool
+    regrip: CloseResult | None = None
 
 
 class FloatingBase:
@@ -501,6 +504,16 @@ class SimulatedGripper:
         inward = float(np.mean((self._belt_travel - travel0) * PULL_IN_SIGN))
         return PullInResult(reason, world.sim_time_s - start, inward, self.distal_rad)
 
+    def regrip(self, *, max_close_s: float = 4.0) -> CloseResult | None:
+        """Open by ``regrip_open_rad`` and close again under the contact threshold (after a pull-in that
+        made no progress; see GripperSimConfig.regrip_open_rad). None when regripping is off."""
+        c = self.config
+        if c.regrip_open_rad <= 0:
+            return None
+        self.set_closing(c.contact_torque_nm, speed_radps=-c.closing_speed_radps)
+        self.world.step(self.world.steps_for(c.regrip_open_rad / c.closing_speed_radps))
+        return self.close(max_time_s=max_close_s)
+
     def squeeze(self, *, torque_nm: float | None = None, duration_s: float | None = None) -> None:
         """Raise the closing torque to the final threshold and let the fingers settle."""
         c = self.config
@@ -511,14 +524,17 @@ class SimulatedGripper:
         """The 2015 driver's routine: close to contact, pull in if something is held and the fingers are
         not fully closed, then the final squeeze."""
         closed = self.close(max_time_s=max_close_s)
-        pulled = None
+        pulled = regripped = None
         if pull_in and closed.contact:
             pulled = self.pull_in(object_body=object_body)
+            if pulled.stop_reason == "no progress":
+                regripped = self.regrip(max_close_s=max_close_s)
         if closed.contact:
             self.squeeze()
         alpha, distal = self.alpha_rad, self.distal_rad
         fully_closed = alpha >= self.model.alpha_max_rad - self.config.fully_closed_margin_rad
-        return GraspResult(closed, pulled, self._wrapped(), alpha, distal, closed.contact and not fully_closed)
+        return GraspResult(closed, pulled, self._wrapped(), alpha, distal, closed.contact and not fully_closed,
+                           regripped)
 
 
 def add_floating_gripper(world: SimWorld, T_world_gripper: np.ndarray, alpha_rad: float, *,

@@ -943,6 +943,8 @@ class PickSession:
         pulled = None
         if closed.contact and c.pull_in:
             pulled = g.pull_in(object_body=body, timeout_s=c.pull_in_timeout_s)
+            if pulled.stop_reason == "no progress":
+                g.regrip(max_close_s=c.max_close_s)
         if closed.contact:
             g.squeeze()
         self.timings["execution"] += time.perf_counter() - t0
