@@ -21,8 +21,8 @@ from velvet.cli import main
 from velvet.datasets.synth.objects import make_object
 from velvet.db import GraspRecord, ModelDatabase
 from velvet.execution.objects import ObjectModelError
-from velvet.execution.pick import (POSE_GRID, ClearConfig, PickConfig, PickError, load_table_objects, open_session,
-                                   perturb_pose, snap_pose)
+from velvet.execution.pick import (POSE_GRID, ClearConfig, PickConfig, PickError, load_table_objects, may_pick,
+                                   open_session, perturb_pose, snap_pose)
 from velvet.execution.scene import CellConfig, SceneError, TableObject, build_cell, seeded_table
 from velvet.geometry import from_rotvec, invert, rotation_angle
 from velvet.mesh import Mesh
@@ -369,6 +369,58 @@ def test_the_carry_drops_beside_the_table_and_keeps_the_grippers_tilt(database):
         # a turn about the vertical base axis: the approach axis keeps its angle to gravity
         assert T_drop[2, 1] == pytest.approx(T[2, 1], abs=1e-6)
         assert T_drop[2, 3] == pytest.approx(T[2, 3], abs=1e-3)
+
+
+def test_an_object_without_a_feasible_grasp_is_tried_again_only_after_the_table_changed():
+    args = {"failures": {"drum": 1}, "max_attempts": 3}
+    # no feasible grasp with 2 attempts executed on the table: not again until a third one has been
+    assert not may_pick("drum", blocked_at={"drum": 2}, executed=2, **args)
+    assert may_pick("drum", blocked_at={"drum": 2}, executed=3, **args)
+    assert may_pick("keg", blocked_at={"drum": 2}, executed=2, **args)
+    # and never beyond the attempts per object
+    assert not may_pick("drum", blocked_at={}, executed=9, failures={"drum": 3}, max_attempts=3)
+
+
+def test_a_lift_that_would_leave_the_arms_reach_is_drawn_in_towards_the_base(database):
+    # A top-down gripper whose wrist is 2 cm inside the far reach shell, 0.4 m above the shoulder: straight up
+    # by lift_m the wrist would be beyond reach; the lift tilted towards the base stays within it.
+    from dataclasses import replace
+
+    from velvet.execution.kinematics import fk_gripper, solve_ik, wrist_reach_bounds, wrist_reach_m
+
+    with ModelDatabase.open(database, readonly=True) as db:
+        objects = load_table_objects(db, ["box_flat"])
+        session = open_session(db, ["box_flat"], [_pose(objects[0].mesh, *HIDDEN_XY, 0.0)],
+                               rng=np.random.default_rng(0), table_objects=objects)
+    with session.cell:
+        arm, c = session.arm, session.config
+        far = wrist_reach_bounds(arm.config)[1]
+        base = arm.T_world_base[:3, 3]
+        T = np.eye(4)
+        T[:3, :3] = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # approach (y) down
+        T[:3, 3] = [base[0] + 0.3, base[1], 0.0]
+        # the wrist (the flange's origin less flange_m along its z) 0.4 m above the shoulder, then outwards
+        # until it is 2 cm inside the shell
+        T_base_flange = invert(arm.T_world_base) @ T @ invert(arm.config.T_flange_gripper)
+        wrist_z = T_base_flange[2, 3] - arm.config.flange_m * T_base_flange[2, 2]
+        T[2, 3] += 0.4 - (wrist_z - arm.config.shoulder_height_m)
+        T[0, 3] += np.sqrt((far - 0.02) ** 2 - 0.4 ** 2) - np.sqrt(wrist_reach_m(arm, T) ** 2 - 0.4 ** 2)
+        assert wrist_reach_m(arm, T) == pytest.approx(far - 0.02, abs=1e-6)
+        T_up = T.copy()
+        T_up[2, 3] += c.lift_m
+        assert wrist_reach_m(arm, T_up) > far + 0.015
+        ik = solve_ik(arm, T, rng=np.random.default_rng(0), config=c.ik)
+        assert ik.success, ik.message
+        arm.set_joints(ik.q)
+        checker = session._checker(obstacles=[])
+        lift = session._lift(checker)
+        assert lift.success, lift.message
+        T_end = arm.T_world_base @ fk_gripper(arm.config, lift.path[-1])
+        assert T_end[2, 3] - T[2, 3] == pytest.approx(c.lift_m, abs=c.lift_tolerance_m)
+        drawn_in = np.hypot(*(T[:2, 3] - base[:2])) - np.hypot(*(T_end[:2, 3] - base[:2]))
+        assert drawn_in > c.lift_m * np.tan(np.radians(min(c.lift_tilts_deg))) - c.lift_tolerance_m
+        session.config = replace(c, lift_tilts_deg=())
+        assert not session._lift(checker).success
 
 
 def test_upright_symmetries_turn_grasps_about_the_vertical_axis_only():

@@ -1171,7 +1171,8 @@ class PickSession:
                 if only is not None and d.name != only:
                     continue
                 executed = sum(p.attempt is not None for p in picks)
-                if failures.get(d.name, 0) < config.max_attempts_per_object and blocked_at.get(d.name) != executed:
+                if may_pick(d.name, failures=failures, blocked_at=blocked_at, executed=executed,
+                            max_attempts=config.max_attempts_per_object):
                     choices.append((d, T_world_object))
             if not seen.detections:
                 nothing_to_do = looks == 1
@@ -1207,6 +1208,14 @@ class PickSession:
             drops=sum(a.reason in ("slipped", "dropped") for a in attempts), nothing_to_do=nothing_to_do,
             timings_s=timings, sim_time_s=self.world.sim_time_s - sim0, wall_s=time.perf_counter() - wall0,
             stop_reason=stop)
+
+
+def may_pick(name: str, *, failures: dict[str, int], blocked_at: dict[str, int], executed: int,
+             max_attempts: int) -> bool:
+    """Whether :meth:`PickSession.clear` tries the detected ``name`` now: it has failed fewer than
+    ``max_attempts`` picks, and if it last had no feasible grasp (``blocked_at[name]``: the attempts
+    executed on the table then) an attempt has been executed since (``executed``), which may have freed it."""
+    return failures.get(name, 0) < max_attempts and blocked_at.get(name) != executed
 
 
 # ------------------------------------------------------------------------------ set-up from a database
