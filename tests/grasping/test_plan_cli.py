@@ -120,3 +120,17 @@ def test_plan_verify_stores_simulated_outcomes_and_energy_choice(tmp_path, capsy
         assert with_outcome[0].outcome["success"] == bool(verified["pinch"]["held"])
     assert "lowest-energy grasps hold in simulation" in capsys.readouterr().out
     assert main(["plan", "--db", str(db_path), "--object", "small_box", "--verify", "-1"]) == 2
+    assert main(["plan", "--db", str(db_path), "--object", "small_box", "--verify-pull-in"]) == 2
+    assert "give --verify N too" in capsys.readouterr().err
+
+
+def test_plan_verify_pull_in_runs_the_executors_grasp_routine(tmp_path):
+    db_path = tmp_path / "models.db"
+    _database(db_path)
+    code = main(["plan", "--db", str(db_path), "--object", "small_box", "--flavor", "pinch", "--count", "2",
+                 "--verify", "1", "--verify-pull-in", "--report", str(tmp_path / "plan.json"), *FAST])
+    assert code == 0
+    with ModelDatabase.open(db_path, readonly=True) as db:
+        (outcome,) = [g.outcome for g in db.grasps("small_box") if g.outcome is not None]
+    # the belts ran after contact (a stop reason is stored), unless the fingers closed on nothing
+    assert outcome["pull_in"] is not None or outcome["failed_phase"] in ("setup", "close")

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import DatabaseError, PlanningError
+from ..errors import ConfigError, DatabaseError, PlanningError
 from ..experiments.executor import SerialExecutor  # the one in-process executor (also `reproduce`'s)
 from ..fileio import StagedOutputs, config_path_for, json_bytes, to_jsonable
 from ..grasping.annealing import AnnealingConfig
@@ -80,6 +80,10 @@ def register(subparsers, parents) -> None:
     parser.add_argument("--verify", type=int, default=0, metavar="N",
                         help="close, lift and shake the simulated gripper at the N lowest-energy grasps per flavour "
                              "(pybullet) and store each outcome with its grasp (default: 0 = none)")
+    parser.add_argument("--verify-pull-in", action="store_true",
+                        help="with --verify: run the executor's grasp routine (close, pull the object in with the "
+                             "belts, squeeze) instead of the issue's close-and-squeeze test, so the outcomes predict "
+                             "`velvet pick`/`velvet clear` with their default pull-in")
     add_busy_timeout(parser)
     parser.set_defaults(func=run)
 
@@ -150,11 +154,14 @@ def merge_results(name: str, mode: str, parts: list[PlanningResult]) -> Planning
                           seconds=sum(p.seconds for p in parts))
 
 
-def verify_grasps(mesh: Mesh, name: str, result: PlanningResult, n: int, *, seed: int) -> dict:
+def verify_grasps(mesh: Mesh, name: str, result: PlanningResult, n: int, *, seed: int, pull_in: bool = False) -> dict:
     """{index into result.grasps: outcome dict} of the simulated closing-and-lift test
-    (velvet.execution.grasp_test) on the ``n`` lowest-energy grasps per flavour."""
+    (velvet.execution.grasp_test, with the belts' pull-in if ``pull_in``) on the ``n`` lowest-energy grasps
+    per flavour."""
+    from ..execution.config import GraspTestConfig
     from ..execution.grasp_test import grasp_outcome
 
+    config = GraspTestConfig(pull_in=pull_in)
     chosen = []
     for flavour in FLAVOURS:
         of_flavour = [k for k, g in enumerate(result.grasps) if g.flavour == flavour]
@@ -162,7 +169,7 @@ def verify_grasps(mesh: Mesh, name: str, result: PlanningResult, n: int, *, seed
     outcomes = {}
     for k in track(chosen, description=f"verifying {name}", total=len(chosen), unit="grasp"):
         g = result.grasps[k]
-        outcomes[k] = grasp_outcome(mesh, g.T_object_gripper, g.alpha_rad, name=name, seed=seed).to_dict()
+        outcomes[k] = grasp_outcome(mesh, g.T_object_gripper, g.alpha_rad, name=name, seed=seed, config=config).to_dict()
     return outcomes
 
 
@@ -188,6 +195,9 @@ def _check_arguments(args: argparse.Namespace) -> None:
     at_least(args.steps, "--steps", 1)
     at_least(args.max_vertices, "--max-vertices", 1, "0 would try no vertex and replace the stored grasps with none")
     at_least(args.verify, "--verify", 0)
+    if args.verify_pull_in and not args.verify:
+        raise ConfigError("--verify-pull-in changes how --verify N tests grasps; give --verify N too (N: the "
+                         "lowest-energy grasps per flavour to test)")
     check_seed(args.seed)
 
 
@@ -274,7 +284,7 @@ def run(args: argparse.Namespace, recorder: Recorder) -> int:
     }
     planner_config = {"config": to_jsonable(config), "mode": args.flavour, "seed": args.seed}
     # the simulated tests take seconds per grasp: run before the database is locked for writing
-    tested = {name: verify_grasps(meshes[name], name, result, args.verify, seed=args.seed)
+    tested = {name: verify_grasps(meshes[name], name, result, args.verify, seed=args.seed, pull_in=args.verify_pull_in)
               for name, result in results.items()} if args.verify else {}
     with StagedOutputs() as outputs:
         # written beside their targets before the database changes: a full disk stops here
