@@ -295,3 +295,16 @@ def test_gripper_and_object_state_go_to_a_recorder_on_the_sim_time_timeline():
     assert len(recorder.transforms["sim/objects/box_flat"]) == 6
     assert "sim/gripper/finger_minus_distal_belt/box" in recorder.static and "sim/objects/box_flat/mesh" in recorder.static
     assert len(recorder.static) == 10  # palm + 4 phalanges + 4 belts, and the mesh: each once
+
+
+def test_the_fingertips_touch_with_belt_friction_the_other_phalanx_bodies_with_plastic():
+    from velvet.execution.config import ContactConfig
+
+    for contact, tip in ((ContactConfig(), ContactConfig().belt_friction), (ContactConfig(fingertip_friction=0.3), 0.3)):
+        with SimWorld(table=False, contact=contact) as world:
+            gripper, _ = _gripper_at(world, 0.5)
+            friction = {name: world.bullet.getDynamicsInfo(gripper.body_id, link)[1]
+                        for link, name in gripper.link_names.items()}
+        assert friction["finger_plus_distal"] == friction["finger_minus_distal"] == pytest.approx(tip)
+        assert friction["finger_plus_proximal"] == pytest.approx(contact.gripper_friction)
+        assert friction["finger_plus_distal_belt"] == pytest.approx(contact.belt_friction)

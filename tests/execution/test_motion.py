@@ -373,3 +373,36 @@ def test_lifting_a_held_box_off_the_table_in_simulation():
             time_path(None, joint_velocity_rad_s=1.0, joint_acceleration_rad_s2=1.0, time_step_s=dt)
     finally:
         pybullet.disconnect(client)
+
+
+def test_time_line_moves_through_the_waypoints_without_stopping_within_every_limit():
+    # 10 equal steps of 0.01 rad on joint 0 and 0.005 rad on joint 1: one trapezoid over the whole line,
+    # joint 0 the binding one (its steps are largest); the line is 0.1 m long.
+    from velvet.execution.motion import time_line, time_path
+
+    steps = np.zeros((11, 7))
+    steps[:, 0] = np.arange(11) * 0.01
+    steps[:, 1] = np.arange(11) * 0.005
+    dt = 1.0 / 480.0
+    v, a = 0.5, 2.0
+    times, q = time_line(steps, joint_velocity_rad_s=v, joint_acceleration_rad_s2=a, time_step_s=dt)
+    rate = np.diff(q, axis=0) / np.diff(times)[:, None]
+    assert np.abs(rate[:, 0]).max() <= v * (1 + 1e-9)
+    assert np.allclose(q[0], steps[0]) and np.allclose(q[-1], steps[-1])
+    # the analytic duration of one trapezoid over 0.1 rad at 0.5 rad/s, 2 rad/s^2: 0.1 / 0.5 + 0.5 / 2 is not
+    # reachable (0.1 * 2 < 0.25), so a triangle: 2 sqrt(0.1 / 2)
+    assert times[-1] == pytest.approx(2 * math.sqrt(0.1 / a), rel=1e-9)
+    # it passes the middle waypoint at full pace (a stop-per-waypoint timing would be at rest there)
+    middle = np.argmin(np.abs(q[:, 0] - 0.05))
+    assert rate[middle, 0] == pytest.approx(math.sqrt(0.1 * a), rel=0.02)
+    # joint 1 keeps its proportion of joint 0 along the whole way (a straight joint line)
+    assert np.allclose(q[:, 1], 0.5 * q[:, 0])
+    stopping, _ = time_path(steps, joint_velocity_rad_s=v, joint_acceleration_rad_s2=a, time_step_s=dt)
+    assert stopping[-1] > 2.0 * times[-1]
+    # a speed limit along the 0.1 m line: at most 0.05 m/s, so at least 2 s
+    slow, q_slow = time_line(steps, joint_velocity_rad_s=v, joint_acceleration_rad_s2=a, time_step_s=dt,
+                             length_m=0.1, max_speed_mps=0.05)
+    speed = 0.1 * (np.diff(q_slow[:, 0]) / 0.1) / np.diff(slow)
+    assert speed.max() <= 0.05 * (1 + 1e-9) and slow[-1] >= 2.0
+    with pytest.raises(ConfigError):
+        time_line(steps, joint_velocity_rad_s=v, joint_acceleration_rad_s2=a, time_step_s=dt, max_speed_mps=0.0)

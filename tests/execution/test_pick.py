@@ -72,10 +72,10 @@ def _run(database, seed: int) -> dict:
     config = PickConfig()
     with ModelDatabase.open(database, readonly=True) as db:
         objects = load_table_objects(db, ["box_flat", "box_tall"])
-        # the flat box at a seeded pose (in view), the tall one out of the camera's view
-        seeded = seeded_table([("box_flat", objects[0].mesh)], rng=np.random.default_rng(1),
+        # the tall box at a seeded pose (in view), the flat one out of the camera's view
+        seeded = seeded_table([("box_tall", objects[1].mesh)], rng=np.random.default_rng(1),
                               config=CellConfig(region_y_m=(-0.2, 0.2)))
-        poses = [seeded[0], _pose(objects[1].mesh, *HIDDEN_XY, 0.0)]
+        poses = [_pose(objects[0].mesh, *HIDDEN_XY, 0.0), seeded[0]]
         session = open_session(db, ["box_flat", "box_tall"], poses, config=config, rng=np.random.default_rng(seed),
                                table_objects=objects)
     with session.cell:
@@ -89,16 +89,15 @@ def _run(database, seed: int) -> dict:
 
 
 def test_a_seeded_pick_is_deterministic_and_a_recognition_miss_is_reported(database):
-    # Seed 2: a table whose flat box is retrieved at the second attempt (the box's pinch grasps hold only
-    # now and then in simulation: with the physics of b456546, seeds 1, 3 and 4 dropped it twice, 2 and 6
-    # retrieved it; the assertions below are about determinism and the reported miss, not the seed).
+    # The tall box in view is picked (its pinches hold; the flat box's, pinched at its top edges, hold only
+    # now and then: until 2026-12-24 this test picked the flat box, at a seed that happened to retrieve it).
     first, second = _run(database, 2), _run(database, 2)
     assert first["report"] == second["report"]
     np.testing.assert_array_equal(first["q"], second["q"])
     report = first["report"]
-    assert report["retrieved"] == ["box_flat"]
+    assert report["retrieved"] == ["box_tall"]
     # the hidden box was never seen: reported, and the run went on with what was found
-    assert report["never_detected"] == ["box_tall"] and report["remaining"] == ["box_tall"]
+    assert report["never_detected"] == ["box_flat"] and report["remaining"] == ["box_flat"]
     assert report["attempts"] >= 1 and report["successes"] == 1
     pick = report["picks"][-1]
     assert pick["attempt"]["success"] and pick["attempt"]["detection_position_error_m"] < 0.01

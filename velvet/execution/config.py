@@ -98,8 +98,13 @@ class ContactConfig:
 
     Attributes:
         belt_friction: lateral friction of the belt links (assumption: rubber belt, mu ~ 1).
-        gripper_friction: lateral friction of the palm and the phalanx bodies (assumption: plastic;
-            NOTES.md: 0.2 in the VF2 Gazebo model, which modelled no belts).
+        gripper_friction: lateral friction of the palm and the proximal phalanx bodies (assumption:
+            plastic; NOTES.md: 0.2 in the VF2 Gazebo model, which modelled no belts).
+        fingertip_friction: lateral friction of the distal phalanx bodies (None: ``belt_friction``). A
+            phalanx's belt runs round a pulley at each end (VF2), so a fingertip touches with belt, but the
+            simulated belt is a box on the phalanx's inner face and the tip is the phalanx body. Plastic
+            there let the flat box, pinched at its top edges by the fingertips, slide out: its best
+            pinch held 0 of 4 tests under 1-2 mm / 0.5-1 deg pose noise with pull-in, 4 of 4 with belt friction.
         object_friction: lateral friction of simulated objects (assumption: cardboard/plastic 0.8, so
             belt-object mu = 0.8).
         rolling_friction: rolling friction (m) of gripper links and objects (small: keeps a ball from
@@ -119,6 +124,7 @@ class ContactConfig:
 
     belt_friction: float = 1.0
     gripper_friction: float = 0.5
+    fingertip_friction: float | None = None
     object_friction: float = 0.8
     rolling_friction: float = 1e-4
     spinning_friction: float = 3e-3
@@ -131,6 +137,8 @@ class ContactConfig:
         _positive("ContactConfig", belt_friction=self.belt_friction, gripper_friction=self.gripper_friction,
                   object_friction=self.object_friction, contact_stiffness_npm=self.contact_stiffness_npm,
                   contact_damping_nspm=self.contact_damping_nspm)
+        if self.fingertip_friction is not None:
+            _positive("ContactConfig", fingertip_friction=self.fingertip_friction)
         for name in ("rolling_friction", "spinning_friction", "restitution"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"ContactConfig: {name} must be >= 0, got {getattr(self, name)}")

@@ -286,8 +286,10 @@ class SimulatedGripper:
     def _apply_contact_parameters(self) -> None:
         c = self.world.contact
         belt_links = set(self._belts)
+        tip_links = set(self._distal)  # a distal phalanx's link index is its joint's
+        tip_friction = c.belt_friction if c.fingertip_friction is None else c.fingertip_friction
         for link in self._link_names:
-            friction = c.belt_friction if link in belt_links else c.gripper_friction
+            friction = c.belt_friction if link in belt_links else tip_friction if link in tip_links else c.gripper_friction
             self._b.changeDynamics(self.body_id, link, lateralFriction=friction, rollingFriction=c.rolling_friction,
                                    spinningFriction=c.spinning_friction, restitution=c.restitution,
                                    contactStiffness=c.contact_stiffness_npm, contactDamping=c.contact_damping_nspm,

@@ -58,6 +58,7 @@ __all__ = [
     "MotionPlan",
     "densify_path",
     "time_path",
+    "time_line",
     "SIMPLIFIERS",
     "plan_motion",
     "plan_to_pose",
@@ -477,6 +478,51 @@ def time_path(path: np.ndarray, *, joint_velocity_rad_s: float | np.ndarray,
         qs.append(a + f[:, None] * (b - a))
         t0 += duration
     return np.concatenate(times), np.concatenate(qs)
+
+
+def time_line(path: np.ndarray, *, joint_velocity_rad_s: float | np.ndarray,
+              joint_acceleration_rad_s2: float | np.ndarray, time_step_s: float,
+              length_m: float | None = None, max_speed_mps: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """A (K, 7) path of :func:`linear_move` (waypoints evenly spaced along a straight gripper line) timed
+    as one motion: a single trapezoidal profile over the waypoint index, the joints moving
+    piecewise-linearly between waypoints, within the joint limits (rad/s, rad/s^2, scalars or (7,)) on
+    every segment and, given the line's ``length_m``, within ``max_speed_mps`` along it.
+
+    :func:`time_path` stops at every waypoint: on a 10 cm lift in 1 cm steps that is ten jolts at the
+    joints' full acceleration, which shook a flat box pinched at its edges out of the fingers (it held
+    through the grasp test's smooth 10 cm/s lift). Returns ``(times_s (M,), q (M, 7))`` like
+    :func:`time_path`.
+    """
+    path = np.asarray(path, dtype=np.float64) if path is not None else np.zeros((0, 0))
+    if path.ndim != 2 or len(path) == 0:
+        raise ConfigError(f"time_line: needs a (K, joints) path with K >= 1, got shape {path.shape}")
+    if time_step_s <= 0 or (max_speed_mps is not None and max_speed_mps <= 0) or \
+            (length_m is not None and length_m < 0):
+        raise ConfigError("time_line: time_step_s and max_speed_mps must be positive, length_m >= 0")
+    width = path.shape[1]
+    velocity = np.broadcast_to(np.asarray(joint_velocity_rad_s, dtype=np.float64), (width,))
+    acceleration = np.broadcast_to(np.asarray(joint_acceleration_rad_s2, dtype=np.float64), (width,))
+    if np.any(velocity <= 0) or np.any(acceleration <= 0):
+        raise ConfigError("time_line: joint_velocity_rad_s and joint_acceleration_rad_s2 must be positive")
+    segments = len(path) - 1
+    if segments == 0:
+        return np.zeros(1), path[:1].copy()
+    # the path parameter u runs over waypoint indices 0..segments; a joint's rate is du/dt x its step
+    steps = np.abs(np.diff(path, axis=0)).max(axis=0)  # (7,) largest step per joint, rad per unit u
+    moving = steps > 0
+    if not np.any(moving):
+        return np.zeros(1), path[:1].copy()
+    u_velocity = float(np.min(velocity[moving] / steps[moving]))
+    u_acceleration = float(np.min(acceleration[moving] / steps[moving]))
+    if max_speed_mps is not None and length_m:
+        u_velocity = min(u_velocity, max_speed_mps * segments / length_m)
+    duration = _trapezoid(float(segments), u_velocity, u_acceleration)
+    n = max(1, int(math.ceil(duration / time_step_s)))
+    t = np.arange(0, n + 1) * (duration / n)
+    u = segments * _trapezoid_fraction(t, duration, u_velocity, u_acceleration, float(segments))
+    k = np.minimum(np.floor(u).astype(int), segments - 1)
+    f = (u - k)[:, None]
+    return t, path[k] + f * (path[k + 1] - path[k])
 
 
 # ---------------------------------------------------------------------------------- straight moves

@@ -58,7 +58,7 @@ from ..viz import NullRecorder, Recorder
 from .arm import RobotLogger
 from .config import BeltMode
 from .kinematics import IKConfig, fk_gripper, grasp_twins, in_reach_shell, solve_ik, wrist_reach_m
-from .motion import CollisionChecker, CollisionConfig, MotionConfig, linear_move, plan_motion, time_path
+from .motion import CollisionChecker, CollisionConfig, MotionConfig, linear_move, plan_motion, time_line, time_path
 from .scene import Cell
 
 __all__ = ["PickError", "PickConfig", "ClearConfig", "Candidate", "Rejection", "Attempt", "LookResult",
@@ -71,7 +71,8 @@ log = logging.getLogger(__name__)
 STAGES = ("perception", "ranking", "ik", "planning", "execution")
 #: Reasons a grasp candidate or an attempt is given up (JSON reports use these words).
 REASONS = ("no_ik", "goal_in_collision", "pregrasp_no_ik", "pregrasp_in_collision", "approach_blocked",
-           "no_path", "start_in_collision", "recheck_failed", "closed_on_nothing", "no_contact", "lift_blocked",
+           "no_path", "start_in_collision", "recheck_failed", "lift_unreachable", "closed_on_nothing", "no_contact",
+           "lift_blocked",
            "slipped", "dropped", "no_bin_path", "failed_before")
 #: A detection is matched to the simulated body whose origin is nearest, within this distance (for the
 #: simulated sensors and the report; farther: a false detection).
@@ -137,6 +138,8 @@ class PickConfig:
             IK lost it by 5-10 mm in 15 of 60 keg picks), the lift is tried again along these directions,
             tilted from the vertical towards the arm's base by these angles (deg), rising ``lift_m`` all
             the same: drawing the hand in shortens the reach.
+        lift_speed_mps: the lift and the carry's rise with the object move at most this fast along their line
+            (the grasp test's 10 cm/s), accelerating once, not at every waypoint (see motion.time_line).
         hold_s: hold still after the lift (issue 11: 2 s).
         max_close_s: closing gives up after this (a stall is normally found within ~1.5 s).
         max_slip_m: verification: the object may move at most this relative to the gripper from the end
@@ -178,6 +181,7 @@ class PickConfig:
     approach_opening_margin_rad: float = 0.35
     lift_m: float = 0.10
     lift_tilts_deg: tuple[float, ...] = (30.0, 50.0)
+    lift_speed_mps: float = 0.10
     hold_s: float = 2.0
     max_close_s: float = 4.0
     max_slip_m: float = 0.02
@@ -214,10 +218,10 @@ class PickConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"PickConfig.{name} must be a finite number >= 0, got {value}")
-        if not (self.pregrasp_distance_m > 0 and self.linear_step_m > 0 and self.look_step_m > 0
-                and self.drop_margin_m >= 0):
-            raise ConfigError("PickConfig: pregrasp_distance_m, linear_step_m and look_step_m must be > 0 and "
-                              "drop_margin_m >= 0")
+        if not (self.pregrasp_distance_m > 0 and self.lift_speed_mps > 0 and self.linear_step_m > 0
+                and self.look_step_m > 0 and self.drop_margin_m >= 0):
+            raise ConfigError("PickConfig: pregrasp_distance_m, lift_speed_mps, linear_step_m and look_step_m must be "
+                              "> 0 and drop_margin_m >= 0")
 
 
 @dataclass(frozen=True)
@@ -699,12 +703,19 @@ class PickSession:
             if name not in self.placed:
                 rec.transform(f"sim/objects/{name}", obj.pose())
 
-    def _follow(self, path: np.ndarray) -> None:
+    def _follow(self, path: np.ndarray, *, line: bool = False, max_speed_mps: float | None = None) -> None:
+        """Execute a joint path: a planned one stopping at its waypoints (time_path), or with ``line`` a
+        :func:`linear_move` path as one smooth motion (time_line) at most ``max_speed_mps`` along it."""
         t0 = time.perf_counter()
         arm_cfg = self.arm.config
-        times, q = time_path(path, joint_velocity_rad_s=arm_cfg.joint_velocity_rad_s,
-                             joint_acceleration_rad_s2=arm_cfg.joint_acceleration_rad_s2,
-                             time_step_s=self.world.time_step_s)
+        limits = {"joint_velocity_rad_s": arm_cfg.joint_velocity_rad_s,
+                  "joint_acceleration_rad_s2": arm_cfg.joint_acceleration_rad_s2, "time_step_s": self.world.time_step_s}
+        if line:
+            ends = self.arm.T_world_base[None] @ np.array([fk_gripper(arm_cfg, path[0]), fk_gripper(arm_cfg, path[-1])])
+            times, q = time_line(path, length_m=float(np.linalg.norm(ends[1, :3, 3] - ends[0, :3, 3])),
+                                 max_speed_mps=max_speed_mps, **limits)
+        else:
+            times, q = time_path(path, **limits)
         self.controller.follow(times, q)
         while not self.controller.done:
             self._step(1)
@@ -875,12 +886,28 @@ class PickSession:
         with self._fingers_at(candidate.approach_alpha_rad):
             grasp_checker = self._checker(obstacles=self._bodies(), gripper_may_touch=touch)
             free_checker = self._checker(obstacles=self._bodies())
+            arm_checker = self._checker()  # the arm alone: can it lift from there at all
+            collision_free = 0
+
+            def goal_valid(q: np.ndarray) -> bool:
+                # a grasp reached with joints at their limits cannot be lifted out of (in 20 tables 15 keg
+                # lifts lost their line from grasps with two joints within 3 deg of their limits): such a
+                # solution is refused here and the next IK seed tried
+                nonlocal collision_free
+                if not grasp_checker.is_valid(q):
+                    return False
+                collision_free += 1
+                return self._lift(arm_checker, q).success
+
             t0 = time.perf_counter()
             with grasp_checker.preserved_state():
                 ik = solve_ik(self.arm, candidate.T_world_gripper, rng=self.rng, config=c.ik, q_seed=q_now,
-                              is_valid=grasp_checker.is_valid)
+                              is_valid=goal_valid)
             if not ik.success:
                 self.timings["ik"] += time.perf_counter() - t0
+                if ik.reason == "invalid" and collision_free:
+                    return reject("lift_unreachable", f"{collision_free} collision-free joint solution(s), from none "
+                                                      f"of which the arm can lift {c.lift_m:g} m on a line")
                 reason = "goal_in_collision" if ik.reason == "invalid" else "no_ik"
                 return reject(reason, ik.message)
             with free_checker.preserved_state():
@@ -896,6 +923,10 @@ class PickSession:
             if not approach.success:
                 self.timings["planning"] += time.perf_counter() - t0
                 return reject("approach_blocked", "approach: " + approach.message)
+            if not self._lift(arm_checker, approach.path[-1]).success:
+                self.timings["planning"] += time.perf_counter() - t0
+                return reject("lift_unreachable", f"the approach ends in joints from which the arm cannot lift "
+                                                  f"{c.lift_m:g} m on a line")
             plan = plan_motion(free_checker, q_now, ik_pre.q, seed=self._plan_seed_next(), config=c.motion)
             self.timings["planning"] += time.perf_counter() - t0
             if not plan.success:
@@ -916,7 +947,7 @@ class PickSession:
         move = linear_move(self._checker(obstacles=[self.cell.table_id]), self.arm.joint_positions(), T_up,
                            step_m=self.config.linear_step_m, ik=self.config.ik)
         if move.success:
-            self._follow(move.path)
+            self._follow(move.path, line=True)
 
     def execute(self, name: str, body_name: str | None, candidate: Candidate, plan, approach,
                 position_error_m: float) -> Attempt:
@@ -931,7 +962,7 @@ class PickSession:
 
         self._drive_opening(candidate.approach_alpha_rad)
         self._follow(plan.path)
-        self._follow(approach.path)
+        self._follow(approach.path, line=True)
         if self.recorder.enabled:
             self.recorder.set_sim_time(self.world.sim_time_s)
             T_world_object = self._logged_T_world_object.get(name, np.eye(4))
@@ -970,7 +1001,7 @@ class PickSession:
         if not lift.success:
             self._retreat()
             return attempt(False, "lift_blocked", "lift: " + lift.message, pull)
-        self._follow(lift.path)
+        self._follow(lift.path, line=True, max_speed_mps=c.lift_speed_mps)
         t0 = time.perf_counter()
         self._step(self.world.steps_for(c.hold_s))
         self.timings["execution"] += time.perf_counter() - t0
@@ -1006,11 +1037,12 @@ class PickSession:
         return attempt(True, None, f"placed in the bin area (slip {slip_m * 1e3:.1f} mm"
                                    + (f", pull-in stopped: {pull})" if pull else ")"), pull, slip_m)
 
-    def _lift(self, checker: CollisionChecker):
-        """The lift's LinearMove: ``lift_m`` straight up, else up and drawn in towards the arm's base along
-        the first of ``lift_tilts_deg`` that keeps its line (the failed vertical one if none does)."""
+    def _lift(self, checker: CollisionChecker, q: np.ndarray | None = None):
+        """The lift's LinearMove from ``q`` (default: the arm's joints): ``lift_m`` straight up, else up and
+        drawn in towards the arm's base along the first of ``lift_tilts_deg`` that keeps its line (the failed
+        vertical one if none does)."""
         c = self.config
-        q = self.arm.joint_positions()
+        q = self.arm.joint_positions() if q is None else np.asarray(q, dtype=np.float64)
         T_now = self.arm.T_world_base @ fk_gripper(self.arm.config, q)
         inward = self.arm.T_world_base[:2, 3] - T_now[:2, 3]
         inward = inward / max(float(np.linalg.norm(inward)), 1e-9)
@@ -1022,7 +1054,7 @@ class PickSession:
             lift = linear_move(checker, q, T_up, step_m=c.linear_step_m, ik=self._lift_ik())
             if lift.success:
                 if tilt_deg:
-                    log.info("lift tilted %.0f deg towards the base (the vertical one: %s)", tilt_deg, first.message)
+                    log.debug("lift tilted %.0f deg towards the base (the vertical one: %s)", tilt_deg, first.message)
                 return lift
             first = first or lift
         return first
@@ -1050,7 +1082,8 @@ class PickSession:
         if path is None:
             log.info("carry by a planned path to the top-down drop pose: %s", why)
             return self._plan_and_follow(checker, self.q_bin)
-        self._follow(path)
+        self._follow(rise.path, line=True, max_speed_mps=self.config.lift_speed_mps)
+        self._follow(path[len(rise.path) - 1:])  # the base joint's swing
         return rise
 
     def _swing_carry_path(self, checker: CollisionChecker):
