@@ -130,6 +130,9 @@ class PickConfig:
             translation of this length and a rotation of this angle about random directions in the gripper
             frame, drawn per candidate): issue 11's 1 cm / 5 deg experiments. 0: the ranked pose.
         pregrasp_distance_m: the pre-grasp pose is this far back along the approach (-y).
+        pregrasp_rise_m: where that pre-grasp is in collision, it is tried again this much higher (world z):
+            the drum's lowest side pinches put the palm 5 mm above the table there, inside the 1 cm planning
+            margin, and with them every one of the 30 candidates of a drum left alone on the table.
         approach_opening_margin_rad: the fingers approach opened this much wider than the grasp's stored
             opening (the planner's alpha is where the belts touch the object: approaching at it drags the
             fingertips along the object's sides), then close onto it.
@@ -178,6 +181,7 @@ class PickConfig:
     pose_noise_m: float = 0.0
     pose_noise_rad: float = 0.0
     pregrasp_distance_m: float = 0.10
+    pregrasp_rise_m: float = 0.02
     approach_opening_margin_rad: float = 0.35
     lift_m: float = 0.10
     lift_tilts_deg: tuple[float, ...] = (30.0, 50.0)
@@ -213,7 +217,8 @@ class PickConfig:
             raise ConfigError(f"PickConfig.max_candidates must be >= 1, got {self.max_candidates}")
         if not all(0.0 <= t < 80.0 for t in self.lift_tilts_deg):
             raise ConfigError(f"PickConfig.lift_tilts_deg: every tilt must lie in [0, 80) deg, got {self.lift_tilts_deg}")
-        for name in ("pose_noise_m", "pose_noise_rad", "approach_opening_margin_rad", "lift_m", "hold_s", "release_s",
+        for name in ("pose_noise_m", "pose_noise_rad", "approach_opening_margin_rad", "pregrasp_rise_m", "lift_m",
+                     "hold_s", "release_s",
                      "settle_s", "look_depth_margin_m", "look_max_step_back_m"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
@@ -913,6 +918,13 @@ class PickSession:
             with free_checker.preserved_state():
                 ik_pre = solve_ik(self.arm, T_pre, rng=self.rng, config=c.ik, q_seed=ik.q,
                                   is_valid=free_checker.is_valid)
+                if not ik_pre.success and ik_pre.reason == "invalid" and c.pregrasp_rise_m > 0:
+                    # a side grasp low on an object leaves the palm within the planning margin of the table
+                    # at its pre-grasp: come from a little higher, down to the grasp on a slant
+                    T_pre = T_pre.copy()
+                    T_pre[2, 3] += c.pregrasp_rise_m
+                    ik_pre = solve_ik(self.arm, T_pre, rng=self.rng, config=c.ik, q_seed=ik.q,
+                                      is_valid=free_checker.is_valid)
             self.timings["ik"] += time.perf_counter() - t0
             if not ik_pre.success:
                 reason = "pregrasp_in_collision" if ik_pre.reason == "invalid" else "pregrasp_no_ik"
@@ -991,10 +1003,10 @@ class PickSession:
         T_gripper_object = invert(g.T_world_gripper()) @ obj.pose()
         others = self._bodies(without=[body])
         # the straight lift may graze a neighbour the object stands (or was pushed) next to, and the closed
-        # fingers may rest on the table it rises from (9 of 24 refused lifts in 20 tables started touching it);
-        # the carry may not
+        # fingers may rest on the table it rises from (9 of 24 refused lifts in 20 tables started touching it)
+        # or on a neighbour they wrapped against (they slide up along it); the carry may not
         lift_checker = self._checker(obstacles=others, attached=[body], attached_may_touch=others,
-                                     gripper_may_touch=[self.cell.table_id])
+                                     gripper_may_touch=[self.cell.table_id, *others])
         t0 = time.perf_counter()
         lift = self._lift(lift_checker)
         self.timings["planning"] += time.perf_counter() - t0
