@@ -71,9 +71,8 @@ log = logging.getLogger(__name__)
 STAGES = ("perception", "ranking", "ik", "planning", "execution")
 #: Reasons a grasp candidate or an attempt is given up (JSON reports use these words).
 REASONS = ("no_ik", "goal_in_collision", "pregrasp_no_ik", "pregrasp_in_collision", "approach_blocked",
-           "no_path", "start_in_collision", "recheck_failed", "lift_unreachable", "closed_on_nothing", "no_contact",
-           "lift_blocked",
-           "slipped", "dropped", "no_bin_path", "failed_before")
+           "no_path", "start_in_collision", "recheck_failed", "lift_unreachable", "closed_on_nothing",
+           "no_contact", "lift_blocked", "slipped", "dropped", "no_bin_path", "failed_before")
 #: A detection is matched to the simulated body whose origin is nearest, within this distance (for the
 #: simulated sensors and the report; farther: a false detection).
 BODY_MATCH_M = 0.05
@@ -218,8 +217,7 @@ class PickConfig:
         if not all(0.0 <= t < 80.0 for t in self.lift_tilts_deg):
             raise ConfigError(f"PickConfig.lift_tilts_deg: every tilt must lie in [0, 80) deg, got {self.lift_tilts_deg}")
         for name in ("pose_noise_m", "pose_noise_rad", "approach_opening_margin_rad", "pregrasp_rise_m", "lift_m",
-                     "hold_s", "release_s",
-                     "settle_s", "look_depth_margin_m", "look_max_step_back_m"):
+                     "hold_s", "release_s", "settle_s", "look_depth_margin_m", "look_max_step_back_m"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"PickConfig.{name} must be a finite number >= 0, got {value}")
