@@ -522,13 +522,15 @@ class SimulatedGripper:
         self.set_closing(c.final_torque_nm if torque_nm is None else torque_nm)
         self.world.step(self.world.steps_for(c.squeeze_s if duration_s is None else duration_s))
 
-    def grasp(self, *, object_body: int | None = None, pull_in: bool = True, max_close_s: float = 4.0) -> GraspResult:
+    def grasp(self, *, object_body: int | None = None, pull_in: bool = True, max_close_s: float = 4.0,
+              pull_in_timeout_s: float | None = None) -> GraspResult:
         """The 2015 driver's routine: close to contact, pull in if something is held and the fingers are
-        not fully closed, then the final squeeze."""
+        not fully closed (giving up after ``pull_in_timeout_s``, default the config's), then the final
+        squeeze."""
         closed = self.close(max_time_s=max_close_s)
         pulled = regripped = None
         if pull_in and closed.contact:
-            pulled = self.pull_in(object_body=object_body)
+            pulled = self.pull_in(object_body=object_body, timeout_s=pull_in_timeout_s)
             if pulled.stop_reason == "no progress":
                 regripped = self.regrip(max_close_s=max_close_s)
         if closed.contact:

@@ -442,6 +442,22 @@ def _trapezoid_fraction(t: np.ndarray, duration: float, velocity: float, acceler
     return np.clip(s / distance, 0.0, 1.0)
 
 
+def _timing_inputs(caller: str, path, joint_velocity_rad_s, joint_acceleration_rad_s2,
+                   time_step_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(path (K, J), velocity (J,), acceleration (J,)) of :func:`time_path` / :func:`time_line`, checked."""
+    path = np.asarray(path, dtype=np.float64) if path is not None else np.zeros((0, 0))
+    if path.ndim != 2 or len(path) == 0:
+        raise ConfigError(f"{caller}: needs a (K, joints) path with K >= 1, got shape {path.shape} (a failed "
+                          f"plan has no path: check its success first)")
+    width = path.shape[1]
+    velocity = np.broadcast_to(np.asarray(joint_velocity_rad_s, dtype=np.float64), (width,))
+    acceleration = np.broadcast_to(np.asarray(joint_acceleration_rad_s2, dtype=np.float64), (width,))
+    if time_step_s <= 0 or np.any(velocity <= 0) or np.any(acceleration <= 0):
+        raise ConfigError(f"{caller}: time_step_s, joint_velocity_rad_s and joint_acceleration_rad_s2 must be "
+                          "positive")
+    return path, velocity, acceleration
+
+
 def time_path(path: np.ndarray, *, joint_velocity_rad_s: float | np.ndarray,
               joint_acceleration_rad_s2: float | np.ndarray, time_step_s: float) -> tuple[np.ndarray, np.ndarray]:
     """A (K, 7) joint path timed for execution: every segment a rest-to-rest move along the straight
@@ -453,16 +469,8 @@ def time_path(path: np.ndarray, *, joint_velocity_rad_s: float | np.ndarray,
     waypoints included; ``times_s[-1]`` is the duration. Stopping at each waypoint costs time but
     keeps the velocity continuous; shortcut paths have few waypoints.
     """
-    path = np.asarray(path, dtype=np.float64) if path is not None else np.zeros((0, 0))
-    if path.ndim != 2 or len(path) == 0:
-        raise ConfigError(f"time_path: needs a (K, joints) path with K >= 1, got shape {path.shape} (a failed "
-                          f"plan has no path: check its success first)")
-    width = path.shape[1]
-    velocity = np.broadcast_to(np.asarray(joint_velocity_rad_s, dtype=np.float64), (width,))
-    acceleration = np.broadcast_to(np.asarray(joint_acceleration_rad_s2, dtype=np.float64), (width,))
-    if time_step_s <= 0 or np.any(velocity <= 0) or np.any(acceleration <= 0):
-        raise ConfigError("time_path: time_step_s, joint_velocity_rad_s and joint_acceleration_rad_s2 must be "
-                          "positive")
+    path, velocity, acceleration = _timing_inputs("time_path", path, joint_velocity_rad_s,
+                                                  joint_acceleration_rad_s2, time_step_s)
     times, qs, t0 = [np.zeros(1)], [path[:1]], 0.0
     for a, b in zip(path[:-1], path[1:]):
         delta = np.abs(b - a)
@@ -493,17 +501,10 @@ def time_line(path: np.ndarray, *, joint_velocity_rad_s: float | np.ndarray,
     through the grasp test's smooth 10 cm/s lift). Returns ``(times_s (M,), q (M, 7))`` like
     :func:`time_path`.
     """
-    path = np.asarray(path, dtype=np.float64) if path is not None else np.zeros((0, 0))
-    if path.ndim != 2 or len(path) == 0:
-        raise ConfigError(f"time_line: needs a (K, joints) path with K >= 1, got shape {path.shape}")
-    if time_step_s <= 0 or (max_speed_mps is not None and max_speed_mps <= 0) or \
-            (length_m is not None and length_m < 0):
-        raise ConfigError("time_line: time_step_s and max_speed_mps must be positive, length_m >= 0")
-    width = path.shape[1]
-    velocity = np.broadcast_to(np.asarray(joint_velocity_rad_s, dtype=np.float64), (width,))
-    acceleration = np.broadcast_to(np.asarray(joint_acceleration_rad_s2, dtype=np.float64), (width,))
-    if np.any(velocity <= 0) or np.any(acceleration <= 0):
-        raise ConfigError("time_line: joint_velocity_rad_s and joint_acceleration_rad_s2 must be positive")
+    path, velocity, acceleration = _timing_inputs("time_line", path, joint_velocity_rad_s,
+                                                  joint_acceleration_rad_s2, time_step_s)
+    if (max_speed_mps is not None and max_speed_mps <= 0) or (length_m is not None and length_m < 0):
+        raise ConfigError("time_line: max_speed_mps must be positive, length_m >= 0")
     segments = len(path) - 1
     if segments == 0:
         return np.zeros(1), path[:1].copy()

@@ -714,9 +714,8 @@ class PickSession:
         limits = {"joint_velocity_rad_s": arm_cfg.joint_velocity_rad_s,
                   "joint_acceleration_rad_s2": arm_cfg.joint_acceleration_rad_s2, "time_step_s": self.world.time_step_s}
         if line:
-            ends = self.arm.T_world_base[None] @ np.array([fk_gripper(arm_cfg, path[0]), fk_gripper(arm_cfg, path[-1])])
-            times, q = time_line(path, length_m=float(np.linalg.norm(ends[1, :3, 3] - ends[0, :3, 3])),
-                                 max_speed_mps=max_speed_mps, **limits)
+            length = np.linalg.norm(fk_gripper(arm_cfg, path[-1])[:3, 3] - fk_gripper(arm_cfg, path[0])[:3, 3])
+            times, q = time_line(path, length_m=float(length), max_speed_mps=max_speed_mps, **limits)
         else:
             times, q = time_path(path, **limits)
         self.controller.follow(times, q)
@@ -980,17 +979,12 @@ class PickSession:
                                      length_m=0.08, color=(0, 220, 0))
         t0 = time.perf_counter()
         g = self.gripper
-        closed = g.close(max_time_s=c.max_close_s)
-        pulled = None
-        if closed.contact and c.pull_in:
-            pulled = g.pull_in(object_body=body, timeout_s=c.pull_in_timeout_s)
-            if pulled.stop_reason == "no progress":
-                g.regrip(max_close_s=c.max_close_s)
-        if closed.contact:
-            g.squeeze()
+        grasped = g.grasp(object_body=body, pull_in=c.pull_in, max_close_s=c.max_close_s,
+                          pull_in_timeout_s=c.pull_in_timeout_s)
+        closed = grasped.close
         self.timings["execution"] += time.perf_counter() - t0
         self._log_state()
-        pull = None if pulled is None else pulled.stop_reason
+        pull = None if grasped.pull_in is None else grasped.pull_in.stop_reason
         if not closed.contact:
             self._retreat()
             why = "fingers fully closed" if closed.fully_closed else "no stall at the current threshold"
@@ -1087,17 +1081,17 @@ class PickSession:
         lifted objects fell on the way.
         """
         t0 = time.perf_counter()
-        rise, path, why = self._swing_carry_path(checker)
+        rise, q_drop, why = self._swing_carry_path(checker)
         self.timings["planning"] += time.perf_counter() - t0
-        if path is None:
+        if q_drop is None:
             log.info("carry by a planned path to the top-down drop pose: %s", why)
             return self._plan_and_follow(checker, self.q_bin)
         self._follow(rise.path, line=True, max_speed_mps=self.config.lift_speed_mps)
-        self._follow(path[len(rise.path) - 1:])  # the base joint's swing
+        self._follow(np.array([rise.path[-1], q_drop]))  # the base joint's swing
         return rise
 
     def _swing_carry_path(self, checker: CollisionChecker):
-        """(the rise's LinearMove, the joint path rise + swing, None) of :meth:`_carry`, or (None, None, why
+        """(the rise's LinearMove, the joints at the swing's end, None) of :meth:`_carry`, or (None, None, why
         not)."""
         c = self.config
         q = self._measured_q()
@@ -1123,7 +1117,7 @@ class PickSession:
             hit = checker.first_collision_on_path(np.array([q_up, q_drop]), max_step_rad=c.motion.recheck_step_rad)
         if hit is not None:
             return None, None, f"the swing hits: {hit[1].link} / {hit[1].other}"
-        return rise, np.concatenate([rise.path, q_drop[None]]), None
+        return rise, q_drop, None
 
     def _drop_swing(self, q: np.ndarray) -> float | None:
         """The base-joint rotation (rad) from ``q`` to the first bearing (from the bin's, away from the
