@@ -68,6 +68,15 @@ def _pose(mesh: Mesh, x: float, y: float, yaw: float) -> np.ndarray:
     return from_rotvec(np.array([0.0, 0.0, yaw]), np.array([x, y, 0.70 - mesh.vertices[:, 2].min()]))
 
 
+def _flat_box_session(database, x: float, y: float):
+    """(a session on a table with just the flat box at (x, y), the box's mesh); close ``session.cell``."""
+    with ModelDatabase.open(database, readonly=True) as db:
+        objects = load_table_objects(db, ["box_flat"])
+        session = open_session(db, ["box_flat"], [_pose(objects[0].mesh, x, y, 0.0)], rng=np.random.default_rng(0),
+                               table_objects=objects)
+    return session, objects[0].mesh
+
+
 def _run(database, seed: int) -> dict:
     config = PickConfig()
     with ModelDatabase.open(database, readonly=True) as db:
@@ -237,13 +246,10 @@ def test_a_look_pose_that_cannot_step_back_far_enough_is_refused():
 
 
 def test_an_unreachable_object_is_reported_infeasible_for_every_candidate(database):
-    with ModelDatabase.open(database, readonly=True) as db:
-        objects = load_table_objects(db, ["box_flat"])
-        session = open_session(db, ["box_flat"], [_pose(objects[0].mesh, 0.0, 0.0, 0.0)], rng=np.random.default_rng(0),
-                               table_objects=objects)
+    session, mesh = _flat_box_session(database, 0.0, 0.0)
     with session.cell:
         # a detection 1.1 m from the arm's base: beyond its reach
-        far = _pose(objects[0].mesh, 0.55, 0.0, 0.0)
+        far = _pose(mesh, 0.55, 0.0, 0.0)
         result = session.pick("box_flat", far)
         assert result.attempt is None
         assert len(result.rejected) == GRASPS
@@ -346,10 +352,7 @@ def test_the_carry_drops_beside_the_table_and_keeps_the_grippers_tilt(database):
     # table: the carry's swing of the base joint ends beside the table with the same tilt.
     from velvet.execution.kinematics import fk_gripper, solve_ik
 
-    with ModelDatabase.open(database, readonly=True) as db:
-        objects = load_table_objects(db, ["box_flat"])
-        session = open_session(db, ["box_flat"], [_pose(objects[0].mesh, *HIDDEN_XY, 0.0)],
-                               rng=np.random.default_rng(0), table_objects=objects)
+    session, _ = _flat_box_session(database, *HIDDEN_XY)
     with session.cell:
         # columns: the closing axis (gripper x) along world z, the approach (gripper y) along world +x
         R_side = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
@@ -387,10 +390,7 @@ def test_a_lift_that_would_leave_the_arms_reach_is_drawn_in_towards_the_base(dat
 
     from velvet.execution.kinematics import fk_gripper, solve_ik, wrist_reach_bounds, wrist_reach_m
 
-    with ModelDatabase.open(database, readonly=True) as db:
-        objects = load_table_objects(db, ["box_flat"])
-        session = open_session(db, ["box_flat"], [_pose(objects[0].mesh, *HIDDEN_XY, 0.0)],
-                               rng=np.random.default_rng(0), table_objects=objects)
+    session, _ = _flat_box_session(database, *HIDDEN_XY)
     with session.cell:
         arm, c = session.arm, session.config
         far = wrist_reach_bounds(arm.config)[1]
