@@ -31,13 +31,11 @@ TODAY = AcquisitionConfig(calibrate_depth=False, estimate_depth_noise=False, pos
 MAP_POSITION_TOL_M = 0.75e-3
 MAP_ROTATION_TOL_DEG = 0.3
 VIEW_POSITION_TOL_M = 1.5e-3
-#: With 3x correlated depth noise the depth plane's tilt is worth ~1/150 of the white-noise model
-#: and this 8-marker recording's map rotation rests on ~10 views per marker (measured 0.34 deg;
-#: the 60-view eval's figures are in docs/results/eval_markers.json); must beat today's and naive.
-CORRELATED_MAP_ROTATION_TOL_DEG = 0.5
-#: ... and the views' positions follow their rotations over the 0.5-0.9 m lever arm to the markers
-#: (measured 2.1 mm on these aliased supersampling-1 renders, 0.3 deg x 0.7 m ~ 3.7 mm bound).
-CORRELATED_VIEW_POSITION_TOL_M = 3.0e-3
+#: With 3x correlated depth noise the depth plane's tilt is worth ~1/150 of the white-noise model,
+#: so the map's rotation rests on the corners: the edge-fitted ones (the default pose corners) hold
+#: it to the goals above (measured 0.04 deg, views 0.85 mm); the detector's refined corners could
+#: not (0.34 deg, views 2.1 mm) - at most this fraction of their rotation error.
+EDGE_OVER_REFINED_ROTATION_MAX = 0.5
 #: Today's estimator on these recordings must be clearly off (issue 13: x1.01 -> 3.7 mm, +5 mm ->
 #: 2.3 mm, correlated 3x worse than naive) - else the test reproduces nothing.
 TODAY_BROKEN_M = 1.0e-3
@@ -115,8 +113,9 @@ def test_correlated_depth_noise_and_biases_together(base, tmp_path):
     # 3x correlated on top of 1x white: per-pixel sigma ~ sqrt(10) sigma_z, neighbours far from independent
     assert 2.5 < noise["sigma_scale"] < 3.6 and noise["correlation_factor"] > 4
     assert ours.report["depth_calibration"]["depth_correlation_factor_used"] > 4
-    pos, rot, view = _check_goals(ours, root, rotation_tol_deg=CORRELATED_MAP_ROTATION_TOL_DEG,
-                                  view_tol_m=CORRELATED_VIEW_POSITION_TOL_M)
+    pos, rot, view = _check_goals(ours, root)
+    refined = build_marker_map(ds, config=AcquisitionConfig(pose_corners="refined"))
+    assert rot <= EDGE_OVER_REFINED_ROTATION_MAX * _map_errors(refined, root)[1]
     c = ours.depth_correction
     assert abs(c.scale - 0.98) <= max(4 * c.scale_sigma, SCALE_TOL)
     assert abs(c.offset_m + 0.005) <= max(4 * c.offset_sigma_m, OFFSET_TOL_M)

@@ -71,8 +71,10 @@ NOISE_BLOCKS_PER_SIDE = 4
 NOISE_MIN_BLOCK_SIDE = 3
 #: Range of the estimated sigma scale that is used (outside: clipped, and logged).
 SIGMA_SCALE_RANGE = (0.5, 10.0)
-#: The offset is fitted only when it is this many standard errors from 0 (else scale alone).
-OFFSET_SIGNIFICANCE_SIGMAS = 3.0
+#: The offset is fitted only when it is this many standard errors from 0 (else scale alone). 3 left
+#: a -5 mm offset unfitted at 2.8 sigma on a 24-view recording (x0.98, 3x correlated noise): the scale
+#: then took it (0.972) and the map was 0.79 mm off, 0.24 mm with the offset fitted.
+OFFSET_SIGNIFICANCE_SIGMAS = 2.0
 #: Markers whose shortest image side is under this many pixels are not used for the calibration:
 #: their edge-fitted size range is biased (synthetic renders: +0.056 % at 30-35 px, +0.034 % at
 #: 35-40 px, under 0.01 % from 40 px on), which the 98 % scale/offset correlation turns into ~1 mm of

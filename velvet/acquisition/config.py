@@ -10,9 +10,11 @@ from dataclasses import asdict, dataclass, fields
 
 from ..errors import ConfigError
 
-__all__ = ["AcquisitionConfig", "CORNER_REFINEMENT_METHODS", "ROBUST_KERNELS"]
+__all__ = ["AcquisitionConfig", "CORNER_REFINEMENT_METHODS", "POSE_CORNERS", "ROBUST_KERNELS"]
 
 #: Names accepted for ``corner_refinement`` -> cv2.aruco constant names.
+#: Which corners the pose model fits (``pose_corners``).
+POSE_CORNERS = ("edges", "refined")
 CORNER_REFINEMENT_METHODS = {
     "none": "CORNER_REFINE_NONE",
     "subpix": "CORNER_REFINE_SUBPIX",
@@ -42,11 +44,24 @@ class AcquisitionConfig:
             bits suppress the marker itself. On a 60-view synthetic marker table (375 fully visible
             markers) 0.125 found 97.1%, 0.05 and 0.03 100%, 0.01 99.2%; 0.01 also misread a marker
             of the real singlemarkersoriginal.jpg photo (124 decoded as a second 98), 0.05 does not.
+        pose_corners: the corners the pose model fits: "edges" (default) locates each side of the
+            black square by its blurred edge's gradient along 16 points and intersects the fitted
+            lines (velvet.acquisition.edges); "refined" takes the detector's sub-pixel corners. On
+            the synthetic Xtion renders (60 views, 315 markers of ~39 px) the edge corners are off
+            their true position by 0.036 px RMS per coordinate about the marker's common shift, the
+            refined ones by 0.195 px; with 3x correlated depth noise the map's median error fell
+            from 0.44 to 0.12 mm and the views' from 1.0-1.1 to 0.5 mm (scripts/eval_markers.py).
+            A marker whose edges cannot be located (EDGE_MAX_CORNER_SHIFT_PX) keeps its refined
+            corners and their sigma.
     Observation noise model (see velvet.acquisition.observation):
         corner_sigma_px: standard deviation of one refined corner coordinate, pixels, beyond what
             the pose model absorbs (a common shift is the pose; a common shrink of blurred corners
             is the corner-scale nuisance). Measured on the synthetic Xtion renders with the 0.5
             relative window: 0.12-0.22 px RMS; 0.2.
+        edge_corner_sigma_px: the same for the edge-fitted corners (pose_corners "edges"): 0.036 px
+            measured (above), 0.04. Map NEES on training seeds 3 and 4 (nominal and 3x correlated
+            depth, 60 views): 3.8 / 7.8 / 2.3 / 6.4 at 0.04, 3.6 / 7.0 / 1.7 / 4.8 at 0.05 (expected 6);
+            the held-out seeds are in docs/results/eval_markers.json.
         depth_sigma_constant_m, depth_sigma_quadratic_m_per_m2, depth_sigma_reference_m: the axial
             depth noise sigma_z(z) = c + q (z - z0)^2 in metres (Kinect/Xtion class: 1.2 mm at 0.4 m,
             growing quadratically with range).
@@ -129,7 +144,9 @@ class AcquisitionConfig:
     corner_refinement_relative_win_size: float = 0.5
     corner_refinement_min_accuracy: float = 0.01
     min_marker_distance_rate: float = 0.05
+    pose_corners: str = "edges"
     corner_sigma_px: float = 0.2
+    edge_corner_sigma_px: float = 0.04
     depth_sigma_constant_m: float = 0.0012
     depth_sigma_quadratic_m_per_m2: float = 0.0019
     depth_sigma_reference_m: float = 0.4
@@ -177,7 +194,9 @@ class AcquisitionConfig:
                               f"{', '.join(CORNER_REFINEMENT_METHODS)}")
         if self.robust_kernel not in ROBUST_KERNELS:
             raise ConfigError(f"robust_kernel {self.robust_kernel!r}: use one of {', '.join(ROBUST_KERNELS)}")
-        positive = ("corner_sigma_px", "corner_refinement_relative_win_size", "depth_sigma_constant_m", "depth_sample_fraction", "robust_threshold",
+        if self.pose_corners not in POSE_CORNERS:
+            raise ConfigError(f"pose_corners {self.pose_corners!r}: use one of {', '.join(POSE_CORNERS)}")
+        positive = ("corner_sigma_px", "edge_corner_sigma_px", "corner_refinement_relative_win_size", "depth_sigma_constant_m", "depth_sample_fraction", "robust_threshold",
                     "outlier_chi2", "reference_prior_sigma", "depth_inlier_sigmas", "flip_max_normal_angle_deg",
                     "depth_max_offset_m")
         for name in positive:

@@ -21,7 +21,9 @@ Pose pipeline per observation
    markers: the corners alone often prefer the wrong one, and both can be tens of degrees and
    centimetres off; a plane seen over part of the marker only is weighed by what it determines).
 4. The chosen pose is refined by Gauss-Newton on the joint residuals: the 8 corner coordinates
-   (sigma ``corner_sigma_px``) and the pose's plane p(T) = n / (n . t) against the fitted one,
+   (by default the corners of lines fitted to the square's edges, sigma ``edge_corner_sigma_px``;
+   the detector's refined corners, sigma ``corner_sigma_px``, where the edges are not found or
+   ``pose_corners`` is "refined") and the pose's plane p(T) = n / (n . t) against the fitted one,
    whitened by its information (per-sample sigma_z(z) = 0.0012 + 0.0019 (z - 0.4)^2 m by default,
    plus the quantisation of the stored depth, inflated by ``depth_correlation_factor``).
    With depth, the size of the corner quad is a nuisance parameter (a scale on the marker's corners,
@@ -369,7 +371,9 @@ def observe_marker(detection: MarkerDetection, *, view: int, length_m: float, ca
     Returns:
         a MarkerObservation, or a RejectedObservation with the reason.
     """
-    corners_px = undistort_corners(detection.corners_px, camera)
+    edges = config.pose_corners == "edges" and detection.edge_corners_px is not None
+    corners_px = undistort_corners(detection.edge_corners_px if edges else detection.corners_px, camera)
+    sigma_px = config.edge_corner_sigma_px if edges else config.corner_sigma_px
     candidates, errors = ippe_solutions(corners_px, length_m, camera.K)
     if len(candidates) == 0:
         return RejectedObservation(view, detection.marker_id, "IPPE found no pose for the corners (degenerate quad)")
@@ -390,8 +394,8 @@ def observe_marker(detection: MarkerDetection, *, view: int, length_m: float, ca
     def rejected(reason: str, corner_scale: float | None = None) -> RejectedObservation:
         return RejectedObservation(view, detection.marker_id, reason, corner_scale, size_range, depth_range, side)
 
-    T, scale, covariance = _refine(candidates[chosen], corners_marker, corners_px, plane, config.corner_sigma_px,
-                                   camera, fit_scale=depth_used and config.fit_corner_scale)
+    T, scale, covariance = _refine(candidates[chosen], corners_marker, corners_px, plane, sigma_px, camera,
+                                   fit_scale=depth_used and config.fit_corner_scale)
     if covariance is None:
         return rejected("pose covariance is singular (degenerate geometry)")
     rms = corner_residual_rms_px(T, corners_px, length_m, camera)
@@ -423,7 +427,7 @@ def observe_marker(detection: MarkerDetection, *, view: int, length_m: float, ca
         from .calibration import depth_noise_statistics
 
         depth_noise = depth_noise_statistics(corners_px, length_m, depth_m, camera, config)
-        tilt_check = _tilt_check(candidates[chosen], corners_marker, corners_px, plane, config.corner_sigma_px, camera)
+        tilt_check = _tilt_check(candidates[chosen], corners_marker, corners_px, plane, sigma_px, camera)
     floor = np.array([config.covariance_floor_rotation_rad] * 3 + [config.covariance_floor_translation_m] * 3)
     covariance = 0.5 * (covariance + covariance.T) + np.diag(floor**2)
     ambiguous = (not depth_used) and errors[1] < AMBIGUOUS_REPROJECTION_RATIO * max(errors[0], 1e-12)

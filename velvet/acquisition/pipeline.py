@@ -204,7 +204,8 @@ def collect_observations(dataset, *, config: AcquisitionConfig = AcquisitionConf
     t_read = t_detect = t_observe = 0.0
     t_start = time.perf_counter()
     read = partial(_read_and_detect, dataset, detectors=_Detectors(partial(make_detector, dictionary, config=config)), spec=spec,
-                   want_depth=config.use_depth, want_color=recorder.enabled, edge_corners=config.calibrate_depth)
+                   want_depth=config.use_depth, want_color=recorder.enabled,
+                   edge_corners=config.calibrate_depth or config.pose_corners == "edges")
     with ThreadPoolExecutor(max_workers=READER_THREADS, thread_name_prefix="velvet-markers-read") as pool:
         read_ahead = _read_ahead(camera, want_color=recorder.enabled)
         pending = deque(pool.submit(read, i) for i in frames[:read_ahead])
@@ -469,7 +470,10 @@ LENGTH_MATCH_TOLERANCE_M = 1e-6
 WRONG_SIZE_MIN_VIEWS = 3
 
 
-def _check_sizes(obs_set: ObservationSet, dataset, spec) -> None:
+def _check_sizes(obs_set: ObservationSet, dataset, spec, diagnosis: dict | None = None) -> None:
+    """Refuse marker ids whose depth-checked observations mostly say the size is wrong; where the
+    recording's fault diagnosis (``report["fault_diagnosis"]``) blames the intrinsics instead (the
+    size-to-depth ratio varying from marker to marker, as a wrong fx does), the error says so."""
     scale_rejects: dict[int, list[float]] = {}
     for r in obs_set.rejected:
         if r.corner_scale is not None:
@@ -486,13 +490,17 @@ def _check_sizes(obs_set: ObservationSet, dataset, spec) -> None:
             wrong.append(f"id {marker_id}: {length * 1000:.1f} mm in markers.json, but the depth-measured range "
                          f"makes it {length * (1 + float(np.median(scales))) * 1000:.1f} mm in {len(scales)} of "
                          f"{total} views")
+    if wrong and diagnosis is not None and diagnosis.get("likely") == "intrinsics":
+        raise AcquisitionError(
+            f"{dataset.root / 'camera.json'}: marker sizes and depth disagree (" + "; ".join(wrong)
+            + f") - likelier fault: the intrinsics in camera.json - {diagnosis['evidence']}; {diagnosis['suggestion']}")
     if wrong:
         raise AcquisitionError(f"{dataset.root / 'markers.json'}: wrong marker length - " + "; ".join(wrong)
                                + ". Measure the printed black squares and fix marker_length_m / marker_lengths_m")
 
 
-def _check_any(obs_set: ObservationSet, dataset, spec) -> None:
-    _check_sizes(obs_set, dataset, spec)
+def _check_any(obs_set: ObservationSet, dataset, spec, diagnosis: dict | None = None) -> None:
+    _check_sizes(obs_set, dataset, spec, diagnosis)
     if obs_set.observations:
         return
     n_det = sum(len(fd.detections) for fd in obs_set.detections)
@@ -515,8 +523,8 @@ def _check_marker_sizes(calibrated: CalibratedObservations, dataset, spec) -> No
     recording's size noise allows, naming each with the length its observations imply."""
     from .calibration import marker_size_check
 
-    if not calibrated.config.use_depth:
-        return
+    if not (calibrated.config.use_depth and calibrated.config.calibrate_depth):
+        return  # uncalibrated depth: a size disagreement cannot be told from a depth scale error
     lengths = {o.marker_id: o.length_m for o in calibrated.observations.observations}
     # the final observations were made on the corrected depth already (or there is no correction)
     flagged = marker_size_check(calibrated.observations.observations, None, lengths, calibrated.config)
@@ -538,7 +546,7 @@ def build_marker_map(dataset, *, config: AcquisitionConfig = AcquisitionConfig()
     spec = _marker_spec(dataset)
     calibrated = calibrated_observations(dataset, config=config, recorder=recorder)
     obs_set, config = calibrated.observations, calibrated.config
-    _check_any(obs_set, dataset, spec)
+    _check_any(obs_set, dataset, spec, calibrated.report.get("fault_diagnosis"))
     _check_marker_sizes(calibrated, dataset, spec)
     t0 = time.perf_counter()
     registration = solve_marker_graph(obs_set.observations, frames=obs_set.frames, camera=dataset.camera,
@@ -584,7 +592,7 @@ def register_views(dataset, marker_map: MarkerMap, *, config: AcquisitionConfig 
                                f"{marker_map.dictionary}; register against a map of the same markers")
     calibrated = calibrated_observations(dataset, config=config, recorder=recorder)
     obs_set, config = calibrated.observations, calibrated.config
-    _check_any(obs_set, dataset, spec)
+    _check_any(obs_set, dataset, spec, calibrated.report.get("fault_diagnosis"))
     _check_marker_sizes(calibrated, dataset, spec)
     mismatched = sorted({o.marker_id for o in obs_set.observations if o.marker_id in marker_map.lengths_m
                          and abs(o.length_m - marker_map.lengths_m[o.marker_id]) > LENGTH_MATCH_TOLERANCE_M})
