@@ -353,3 +353,35 @@ def test_ycb_mesh_loads_z_up(realdata):
     assert np.allclose(extent, [0.072, 0.164, 0.213], atol=0.003)
     assert mesh.bounds()[0][2] == pytest.approx(0.0)
     assert texture.face_uv.shape == (len(mesh.faces), 3, 2)
+
+
+#: A marker printed 0.16 deg off the texel grid (DICT_4X4_50 id 11 of the seed-1 layout): the print
+#: must carry that turn. With 2 x 2 sub-samples per texel its edges snapped to the grid (the print
+#: came out at 0.00 deg, seen as a 0.16 deg bias of the map); the edges' fitted direction in the
+#: texture (an orthographic view, 1 px = 1 texel) is precise to ~0.01 deg at 120 texels per side.
+PRINT_TURN_DEG = 0.16
+PRINT_TURN_TOL_DEG = 0.03
+
+
+def test_markers_are_printed_at_their_ground_truth_turn():
+    import cv2
+
+    from velvet.acquisition.edges import edge_fitted_corners
+    from velvet.datasets.synth.scene import MarkerLayout, TableConfig, _print_markers
+
+    table = TableConfig(size_m=(0.2, 0.2))
+    yaw = np.radians(PRINT_TURN_DEG)
+    T = np.eye(4)
+    T[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    layout = MarkerLayout("DICT_4X4_50", (11,), (0.06,), T[None], 0.01)
+    texture = np.full((400, 400, 3), 128, np.uint8)
+    _print_markers(texture, layout, table)
+    grey = cv2.cvtColor(texture, cv2.COLOR_RGB2GRAY)
+    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
+    corners, ids, _ = cv2.aruco.ArucoDetector(dictionary).detectMarkers(grey)
+    assert ids is not None and ids.reshape(-1).tolist() == [11]
+    fitted = edge_fitted_corners(grey, corners[0].reshape(4, 2).astype(np.float64), modules=6)
+    assert fitted is not None
+    top = fitted[1] - fitted[0]  # texture rows run along -y: a turn of +yaw tilts the top edge up
+    turn = np.degrees(np.arctan2(-top[1], top[0]))
+    assert abs(turn - PRINT_TURN_DEG) < PRINT_TURN_TOL_DEG, turn

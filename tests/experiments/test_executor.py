@@ -42,3 +42,20 @@ def test_a_failed_task_raises_in_the_caller():
     with pytest.raises(TypeError):
         with open_executor(ExecutorSpec(workers=1)) as executor:
             run_tasks(executor, zlib.crc32, {"bad": "not bytes"}, on_result=lambda k, v: None)
+
+
+def test_this_process_hands_each_result_over_before_the_next_task_runs():
+    """A resumable stage saves each result in on_result: on one worker a task failing midway must
+    leave the results before it saved (they were all held back until the last task ran)."""
+    saved = []
+
+    def task(payload):
+        if payload == b"stop":
+            raise RuntimeError("killed midway")
+        return zlib.crc32(payload)
+
+    specs = {"a": b"first", "b": b"second", "c": b"stop", "d": b"never"}
+    with pytest.raises(RuntimeError, match="killed midway"):
+        with open_executor(ExecutorSpec(workers=1)) as executor:
+            run_tasks(executor, task, specs, on_result=lambda key, value: saved.append(key))
+    assert saved == ["a", "b"]

@@ -9,8 +9,9 @@ on the edge, whatever the kernel's width. So each side of the quad is re-located
 the positive (dark inside -> light outside) gradient along its normal, at several points of its
 middle part, a line is fitted through them, and adjacent lines are intersected.
 
-Only the apparent size (range from the known marker length) is taken from these corners; the pose
-model keeps its own corners (velvet.acquisition.observation).
+The pose model fits these corners by default (AcquisitionConfig.pose_corners), and the apparent size
+(range from the known marker length) always comes from them (velvet.acquisition.observation,
+velvet.acquisition.calibration).
 """
 
 from __future__ import annotations

@@ -132,8 +132,15 @@ def run_tasks(executor: cf.Executor, fn: Callable, specs: dict, *, on_result: Ca
               progress: Callable[[Iterable], Iterable] = lambda it: it) -> None:
     """Submit ``fn(spec)`` for every {key: spec}; ``on_result(key, result)`` in this process as each finishes.
 
-    A failed task raises here (the caller's executor exit cancels what is still queued).
+    A failed task raises here (the caller's executor exit cancels what is still queued). On a
+    :class:`SerialExecutor` each task runs and is handed to ``on_result`` before the next starts
+    (submitting them all first ran the whole batch before the first result was saved: a killed
+    ``--workers 1`` run kept nothing).
     """
+    if isinstance(executor, SerialExecutor):
+        for key in progress(list(specs)):
+            on_result(key, executor.submit(fn, specs[key]).result())
+        return
     futures = {executor.submit(fn, spec): key for key, spec in specs.items()}
     for future in progress(cf.as_completed(futures)):
         on_result(futures[future], future.result())

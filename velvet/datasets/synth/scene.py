@@ -25,9 +25,13 @@ __all__ = ["MarkerConfig", "MarkerLayout", "TableConfig", "RenderConfig", "Surfa
            "make_marker_layout", "make_table_surfaces", "build_scene", "render", "render_labels",
            "marker_corners_marker"]
 
-#: Sub-samples per texel side when printing markers into the table texture (anti-aliased edges):
-#: 2 x 2 puts an edge within 1/8 texel (0.06 mm at 0.5 mm texels), far below a pixel at 0.4 m.
-_PRINT_SUBSAMPLES = 2
+#: Sub-samples per texel side when printing markers into the table texture (anti-aliased edges).
+#: An edge nearly along the texel grid is printed where the sub-samples put it: with 2 x 2 they are
+#: half a texel apart, and the printed edges of a marker turned 0.16 deg from the grid snapped to
+#: it - the print was turned 0.16 deg from its ground-truth pose (edge-fitted corners, 0.04 px
+#: precise, saw it in every view of DICT_4X4_50 id 11). 8 x 8: printed at 0.145 deg (16 x 16:
+#: 0.177 deg, at 3x the printing time: 0.8 s vs 2.4 s for 12 markers).
+_PRINT_SUBSAMPLES = 8
 #: White of printer paper and its ink black (8-bit): real prints are not 0/255.
 PAPER_WHITE = 242
 INK_BLACK = 22
@@ -200,11 +204,16 @@ def _wood_texture(height: int, width: int, *, rng: np.random.Generator) -> np.nd
 
 
 def _print_markers(image: np.ndarray, layout: MarkerLayout, table: TableConfig) -> None:
-    """Print each marker (white paper square with the black bit pattern) into the table texture in place."""
+    """Print each marker (white paper square with the black bit pattern) into the table texture in place.
+
+    Each texel is the mean over _PRINT_SUBSAMPLES x _PRINT_SUBSAMPLES points: the paper (ink or white)
+    is warped (nearest neighbour) onto that finer grid with the marker's pose, with a mask of where
+    the paper is, and both are averaged down to texels (cv2.INTER_AREA); outside the paper the wood
+    stays."""
     dictionary = _dictionary(layout.dictionary)
     res = table.texel_m
+    k = _PRINT_SUBSAMPLES
     half_w, half_d = table.size_m[0] / 2, table.size_m[1] / 2
-    sub = (np.arange(_PRINT_SUBSAMPLES) + 0.5) / _PRINT_SUBSAMPLES - 0.5
     for marker_id, L, T in zip(layout.ids, layout.lengths_m, layout.T_world_marker):
         bits = dictionary.markerSize + 2
         pattern = cv2.aruco.generateImageMarker(dictionary, int(marker_id), bits, borderBits=1)  # one px per bit
@@ -215,26 +224,35 @@ def _print_markers(image: np.ndarray, layout: MarkerLayout, table: TableConfig) 
         col1 = min(image.shape[1], int(np.ceil((cx + reach + half_w) / res)) + 1)
         row0 = max(0, int(np.floor((half_d - (cy + reach)) / res)))
         row1 = min(image.shape[0], int(np.ceil((half_d - (cy - reach)) / res)) + 1)
-        cols = np.arange(col0, col1)
-        rows = np.arange(row0, row1)
-        # sample positions (rows, cols, s, s) in world x, y
-        xs = -half_w + (cols[None, :, None, None] + 0.5 + sub[None, None, None, :]) * res
-        ys = half_d - (rows[:, None, None, None] + 0.5 + sub[None, None, :, None]) * res
-        xs, ys = np.broadcast_arrays(xs, ys)
+        if col1 <= col0 or row1 <= row0:
+            continue
+        # the paper as an image in marker coordinates: column u = (mx + paper/2) / step, row v = (paper/2 - my) / step
+        step = res / k
+        side = int(np.ceil(paper / step))
+        u = (np.arange(side) + 0.5) * step - paper / 2  # marker-frame x of source columns (and -y of rows)
+        on_marker = np.abs(u) < L / 2
+        bit = np.clip(((u + L / 2) / L * bits).astype(int), 0, bits - 1)
+        ink = on_marker[:, None] & on_marker[None, :] & (pattern[bit[:, None], bit[None, :]] == 0)
+        source = np.where(ink, INK_BLACK, PAPER_WHITE).astype(np.uint8)
+        # fine-grid pixel (c, r) of this block -> world x = -half_w + (col0 + (c + 0.5) / k) * res,
+        # y = half_d - (row0 + (r + 0.5) / k) * res -> marker frame (R^T (p - centre)) -> source pixel
         R = T[:2, :2]
-        dx, dy = xs - cx, ys - cy
-        mx = R[0, 0] * dx + R[1, 0] * dy  # marker-frame x, y (R^T (p - c))
-        my = R[0, 1] * dx + R[1, 1] * dy
-        on_paper = (np.abs(mx) <= paper / 2) & (np.abs(my) <= paper / 2)
-        on_marker = (np.abs(mx) < L / 2) & (np.abs(my) < L / 2)
-        bit_col = np.clip(((mx + L / 2) / L * bits).astype(int), 0, bits - 1)
-        bit_row = np.clip(((L / 2 - my) / L * bits).astype(int), 0, bits - 1)
-        ink = on_marker & (pattern[bit_row, bit_col] == 0)
-        paper_cover = on_paper.mean(axis=(2, 3))[..., None]
-        value = np.where(ink, INK_BLACK, PAPER_WHITE).astype(np.float64)
-        value = np.where(on_paper, value, 0.0).sum(axis=(2, 3)) / np.maximum(on_paper.sum(axis=(2, 3)), 1)
+        A_world = np.array([[step, 0.0, -half_w + col0 * res + 0.5 * step - cx],
+                            [0.0, -step, half_d - row0 * res - 0.5 * step - cy]])
+        A_marker = R.T @ A_world  # (2, 3): marker (x, y) of fine pixel (c, r, 1)
+        to_source = np.array([[1.0 / step, 0.0], [0.0, -1.0 / step]]) @ A_marker
+        to_source[:, 2] += side / 2 - 0.5  # marker (0, 0) is the source's centre; pixel centres at +0.5
+        size = ((col1 - col0) * k, (row1 - row0) * k)
+        flags = cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP
+        fine = cv2.warpAffine(source, to_source, size, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        mask = cv2.warpAffine(np.full_like(source, 255), to_source, size, flags=flags,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        texels = (col1 - col0, row1 - row0)
+        cover = cv2.resize(mask.astype(np.float32) / 255.0, texels, interpolation=cv2.INTER_AREA)
+        value_sum = cv2.resize(fine.astype(np.float32), texels, interpolation=cv2.INTER_AREA)
+        value = value_sum / np.maximum(cover, 1e-9)  # mean over the paper's sub-samples only
         block = image[row0:row1, col0:col1].astype(np.float64)
-        mixed = block * (1 - paper_cover) + value[..., None] * paper_cover
+        mixed = block * (1 - cover[..., None]) + (value * cover)[..., None]
         image[row0:row1, col0:col1] = np.clip(np.round(mixed), 0, 255).astype(np.uint8)
 
 
