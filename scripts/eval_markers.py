@@ -12,8 +12,9 @@ Goals (issue 4): map median position <= 0.5 mm and rotation <= 0.2 deg; register
 
 Real-sensor variants (issue 13, "variants"): the same seeds recorded with a depth scale bias, an
 offset and/or spatially correlated depth noise (velvet.datasets.synth.sensor options), each solved by
-ours (depth self-calibration + noise estimation), by today's estimator (the same code with
-calibrate_depth / estimate_depth_noise / posterior_variance_scaling off) and by the naive map; the
+ours (depth self-calibration + noise estimation + edge-fitted corners in the pose), by today's
+estimator (the same code with calibrate_depth / estimate_depth_noise / posterior_variance_scaling off
+and the detector's refined corners) and by the naive map; the
 map NEES (mean over non-reference markers of xi^T Sigma^-1 xi, 6 dof) against its 95 % chi-square band.
 
     .venv/bin/python scripts/eval_markers.py --out out/eval_markers.json
@@ -51,8 +52,11 @@ VARIANTS = {
     "scale_0.98_offset_-5mm_correlated_3x": (0.98, -0.005, 3.0),
     "scale_1.02_offset_+5mm_correlated_3x": (1.02, 0.005, 3.0),
 }
-#: Today's estimator: the same code with the issue-13 additions switched off.
-TODAY = {"calibrate_depth": False, "estimate_depth_noise": False, "posterior_variance_scaling": False}
+#: Today's estimator: the same code with the issue-13 additions switched off (depth calibration, noise
+#: estimation, posterior scaling, the edge-fitted corners in the pose). The naive baseline also uses
+#: the detector's refined corners: it is what plain OpenCV gives a user.
+TODAY = {"calibrate_depth": False, "estimate_depth_noise": False, "posterior_variance_scaling": False,
+         "pose_corners": "refined"}
 GOALS = {"map_position_median_m": 0.5e-3, "map_rotation_median_deg": 0.2, "view_position_median_m": 1e-3,
          "view_rotation_median_deg": 0.2, "view_position_max_m": 0.01, "view_rotation_max_deg": 2.0}
 SCAN_OBJECTS = ("box_tall", "keg", "drum", "ball", "box_flat")
@@ -115,7 +119,9 @@ def evaluate_seed(seed: int, work: Path, *, views: int, synth: SynthConfig, conf
                                 dictionary=dictionary, config=replace(scan_config, reference_id=ref),
                                 unregistered=scan_obs.unregistered_reasons())
 
-    naive_markers, naive_train_views = naive_marker_map(train_obs.observations, ref)
+    plain = AcquisitionConfig(**TODAY)
+    naive_train_obs = collect_observations(train, config=plain).observations
+    naive_markers, naive_train_views = naive_marker_map(naive_train_obs, ref)
     # ablations on the map: what each step buys
     refined_only = [dataclasses.replace(o, candidates=np.stack([o.T_camera_marker] * 2)) for o in train_obs.observations]
     flip_only = [dataclasses.replace(o, candidates=np.stack([o.candidates[o.chosen]] * 2))
@@ -124,8 +130,9 @@ def evaluate_seed(seed: int, work: Path, *, views: int, synth: SynthConfig, conf
                                                                  T_truth_world),
                 "depth_refined_poses_then_averaging": _errors(naive_marker_map(refined_only, ref)[0], markers_true,
                                                               T_truth_world)}
-    naive_scan_views = naive_register(scan_obs.observations, naive_markers)
-    naive_single_markers, naive_single_views = naive_marker_map(scan_obs.observations, ref)
+    naive_scan_obs = collect_observations(scan, config=plain).observations
+    naive_scan_views = naive_register(naive_scan_obs, naive_markers)
+    naive_single_markers, naive_single_views = naive_marker_map(naive_scan_obs, ref)
 
     ours = {
         "map": _errors(built.marker_map.T_world_marker, markers_true, T_truth_world),

@@ -218,7 +218,7 @@ def _print_markers(image: np.ndarray, layout: MarkerLayout, table: TableConfig) 
         bits = dictionary.markerSize + 2
         pattern = cv2.aruco.generateImageMarker(dictionary, int(marker_id), bits, borderBits=1)  # one px per bit
         paper = L + 2 * layout.border_m
-        reach = paper / np.sqrt(2) + 2 * res
+        reach = paper / 2 * (abs(T[0, 0]) + abs(T[0, 1])) + 2 * res  # half the turned paper's box
         cx, cy = T[0, 3], T[1, 3]
         col0 = max(0, int(np.floor((cx - reach + half_w) / res)))
         col1 = min(image.shape[1], int(np.ceil((cx + reach + half_w) / res)) + 1)
@@ -226,33 +226,33 @@ def _print_markers(image: np.ndarray, layout: MarkerLayout, table: TableConfig) 
         row1 = min(image.shape[0], int(np.ceil((half_d - (cy - reach)) / res)) + 1)
         if col1 <= col0 or row1 <= row0:
             continue
-        # the paper as an image in marker coordinates: column u = (mx + paper/2) / step, row v = (paper/2 - my) / step
+        # the paper as an image in marker coordinates (column: +x, row: -y), the black square's side a
+        # whole number of source pixels so that its edges fall on pixel edges
         step = res / k
-        side = int(np.ceil(paper / step))
-        u = (np.arange(side) + 0.5) * step - paper / 2  # marker-frame x of source columns (and -y of rows)
-        on_marker = np.abs(u) < L / 2
-        bit = np.clip(((u + L / 2) / L * bits).astype(int), 0, bits - 1)
-        ink = on_marker[:, None] & on_marker[None, :] & (pattern[bit[:, None], bit[None, :]] == 0)
-        source = np.where(ink, INK_BLACK, PAPER_WHITE).astype(np.uint8)
+        marker_px = max(bits, int(round(L / step)))
+        border_px = int(round(layout.border_m / (L / marker_px)))
+        step_source = L / marker_px
+        square = cv2.resize(np.where(pattern == 0, INK_BLACK, PAPER_WHITE).astype(np.uint8), (marker_px, marker_px),
+                            interpolation=cv2.INTER_NEAREST)
+        value = cv2.copyMakeBorder(square, border_px, border_px, border_px, border_px, cv2.BORDER_CONSTANT,
+                                   value=PAPER_WHITE)
+        side = marker_px + 2 * border_px
+        # two channels: the paper's value, and 255 where there is paper (0 outside, by the border value)
+        source = np.dstack([value, np.full(value.shape, 255, np.uint8)])
         # fine-grid pixel (c, r) of this block -> world x = -half_w + (col0 + (c + 0.5) / k) * res,
         # y = half_d - (row0 + (r + 0.5) / k) * res -> marker frame (R^T (p - centre)) -> source pixel
         R = T[:2, :2]
         A_world = np.array([[step, 0.0, -half_w + col0 * res + 0.5 * step - cx],
                             [0.0, -step, half_d - row0 * res - 0.5 * step - cy]])
-        A_marker = R.T @ A_world  # (2, 3): marker (x, y) of fine pixel (c, r, 1)
-        to_source = np.array([[1.0 / step, 0.0], [0.0, -1.0 / step]]) @ A_marker
+        to_source = np.array([[1.0 / step_source, 0.0], [0.0, -1.0 / step_source]]) @ (R.T @ A_world)
         to_source[:, 2] += side / 2 - 0.5  # marker (0, 0) is the source's centre; pixel centres at +0.5
-        size = ((col1 - col0) * k, (row1 - row0) * k)
-        flags = cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP
-        fine = cv2.warpAffine(source, to_source, size, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        mask = cv2.warpAffine(np.full_like(source, 255), to_source, size, flags=flags,
-                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        texels = (col1 - col0, row1 - row0)
-        cover = cv2.resize(mask.astype(np.float32) / 255.0, texels, interpolation=cv2.INTER_AREA)
-        value_sum = cv2.resize(fine.astype(np.float32), texels, interpolation=cv2.INTER_AREA)
-        value = value_sum / np.maximum(cover, 1e-9)  # mean over the paper's sub-samples only
+        fine = cv2.warpAffine(source, to_source, ((col1 - col0) * k, (row1 - row0) * k),
+                              flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
+                              borderValue=(0, 0, 0, 0))
+        texel = cv2.resize(fine.astype(np.float32), (col1 - col0, row1 - row0), interpolation=cv2.INTER_AREA)
+        value_sum, cover = texel[..., 0], texel[..., 1] / 255.0  # mean of (value on paper, 0 off it); paper share
         block = image[row0:row1, col0:col1].astype(np.float64)
-        mixed = block * (1 - cover[..., None]) + (value * cover)[..., None]
+        mixed = block * (1 - cover[..., None]) + value_sum[..., None]
         image[row0:row1, col0:col1] = np.clip(np.round(mixed), 0, 255).astype(np.uint8)
 
 
