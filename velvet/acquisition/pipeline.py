@@ -592,10 +592,17 @@ def _with_scale_uncertainty(marker_map: MarkerMap, correction: DepthCorrection |
     """The map with the depth scale's uncertainty added to its covariances: the whole map scales
     with the depth about the reference marker, so a scale error e moves marker m by e t_m (t_m its
     position in the world = reference frame) - common to all observations, which the graph's
-    covariances (independent observations) cannot contain. Marker-frame translation block."""
+    covariances (independent observations) cannot contain. Marker-frame translation block.
+
+    Only the scale's variance given the offset counts: a common range offset moves every marker of a
+    view along its ray by the same amount, which over a view's narrow field is a shift of that camera
+    along its axis, taken up by the camera pose, not a distortion of the map. With the offset fitted,
+    scale and offset are ~98 % correlated over a recording's ranges, and the marginal scale variance
+    made the map covariances ~2.5x too large in translation (map NEES 1.9-2.6 where 6 is expected)."""
     if correction is None or not correction.scale_sigma > 0:
         return marker_map
-    variance = correction.scale_sigma ** 2
+    rho = correction.correlation if correction.offset_fitted else 0.0
+    variance = correction.scale_sigma ** 2 * (1.0 - min(rho * rho, 1.0))
     covariance = {}
     for m, T in marker_map.T_world_marker.items():
         t_marker = T[:3, :3].T @ T[:3, 3]  # the displacement e t_world, in the marker frame
