@@ -50,7 +50,8 @@ class AcquisitionConfig:
             the synthetic Xtion renders (60 views, 315 markers of ~39 px) the edge corners are off
             their true position by 0.036 px RMS per coordinate about the marker's common shift, the
             refined ones by 0.195 px; with 3x correlated depth noise the map's median error fell
-            from 0.44 to 0.12 mm and the views' from 1.0-1.1 to 0.5 mm (scripts/eval_markers.py).
+            from 0.50 to 0.09 mm and the views' from 1.03 to 0.33 mm (scripts/eval_markers.py,
+            seeds 1-2, docs/results/eval_markers.json).
             A marker whose edges cannot be located (EDGE_MAX_CORNER_SHIFT_PX) keeps its refined
             corners and their sigma.
     Observation noise model (see velvet.acquisition.observation):
@@ -59,9 +60,8 @@ class AcquisitionConfig:
             is the corner-scale nuisance). Measured on the synthetic Xtion renders with the 0.5
             relative window: 0.12-0.22 px RMS; 0.2.
         edge_corner_sigma_px: the same for the edge-fitted corners (pose_corners "edges"): 0.036 px
-            measured (above), 0.04. Map NEES on training seeds 3 and 4 (nominal and 3x correlated
-            depth, 60 views): 3.8 / 7.8 / 2.3 / 6.4 at 0.04, 3.6 / 7.0 / 1.7 / 4.8 at 0.05 (expected 6);
-            the held-out seeds are in docs/results/eval_markers.json.
+            measured (above), 0.04. The map NEES hardly depends on it (training seeds 3 and 4, floors
+            halved: 3.2-3.5 for 0.025-0.04); the held-out figures are in docs/results/eval_markers.json.
         depth_sigma_constant_m, depth_sigma_quadratic_m_per_m2, depth_sigma_reference_m: the axial
             depth noise sigma_z(z) = c + q (z - z0)^2 in metres (Kinect/Xtion class: 1.2 mm at 0.4 m,
             growing quadratically with range).
