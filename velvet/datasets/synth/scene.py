@@ -29,8 +29,8 @@ __all__ = ["MarkerConfig", "MarkerLayout", "TableConfig", "RenderConfig", "Surfa
 #: An edge nearly along the texel grid is printed where the sub-samples put it: with 2 x 2 they are
 #: half a texel apart, and the printed edges of a marker turned 0.16 deg from the grid snapped to
 #: it - the print was turned 0.16 deg from its ground-truth pose (edge-fitted corners, 0.04 px
-#: precise, saw it in every view of DICT_4X4_50 id 11). 8 x 8: printed at 0.145 deg (16 x 16:
-#: 0.177 deg, at 3x the printing time: 0.8 s vs 2.4 s for 12 markers).
+#: precise, saw it in every view of DICT_4X4_50 id 11). 8 x 8: printed at 0.176 deg (measured in the
+#: texture by tests/datasets/test_synth.py).
 _PRINT_SUBSAMPLES = 8
 #: White of printer paper and its ink black (8-bit): real prints are not 0/255.
 PAPER_WHITE = 242
