@@ -12,9 +12,9 @@ from ..errors import ConfigError
 
 __all__ = ["AcquisitionConfig", "CORNER_REFINEMENT_METHODS", "POSE_CORNERS", "ROBUST_KERNELS"]
 
-#: Names accepted for ``corner_refinement`` -> cv2.aruco constant names.
 #: Which corners the pose model fits (``pose_corners``).
 POSE_CORNERS = ("edges", "refined")
+#: Names accepted for ``corner_refinement`` -> cv2.aruco constant names.
 CORNER_REFINEMENT_METHODS = {
     "none": "CORNER_REFINE_NONE",
     "subpix": "CORNER_REFINE_SUBPIX",
@@ -99,14 +99,6 @@ class AcquisitionConfig:
         covariance_floor_rotation_rad, covariance_floor_translation_m: standard deviations added
             to every observation covariance for what the model leaves out (paper not flat,
             printing scale, calibration); keep them small against the goals (0.2 deg, 0.5 mm).
-        systematic_rotation_sigma_rad: standard deviation of a marker's in-plane rotation error that
-            is common to all its observations, so that no number of views averages it away (a print
-            turned on its paper, the corner model's bias for one bit pattern). Added to the map's
-            covariances for the marker itself and, through the reference marker's own, for the whole
-            map turning about the reference (velvet.acquisition.pipeline). 0 by default: on the
-            synthetic renders the per-marker mean in-plane error is 0.040 deg RMS of which 0.029 deg
-            is sampling noise (48 markers of training seeds 3 and 4), and the map NEES there is already
-            below its expectation without it; set it for prints whose squares may be turned.
     Depth self-calibration and noise estimation, per recording (velvet.acquisition.calibration):
         calibrate_depth: estimate the depth scale and offset of the recording from the markers'
             known sizes (range from the edge-fitted corners alone, velvet.acquisition.edges, against
@@ -174,7 +166,6 @@ class AcquisitionConfig:
     max_corner_scale_error: float = 0.05
     covariance_floor_rotation_rad: float = 5e-4
     covariance_floor_translation_m: float = 1e-4
-    systematic_rotation_sigma_rad: float = 0.0
     calibrate_depth: bool = True
     estimate_depth_noise: bool = True
     depth_scale_min: float = 0.9
@@ -205,8 +196,6 @@ class AcquisitionConfig:
             raise ConfigError(f"robust_kernel {self.robust_kernel!r}: use one of {', '.join(ROBUST_KERNELS)}")
         if self.pose_corners not in POSE_CORNERS:
             raise ConfigError(f"pose_corners {self.pose_corners!r}: use one of {', '.join(POSE_CORNERS)}")
-        if not self.systematic_rotation_sigma_rad >= 0:
-            raise ConfigError(f"systematic_rotation_sigma_rad must be >= 0, got {self.systematic_rotation_sigma_rad}")
         positive = ("corner_sigma_px", "edge_corner_sigma_px", "corner_refinement_relative_win_size", "depth_sigma_constant_m", "depth_sample_fraction", "robust_threshold",
                     "outlier_chi2", "reference_prior_sigma", "depth_inlier_sigmas", "flip_max_normal_angle_deg",
                     "depth_max_offset_m")

@@ -491,9 +491,8 @@ def _check_sizes(obs_set: ObservationSet, dataset, spec, diagnosis: dict | None 
                          f"makes it {length * (1 + float(np.median(scales))) * 1000:.1f} mm in {len(scales)} of "
                          f"{total} views")
     if wrong and diagnosis is not None and diagnosis.get("likely") == "intrinsics":
-        raise AcquisitionError(
-            f"{dataset.root / 'camera.json'}: marker sizes and depth disagree (" + "; ".join(wrong)
-            + f") - likelier fault: the intrinsics in camera.json - {diagnosis['evidence']}; {diagnosis['suggestion']}")
+        raise AcquisitionError(f"{dataset.root / 'camera.json'}: marker sizes and depth disagree ("
+                               + "; ".join(wrong) + f") - {FaultDiagnosis(**diagnosis).describe()}")
     if wrong:
         raise AcquisitionError(f"{dataset.root / 'markers.json'}: wrong marker length - " + "; ".join(wrong)
                                + ". Measure the printed black squares and fix marker_length_m / marker_lengths_m")
@@ -557,35 +556,10 @@ def build_marker_map(dataset, *, config: AcquisitionConfig = AcquisitionConfig()
               "depth_calibration": calibrated.report, "graph": registration.report,
               "unregistered": {str(k): v for k, v in registration.unregistered.items()}}
     marker_map = _with_scale_uncertainty(registration.marker_map, calibrated.depth_correction)
-    marker_map = _with_systematic_rotation(marker_map, config.systematic_rotation_sigma_rad)
     registration = Registration(marker_map, registration.views, registration.unregistered, report,
                                 calibrated.depth_correction)
     log_registration(recorder, registration, dataset.camera)
     return registration
-
-
-def _with_systematic_rotation(marker_map: MarkerMap, sigma_rad: float) -> MarkerMap:
-    """The map with each marker's systematic in-plane rotation error (``sigma_rad``, common to all its
-    observations) added to its covariance (marker-frame rotation about its normal), and the reference
-    marker's, which turns the whole map about the reference's normal (the world z axis): marker m
-    turns with it and moves by delta z x t_m. Right-perturbation (marker frame), (rotation,
-    translation) order, as the graph's covariances."""
-    if not sigma_rad > 0:
-        return marker_map
-    variance = sigma_rad ** 2
-    z = np.array([0.0, 0.0, 1.0])
-    covariance = {}
-    for m, T in marker_map.T_world_marker.items():
-        cov = np.array(marker_map.covariance[m], dtype=np.float64, copy=True)
-        if m != marker_map.reference_id:
-            R, t = T[:3, :3], T[:3, 3]
-            # T' = Exp(delta z) T = T Exp(J delta): J = (R^T z, -R^T [t]x z)
-            J = np.concatenate([R.T @ z, -R.T @ np.cross(t, z)])
-            cov += variance * np.outer(J, J)
-            cov[2, 2] += variance  # the marker's own in-plane rotation
-        covariance[m] = cov
-    return MarkerMap(marker_map.reference_id, marker_map.T_world_marker, covariance, marker_map.lengths_m,
-                     marker_map.dictionary)
 
 
 def _with_scale_uncertainty(marker_map: MarkerMap, correction: DepthCorrection | None) -> MarkerMap:
